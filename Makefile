@@ -1,0 +1,49 @@
+# The two set-up commands of the README: `make demo` and `make test`. Each creates .venv and
+# installs what it needs; nothing has to be installed by hand first.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+# The package is installed in strict editable mode: a link tree that maps the top-level component
+# folders to activeface.<component>, which mypy can follow (the default import hook it cannot).
+EDITABLE := --no-deps -e . --config-settings editable_mode=strict
+
+.PHONY: demo test lint typecheck bench-server clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+# Dependencies are reinstalled only when pyproject.toml changes.
+$(VENV)/.deps-server: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[server]'
+	touch $@
+
+$(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[server,dev]'
+	touch $@
+
+demo: $(VENV)/.deps-server
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/activeface demo
+
+test: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	cd build/__editable__.activeface-*/ && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p activeface
+	$(BIN)/pytest
+
+lint: $(VENV)/.deps-dev
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	cd build/__editable__.activeface-*/ && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p activeface
+
+bench-server: $(VENV)/.deps-server
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/activeface bench server --json
+
+clean:
+	rm -rf $(VENV) build *.egg-info .mypy_cache .pytest_cache .ruff_cache

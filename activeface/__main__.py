@@ -1,0 +1,3 @@
+from activeface.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,24 @@
+"""Glue between typed settings objects and CLI flags: flags given on the command line win."""
+
+from __future__ import annotations
+
+import argparse
+from typing import TypeVar
+
+from pydantic_settings import BaseSettings
+
+SettingsT = TypeVar("SettingsT", bound=BaseSettings)
+
+
+def settings_from_args(settings_type: type[SettingsT], args: argparse.Namespace) -> SettingsT:
+    """``settings_type`` from its env variables, overridden by the flags set in ``args``.
+
+    A flag overrides a field when its dest is the field's name and its value is not None, so
+    flags are declared with ``default=None``.
+    """
+    given = {
+        name: value
+        for name, value in vars(args).items()
+        if name in settings_type.model_fields and value is not None
+    }
+    return settings_type(**given)

@@ -1,0 +1,39 @@
+"""A one-line description of the machine, recorded next to every benchmark number."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+
+def _cpu_model() -> str:
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def _memory_gib() -> float | None:
+    meminfo = Path("/proc/meminfo")
+    if meminfo.is_file():
+        for line in meminfo.read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return int(line.split()[1]) / 1024 / 1024
+    return None
+
+
+def describe_machine() -> str:
+    """E.g. ``"Linux x86_64, 2 cores, AMD EPYC 9B14, 23.5 GiB, Python 3.11.7"``."""
+    memory = _memory_gib()
+    parts = [
+        f"{platform.system()} {platform.machine()}",
+        f"{os.cpu_count()} cores",
+        _cpu_model(),
+    ]
+    if memory is not None:
+        parts.append(f"{memory:.1f} GiB")
+    parts.append(f"Python {platform.python_version()}")
+    return ", ".join(parts)

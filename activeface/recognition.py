@@ -1,0 +1,25 @@
+"""The paper's recognition decision (eq. 2-4), shared by the server, the env reward and evaluation.
+
+A query embedding ``y`` is compared with every enrolled embedding ``y_k`` by Euclidean distance
+``d = ||y - y_k||`` (eq. 2). The nearest identity is accepted when ``d < a`` (the cut-off
+distance) with confidence ``c = 1 - d / a`` (eq. 4); otherwise the face is unknown and ``c = 0``.
+"""
+
+from __future__ import annotations
+
+#: dlib's documented operating point for real photos (LFW): same person when d < 0.6.
+DEFAULT_CUTOFF_DISTANCE = 0.6
+
+
+def confidence(distance: float, cutoff_distance: float) -> float:
+    """Confidence of a match at Euclidean ``distance`` for cut-off ``cutoff_distance`` (eq. 4).
+
+    Returns a value in ``[0, 1)``: ``1 - d/a`` when ``d < a``, else ``0``.
+    """
+    if cutoff_distance <= 0:
+        raise ValueError(f"cutoff_distance must be positive, got {cutoff_distance}")
+    if distance < 0:
+        raise ValueError(f"distance must be non-negative, got {distance}")
+    if distance >= cutoff_distance:
+        return 0.0
+    return 1.0 - distance / cutoff_distance

@@ -1,0 +1,99 @@
+"""``activeface gallery …``, ``activeface identify`` and ``activeface demo`` (all over HTTP)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def _add_server_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--server", dest="server_url", default=None, help="service URL (http://127.0.0.1:8000)"
+    )
+    parser.add_argument(
+        "--api-key-file", dest="api_key_file", type=Path, default=None,
+        help="file with the gallery key (else ACTIVEFACE_API_KEY, else the local server's key)",
+    )  # fmt: skip
+
+
+def register(subparsers: Any, bench_subparsers: Any) -> None:
+    gallery = subparsers.add_parser("gallery", help="manage the recognition service's gallery")
+    actions = gallery.add_subparsers(dest="gallery_action", required=True, metavar="ACTION")
+    enroll = actions.add_parser("enroll", help="enroll NAME from one or more images")
+    enroll.add_argument("name")
+    enroll.add_argument("images", nargs="+", type=Path)
+    listing = actions.add_parser("list", help="list enrolled identities")
+    delete = actions.add_parser("delete", help="delete an identity by id")
+    delete.add_argument("identity_id")
+    for parser in (enroll, listing, delete):
+        _add_server_flags(parser)
+        parser.set_defaults(run=run_gallery)
+
+    identify = subparsers.add_parser("identify", help="identify the faces in an image")
+    identify.add_argument("image", type=Path)
+    _add_server_flags(identify)
+    identify.set_defaults(run=run_identify)
+
+    demo = subparsers.add_parser(
+        "demo", help="start a server, enroll a person, identify them and a stranger"
+    )
+    demo.add_argument("--detector", choices=["mmod", "hog"], default="mmod")
+    demo.add_argument("--json", dest="json_path", type=Path, default=None, help="write results")
+    demo.set_defaults(run=run_demo)
+
+
+def _client(args: argparse.Namespace) -> Any:
+    from activeface.client.http import RecognitionClient
+    from activeface.client.settings import ClientSettings
+    from activeface.config import settings_from_args
+
+    settings = settings_from_args(ClientSettings, args)
+    return RecognitionClient(
+        settings.server_url, api_key=settings.resolve_api_key(), timeout_s=settings.timeout_s
+    )
+
+
+def _report_failures(command: Callable[[argparse.Namespace], int]) -> Callable[..., int]:
+    """Print the service's typed error (or that it is unreachable) instead of a traceback."""
+
+    def wrapped(args: argparse.Namespace) -> int:
+        from activeface.client.http import ServiceError, ServiceUnavailable
+
+        try:
+            return command(args)
+        except (ServiceError, ServiceUnavailable) as error:
+            print(f"activeface: {error}", file=sys.stderr)
+            return 1
+
+    return wrapped
+
+
+@_report_failures
+def run_gallery(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        if args.gallery_action == "enroll":
+            identity = client.enroll(args.name, args.images)
+            print(identity.model_dump_json())
+        elif args.gallery_action == "list":
+            print(json.dumps([i.model_dump(mode="json") for i in client.list_identities()]))
+        else:
+            client.delete_identity(args.identity_id)
+            print(json.dumps({"deleted": args.identity_id}))
+    return 0
+
+
+@_report_failures
+def run_identify(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        print(client.identify(args.image).model_dump_json())
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from activeface.client.demo import run
+
+    return run(detector=args.detector, json_path=args.json_path)

@@ -1,0 +1,217 @@
+"""Typed HTTP client of the recognition service, with timeouts and retries with backoff.
+
+Retries cover what a retry can fix: connection failures, timeouts, 429 and 502/503/504.
+Client mistakes (4xx) are raised at once as :class:`ServiceError` with the server's error code.
+Gallery writes are not retried after the request reached the server, so an enrollment is never
+applied twice.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+
+import httpx
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image
+
+from activeface.server.schemas import (
+    DetectResponse,
+    ErrorResponse,
+    IdentifyResponse,
+    Identity,
+    ReadyResponse,
+)
+
+_RETRY_STATUSES = {429, 502, 503, 504}
+
+ImageInput = bytes | Path | NDArray[np.uint8]
+"""Encoded JPEG/PNG/WebP bytes, a path to such a file, or an RGB uint8 array (H, W, 3)."""
+
+
+class ServiceError(Exception):
+    """The service answered with an error: ``status`` (HTTP), ``code`` and ``message``."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+class ServiceUnavailable(Exception):
+    """No answer from the service after all retries (down, unreachable or overloaded)."""
+
+
+def encode_image(image: ImageInput) -> tuple[bytes, str]:
+    """The upload bytes and MIME type of ``image`` (arrays are sent as lossless PNG)."""
+    if isinstance(image, Path):
+        data = image.read_bytes()
+    elif isinstance(image, bytes):
+        data = image
+    else:
+        buffer = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="PNG", compress_level=1)
+        return buffer.getvalue(), "image/png"
+    if data.startswith(b"\x89PNG"):
+        return data, "image/png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return data, "image/webp"
+    return data, "image/jpeg"
+
+
+def _raise_for_error(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        error = ErrorResponse.model_validate_json(response.content).error
+        code, message = error.code, error.message
+    except ValueError:
+        code, message = f"http_{response.status_code}", response.text[:200]
+    raise ServiceError(response.status_code, code, message)
+
+
+class RecognitionClient:
+    """Client of the ``/v1`` API. Use as a context manager or call :meth:`close`."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 10.0,
+        connect_timeout_s: float = 2.0,
+        retries: int = 3,
+        backoff_s: float = 0.2,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        headers = {"X-API-Key": api_key} if api_key else {}
+        self._http = httpx.Client(
+            base_url=base_url,
+            headers=headers,
+            timeout=httpx.Timeout(timeout_s, connect=connect_timeout_s),
+            transport=transport,
+        )
+        self._retries = retries
+        self._backoff_s = backoff_s
+
+    def __enter__(self) -> RecognitionClient:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(
+        self, method: str, url: str, *, idempotent: bool, **kwargs: object
+    ) -> httpx.Response:
+        last_error: str = ""
+        for attempt in range(self._retries + 1):
+            if attempt:
+                time.sleep(self._backoff_s * 2 ** (attempt - 1))
+            try:
+                response = self._http.request(method, url, **kwargs)  # type: ignore[arg-type]
+            except httpx.ConnectError as error:
+                last_error = f"cannot connect: {error}"  # nothing was sent: always safe to retry
+                continue
+            except httpx.TransportError as error:
+                last_error = f"{type(error).__name__}: {error}"
+                if idempotent:
+                    continue
+                raise ServiceUnavailable(last_error) from error
+            if response.status_code in _RETRY_STATUSES and attempt < self._retries:
+                last_error = f"HTTP {response.status_code}"
+                continue
+            _raise_for_error(response)
+            return response
+        raise ServiceUnavailable(
+            f"{method} {url} failed after {self._retries + 1} tries: {last_error}"
+        )
+
+    # -- recognition --------------------------------------------------------------------------
+
+    def identify(self, image: ImageInput) -> IdentifyResponse:
+        data, mime = encode_image(image)
+        response = self._request(
+            "POST", "/v1/identify", idempotent=True, content=data, headers={"Content-Type": mime}
+        )
+        return IdentifyResponse.model_validate_json(response.content)
+
+    def detect(self, image: ImageInput) -> DetectResponse:
+        data, mime = encode_image(image)
+        response = self._request(
+            "POST", "/v1/detect", idempotent=True, content=data, headers={"Content-Type": mime}
+        )
+        return DetectResponse.model_validate_json(response.content)
+
+    # -- gallery ------------------------------------------------------------------------------
+
+    @staticmethod
+    def _files(images: Sequence[ImageInput]) -> list[tuple[str, tuple[str, bytes, str]]]:
+        files = []
+        for index, image in enumerate(images):
+            data, mime = encode_image(image)
+            filename = image.name if isinstance(image, Path) else f"image-{index}"
+            files.append(("images", (filename, data, mime)))
+        return files
+
+    def enroll(self, name: str, images: Sequence[ImageInput]) -> Identity:
+        response = self._request(
+            "POST",
+            "/v1/identities",
+            idempotent=False,
+            data={"name": name},
+            files=self._files(images),
+        )
+        return Identity.model_validate_json(response.content)
+
+    def add_images(self, identity_id: str, images: Sequence[ImageInput]) -> Identity:
+        response = self._request(
+            "POST",
+            f"/v1/identities/{identity_id}/images",
+            idempotent=False,
+            files=self._files(images),
+        )
+        return Identity.model_validate_json(response.content)
+
+    def list_identities(self) -> list[Identity]:
+        response = self._request("GET", "/v1/identities", idempotent=True)
+        return [Identity.model_validate(item) for item in response.json()]
+
+    def get_identity(self, identity_id: str) -> Identity:
+        response = self._request("GET", f"/v1/identities/{identity_id}", idempotent=True)
+        return Identity.model_validate_json(response.content)
+
+    def delete_identity(self, identity_id: str) -> None:
+        self._request("DELETE", f"/v1/identities/{identity_id}", idempotent=False)
+
+    # -- operations ---------------------------------------------------------------------------
+
+    def ready(self) -> ReadyResponse:
+        response = self._request("GET", "/readyz", idempotent=True)
+        return ReadyResponse.model_validate_json(response.content)
+
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> ReadyResponse:
+        """Poll ``/readyz`` until the models are loaded; raise ServiceUnavailable after timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                response = self._http.get("/readyz")
+                if response.status_code == 200:
+                    return ReadyResponse.model_validate_json(response.content)
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise ServiceUnavailable(f"the service was not ready within {timeout_s} s")
+            time.sleep(poll_s)

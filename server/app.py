@@ -1,0 +1,283 @@
+"""The recognition service's FastAPI application (HTTP API under ``/v1``).
+
+Errors always leave as ``{"error": {"code", "message"}}`` with a 4xx status for client mistakes;
+tracebacks stay in the server log.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, File, Form, Request, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.datastructures import UploadFile as StarletteUploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from activeface import __version__
+from activeface.server import schemas
+from activeface.server.errors import ApiError, NotReady, UndecodableImage
+from activeface.server.gallery import Gallery
+from activeface.server.imaging import SUPPORTED_TYPES, check_declared_type
+from activeface.server.metrics import ServerMetrics
+from activeface.server.middleware import BodyLimitMiddleware, MetricsMiddleware
+from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
+from activeface.server.security import check_api_key, load_or_create_api_key
+from activeface.server.service import RecognitionService, UploadedImage, to_identity
+from activeface.server.settings import ServerSettings
+
+logger = logging.getLogger(__name__)
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    status: {"model": schemas.ErrorResponse, "description": description}
+    for status, description in {
+        401: "Missing API key",
+        403: "Wrong API key",
+        404: "Not found",
+        413: "Body or image too large",
+        415: "Unsupported image type",
+        422: "Undecodable image or invalid request",
+        503: "Models still loading",
+    }.items()
+}
+
+_IMAGE_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": "The image as the raw body, or as multipart field `image`.",
+        "content": {
+            **{
+                mime: {"schema": {"type": "string", "format": "binary"}} for mime in SUPPORTED_TYPES
+            },
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"image": {"type": "string", "format": "binary"}},
+                    "required": ["image"],
+                }
+            },
+        },
+    }
+}
+
+
+def _error_response(
+    status: int, code: str, message: str, details: list[dict[str, str | int | None]] | None = None
+) -> JSONResponse:
+    body = schemas.ErrorResponse(
+        error=schemas.ErrorDetail(code=code, message=message, details=details)
+    )
+    return JSONResponse(status_code=status, content=body.model_dump(mode="json", exclude_none=True))
+
+
+_HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def api_error(_: Request, error: ApiError) -> JSONResponse:
+        return _error_response(error.status_code, error.code, error.message, error.details)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_: Request, error: StarletteHTTPException) -> JSONResponse:
+        # FastAPI wraps failures while reading a form (e.g. our body limit) in a 400.
+        if isinstance(error.__cause__, ApiError):
+            cause = error.__cause__
+            return _error_response(cause.status_code, cause.code, cause.message, cause.details)
+        code = _HTTP_CODES.get(error.status_code, f"http_{error.status_code}")
+        return _error_response(error.status_code, code, str(error.detail))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_: Request, error: RequestValidationError) -> JSONResponse:
+        details: list[dict[str, str | int | None]] = [
+            {"field": ".".join(str(part) for part in item.get("loc", ())), "reason": item["msg"]}
+            for item in error.errors()
+        ]
+        summary = "; ".join(f"{d['field']}: {d['reason']}" for d in details)
+        return _error_response(422, "invalid_request", summary or "invalid request", details)
+
+    @app.exception_handler(Exception)
+    async def internal_error(_: Request, error: Exception) -> JSONResponse:
+        logger.exception("unhandled error", exc_info=error)
+        return _error_response(500, "internal_error", "internal server error")
+
+
+async def _read_image_body(request: Request) -> bytes:
+    """The image of an identify/detect request: raw body, or multipart field ``image``."""
+    content_type = request.headers.get("content-type", "")
+    if content_type.lower().startswith("multipart/form-data"):
+        form = await request.form()
+        upload = form.get("image")
+        if not isinstance(upload, StarletteUploadFile):
+            raise UndecodableImage("the multipart body has no file field 'image'")
+        return await upload.read()
+    check_declared_type(content_type)
+    return await request.body()
+
+
+async def _read_uploads(images: list[UploadFile]) -> list[UploadedImage]:
+    return [
+        UploadedImage(data=await upload.read(), label=upload.filename or f"#{index}")
+        for index, upload in enumerate(images)
+    ]
+
+
+def create_app(settings: ServerSettings, backend: FaceBackend | None = None) -> FastAPI:
+    """The service app. Models load in the background at start; ``/readyz`` says when they are."""
+    metrics = ServerMetrics()
+    gallery = Gallery(settings.gallery_path)
+    api_key = load_or_create_api_key(
+        settings.api_key.get_secret_value() if settings.api_key else None, settings.api_key_path
+    )
+    holder: dict[str, RecognitionService] = {}
+    load_error: list[BaseException] = []
+
+    def load_models() -> None:
+        try:
+            loaded = backend or create_backend(
+                settings.backend, settings.detector, settings.upsample
+            )
+            holder["service"] = RecognitionService(settings, Recognizer(loaded), gallery, metrics)
+            logger.info("models loaded: backend=%s detector=%s", loaded.name, loaded.detector)
+        except BaseException as error:  # reported by /readyz, never silently lost
+            logger.exception("loading the recognizer failed")
+            load_error.append(error)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        loader = threading.Thread(target=load_models, name="model-loader", daemon=True)
+        loader.start()
+        yield
+        gallery.close()
+
+    app = FastAPI(
+        title="activeface recognition service",
+        version=__version__,
+        summary="Detect, align, embed and match faces against an enrolled gallery (dlib models).",
+        lifespan=lifespan,
+    )
+    _install_error_handlers(app)
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"]
+        )
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+
+    def service() -> RecognitionService:
+        if "service" not in holder:
+            reason = "failed to load" if load_error else "are still loading"
+            raise NotReady(f"the recognition models {reason}")
+        return holder["service"]
+
+    def require_key(request: Request) -> None:
+        check_api_key(request.headers.get("x-api-key"), api_key)
+
+    @app.get("/healthz", response_model=schemas.HealthResponse, tags=["ops"])
+    async def healthz() -> schemas.HealthResponse:
+        return schemas.HealthResponse(status="ok")
+
+    @app.get("/readyz", response_model=schemas.ReadyResponse, responses=_ERRORS, tags=["ops"])
+    async def readyz() -> schemas.ReadyResponse:
+        svc = service()
+        return schemas.ReadyResponse(
+            status="ready",
+            model=svc.model_id,
+            detector=svc.recognizer.backend.detector,
+            backend=svc.recognizer.backend.name,
+            identities=svc.gallery.count(),
+        )
+
+    @app.get("/metrics", response_class=Response, tags=["ops"])
+    async def prometheus_metrics() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.post(
+        "/v1/identify",
+        response_model=schemas.IdentifyResponse,
+        responses=_ERRORS,
+        openapi_extra=_IMAGE_BODY,
+        tags=["recognition"],
+    )
+    async def identify(request: Request) -> schemas.IdentifyResponse:
+        svc = service()
+        data = await _read_image_body(request)
+        return await run_in_threadpool(svc.identify, data)
+
+    @app.post(
+        "/v1/detect",
+        response_model=schemas.DetectResponse,
+        responses=_ERRORS,
+        openapi_extra=_IMAGE_BODY,
+        tags=["recognition"],
+    )
+    async def detect(request: Request) -> schemas.DetectResponse:
+        svc = service()
+        data = await _read_image_body(request)
+        return await run_in_threadpool(svc.detect, data)
+
+    @app.post(
+        "/v1/identities",
+        response_model=schemas.Identity,
+        status_code=201,
+        responses={**_ERRORS, 409: {"model": schemas.ErrorResponse}},
+        dependencies=[Depends(require_key)],
+        tags=["gallery"],
+    )
+    async def enroll(
+        name: Annotated[str, Form(description="Unique display name of the identity.")],
+        images: Annotated[list[UploadFile], File(description="Images, exactly one face each.")],
+    ) -> schemas.Identity:
+        svc = service()
+        uploads = await _read_uploads(images)
+        return await run_in_threadpool(svc.enroll, name, uploads)
+
+    @app.get("/v1/identities", response_model=list[schemas.Identity], tags=["gallery"])
+    async def list_identities() -> list[schemas.Identity]:
+        return [to_identity(record) for record in gallery.list()]
+
+    @app.get(
+        "/v1/identities/{identity_id}",
+        response_model=schemas.Identity,
+        responses=_ERRORS,
+        tags=["gallery"],
+    )
+    async def get_identity(identity_id: str) -> schemas.Identity:
+        return to_identity(gallery.get(identity_id))
+
+    @app.post(
+        "/v1/identities/{identity_id}/images",
+        response_model=schemas.Identity,
+        responses=_ERRORS,
+        dependencies=[Depends(require_key)],
+        tags=["gallery"],
+    )
+    async def add_images(
+        identity_id: str,
+        images: Annotated[list[UploadFile], File(description="Images, exactly one face each.")],
+    ) -> schemas.Identity:
+        svc = service()
+        uploads = await _read_uploads(images)
+        return await run_in_threadpool(svc.add_images, identity_id, uploads)
+
+    @app.delete(
+        "/v1/identities/{identity_id}",
+        status_code=204,
+        responses=_ERRORS,
+        dependencies=[Depends(require_key)],
+        tags=["gallery"],
+    )
+    async def delete_identity(identity_id: str) -> Response:
+        await run_in_threadpool(gallery.delete, identity_id)
+        if "service" in holder:
+            holder["service"].refresh_gallery_metrics()
+        return Response(status_code=204)
+
+    return app

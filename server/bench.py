@@ -1,0 +1,103 @@
+"""``activeface bench server``: /v1/identify latency (sequential) and throughput (concurrent).
+
+The server runs as its own process on loopback, as users run it; the clients are threads here.
+The image is a 640x480 JPEG holding one real face (a shipped public-domain photo).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+from rich.console import Console
+from rich.progress import track
+
+from activeface.machine import describe_machine
+from activeface.process import ServerProcess
+from activeface.samples import framed, load_photo, to_jpeg
+
+IMAGE_SIZE = (640, 480)
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    requests: int = 20
+    concurrency: int = 4
+    concurrent_requests: int = 20
+    backend: str = "dlib"
+    detector: str = "mmod"
+
+
+def benchmark_image() -> bytes:
+    """The 640x480 JPEG with one face used by the server benchmarks."""
+    return to_jpeg(framed(load_photo("grace_hopper"), *IMAGE_SIZE))
+
+
+def _identify(client: httpx.Client, image: bytes) -> float:
+    start = time.perf_counter()
+    response = client.post("/v1/identify", content=image, headers={"Content-Type": "image/jpeg"})
+    elapsed_ms = (time.perf_counter() - start) * 1000.0
+    response.raise_for_status()
+    if len(response.json()["faces"]) != 1:
+        raise RuntimeError("the benchmark image should hold exactly one face")
+    return elapsed_ms
+
+
+def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
+    image = benchmark_image()
+    args = ["--backend", options.backend, "--detector", options.detector]
+    with (
+        tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,
+        ServerProcess(
+            Path(data_dir), extra_args=args, env={"ACTIVEFACE_API_KEY": "bench"}
+        ) as server,
+        httpx.Client(base_url=server.url, timeout=120.0) as client,
+    ):
+        _identify(client, image)  # warm-up: first-call allocations
+        latencies = [
+            _identify(client, image)
+            for _ in track(range(options.requests), description="sequential", transient=True)
+        ]
+        clients = [
+            httpx.Client(base_url=server.url, timeout=120.0) for _ in range(options.concurrency)
+        ]
+        try:
+            start = time.perf_counter()
+            with ThreadPoolExecutor(options.concurrency) as pool:
+                list(
+                    pool.map(
+                        lambda i: _identify(clients[i % options.concurrency], image),
+                        range(options.concurrent_requests),
+                    )
+                )
+            rps = options.concurrent_requests / (time.perf_counter() - start)
+        finally:
+            for extra in clients:
+                extra.close()
+    return {
+        "p50_ms": round(statistics.median(latencies), 2),
+        "p99_ms": round(float(np.percentile(latencies, 99)), 2),
+        "rps": round(rps, 2),
+        "concurrency": options.concurrency,
+        "image": f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
+        "backend": options.backend,
+        "detector": options.detector,
+        "requests": options.requests,
+        "machine": describe_machine(),
+    }
+
+
+def print_report(report: dict[str, object], *, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(report))
+        return
+    console = Console()
+    for key, value in report.items():
+        console.print(f"[bold]{key}[/bold]: {value}")

@@ -1,0 +1,72 @@
+"""Typed errors of the recognition service; each maps to one HTTP status and a JSON error body."""
+
+from __future__ import annotations
+
+
+class ApiError(Exception):
+    """An error a client can act on. Rendered as ``{"error": {"code", "message", "details"}}``."""
+
+    status_code: int = 400
+    code: str = "bad_request"
+
+    def __init__(
+        self, message: str, *, details: list[dict[str, str | int | None]] | None = None
+    ) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details
+
+
+class PayloadTooLarge(ApiError):
+    status_code = 413
+    code = "payload_too_large"
+
+
+class ImageTooLarge(ApiError):
+    status_code = 413
+    code = "image_too_large"
+
+
+class UnsupportedMediaType(ApiError):
+    status_code = 415
+    code = "unsupported_media_type"
+
+
+class UndecodableImage(ApiError):
+    status_code = 422
+    code = "undecodable_image"
+
+
+class EnrollmentRejected(ApiError):
+    status_code = 422
+    code = "enrollment_rejected"
+
+
+class InvalidName(ApiError):
+    status_code = 422
+    code = "invalid_name"
+
+
+class MissingApiKey(ApiError):
+    status_code = 401
+    code = "missing_api_key"
+
+
+class WrongApiKey(ApiError):
+    status_code = 403
+    code = "wrong_api_key"
+
+
+class IdentityNotFound(ApiError):
+    status_code = 404
+    code = "identity_not_found"
+
+
+class DuplicateName(ApiError):
+    status_code = 409
+    code = "duplicate_name"
+
+
+class NotReady(ApiError):
+    status_code = 503
+    code = "not_ready"

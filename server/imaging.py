@@ -1,0 +1,103 @@
+"""Decoding uploaded images into RGB arrays, with the service's format and size limits."""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from activeface.server.errors import ImageTooLarge, UndecodableImage, UnsupportedMediaType
+
+#: MIME type -> Pillow format name, for the formats the service accepts.
+SUPPORTED_TYPES: dict[str, str] = {"image/jpeg": "JPEG", "image/png": "PNG", "image/webp": "WEBP"}
+
+# Magic numbers of image formats we recognise but refuse, so they get 415 rather than 422.
+_REFUSED_MAGIC: dict[bytes, str] = {
+    b"GIF87a": "image/gif",
+    b"GIF89a": "image/gif",
+    b"BM": "image/bmp",
+    b"II*\x00": "image/tiff",
+    b"MM\x00*": "image/tiff",
+}
+
+RgbImage = NDArray[np.uint8]
+"""A decoded image: uint8, shape (height, width, 3), RGB, C-contiguous."""
+
+
+def sniff_type(data: bytes) -> str | None:
+    """MIME type of ``data`` from its magic number, or None when it is no known image format."""
+    if data.startswith(b"\xff\xd8\xff"):
+        return "image/jpeg"
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return "image/png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "image/webp"
+    for magic, mime in _REFUSED_MAGIC.items():
+        if data.startswith(magic):
+            return mime
+    return None
+
+
+def check_declared_type(content_type: str | None) -> None:
+    """Refuse a request whose declared ``Content-Type`` is not a supported image type (415)."""
+    mime = (content_type or "").split(";", 1)[0].strip().lower()
+    if mime not in SUPPORTED_TYPES:
+        supported = ", ".join(SUPPORTED_TYPES)
+        raise UnsupportedMediaType(
+            f"content type {mime or '(none)'!r} is not supported; send one of {supported}"
+        )
+
+
+def decode_image(data: bytes, max_pixels: int) -> RgbImage:
+    """Decode JPEG/PNG/WebP bytes into an RGB uint8 array, applying EXIF orientation.
+
+    Raises:
+        UnsupportedMediaType: another image format (GIF, BMP, TIFF...).
+        ImageTooLarge: more than ``max_pixels`` pixels (checked before pixels are decoded).
+        UndecodableImage: empty, truncated or corrupt data, or zero-sized images.
+    """
+    if not data:
+        raise UndecodableImage("the image is empty")
+    mime = sniff_type(data)
+    if mime is None:
+        raise UndecodableImage("the data is not a JPEG, PNG or WebP image")
+    if mime not in SUPPORTED_TYPES:
+        raise UnsupportedMediaType(f"{mime} images are not supported; send JPEG, PNG or WebP")
+    try:
+        with warnings.catch_warnings():
+            # Our own pixel limit below replaces Pillow's decompression-bomb warning.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            opened = Image.open(io.BytesIO(data), formats=[SUPPORTED_TYPES[mime]])
+            width, height = opened.size
+            if width * height > max_pixels:
+                raise ImageTooLarge(
+                    f"the image has {width}x{height} = {width * height} pixels; "
+                    f"the limit is {max_pixels}"
+                )
+            if width == 0 or height == 0:
+                raise UndecodableImage(f"the image has no pixels ({width}x{height})")
+            opened.load()
+            rgb = _to_rgb(ImageOps.exif_transpose(opened))
+    except Image.DecompressionBombError as error:
+        raise ImageTooLarge(str(error)) from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as error:
+        raise UndecodableImage(f"the image could not be decoded: {error}") from None
+    return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+
+
+def _to_rgb(image: Image.Image) -> Image.Image:
+    """Convert any Pillow mode (L, LA, P, RGBA, I;16, CMYK...) to 8-bit RGB."""
+    if image.mode in ("I;16", "I;16B", "I;16L", "I"):
+        # 16/32-bit grayscale: keep the top 8 bits instead of Pillow's clipping conversion.
+        array = np.asarray(image, dtype=np.uint32)
+        shift = 8 if image.mode.startswith("I;16") or array.max() < 65536 else 24
+        image = Image.fromarray((array >> shift).astype(np.uint8), mode="L")
+    if image.mode in ("RGBA", "LA", "PA") or (image.mode == "P" and "transparency" in image.info):
+        # Composite transparency on white, as a viewer shows it.
+        rgba = image.convert("RGBA")
+        background = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+        image = Image.alpha_composite(background, rgba)
+    return image.convert("RGB")

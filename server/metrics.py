@@ -1,0 +1,47 @@
+"""Prometheus metrics of the recognition service (one registry per app instance)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+# Sub-millisecond resolution at the bottom: matching and decoding take well under 1 ms.
+STAGE_BUCKETS_S = (
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05,
+    0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+)  # fmt: skip
+
+
+class ServerMetrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "activeface_http_requests",
+            "HTTP requests by route template, method and status code.",
+            ["route", "method", "status"],
+            registry=self.registry,
+        )
+        self.request_seconds = Histogram(
+            "activeface_http_request_duration_seconds",
+            "HTTP request latency by route template.",
+            ["route"],
+            buckets=STAGE_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.stage_seconds = Histogram(
+            "activeface_pipeline_stage_duration_seconds",
+            "Recognition pipeline stage latency (decode, detect, embed, match).",
+            ["stage"],
+            buckets=STAGE_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.gallery_identities = Gauge(
+            "activeface_gallery_identities", "Enrolled identities.", registry=self.registry
+        )
+        self.gallery_embeddings = Gauge(
+            "activeface_gallery_embeddings", "Enrolled embeddings.", registry=self.registry
+        )
+
+    def observe_stages(self, timing_ms: dict[str, float]) -> None:
+        for stage, ms in timing_ms.items():
+            if stage != "total":
+                self.stage_seconds.labels(stage=stage).observe(ms / 1000.0)

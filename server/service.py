@@ -1,0 +1,182 @@
+"""What the routes do, without HTTP: decode, run the pipeline, match against the gallery."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from activeface.recognition import confidence
+from activeface.server import schemas
+from activeface.server.errors import ApiError, EnrollmentRejected
+from activeface.server.gallery import Gallery, IdentityRecord, validate_name
+from activeface.server.imaging import decode_image
+from activeface.server.metrics import ServerMetrics
+from activeface.server.recognizer import FaceObservation, Recognizer
+from activeface.server.settings import ServerSettings
+
+
+@dataclass(frozen=True)
+class UploadedImage:
+    """One uploaded image: its bytes and a label for error messages (file name or index)."""
+
+    data: bytes
+    label: str
+
+
+def _ms_since(start: float) -> float:
+    return (time.perf_counter() - start) * 1000.0
+
+
+def _detected(face: FaceObservation) -> schemas.DetectedFace:
+    d = face.detection
+    return schemas.DetectedFace(
+        box=(d.x1, d.y1, d.x2, d.y2),
+        landmarks=[(float(x), float(y)) for x, y in face.landmarks],
+        detection_score=d.score,
+    )
+
+
+def to_identity(record: IdentityRecord) -> schemas.Identity:
+    return schemas.Identity(
+        id=record.id, name=record.name, num_images=record.num_images, created_at=record.created_at
+    )
+
+
+class RecognitionService:
+    def __init__(
+        self,
+        settings: ServerSettings,
+        recognizer: Recognizer,
+        gallery: Gallery,
+        metrics: ServerMetrics,
+    ) -> None:
+        self.settings = settings
+        self.recognizer = recognizer
+        self.gallery = gallery
+        self.metrics = metrics
+        self.refresh_gallery_metrics()
+
+    @property
+    def model_id(self) -> str:
+        return self.recognizer.backend.model_id
+
+    def refresh_gallery_metrics(self) -> None:
+        self.metrics.gallery_identities.set(self.gallery.count())
+        self.metrics.gallery_embeddings.set(self.gallery.embedding_count())
+
+    def identify(self, data: bytes) -> schemas.IdentifyResponse:
+        start = time.perf_counter()
+        image = decode_image(data, self.settings.max_pixels)
+        decode_ms = _ms_since(start)
+        result = self.recognizer.run(image)
+        match_start = time.perf_counter()
+        cutoff = self.settings.cutoff_distance
+        faces: list[schemas.IdentifiedFace] = []
+        for face in result.faces:
+            assert face.embedding is not None
+            match = self.gallery.match(face.embedding, self.model_id)
+            accepted = match is not None and match.distance < cutoff
+            faces.append(
+                schemas.IdentifiedFace(
+                    **_detected(face).model_dump(),
+                    identity=match.name if match and accepted else None,
+                    identity_id=match.identity_id if match and accepted else None,
+                    distance=match.distance if match else None,
+                    confidence=confidence(match.distance, cutoff) if match else 0.0,
+                    runner_up=(
+                        schemas.RunnerUp(
+                            identity=match.runner_up_name, distance=match.runner_up_distance
+                        )
+                        if match
+                        and match.runner_up_name is not None
+                        and match.runner_up_distance is not None
+                        else None
+                    ),
+                )
+            )
+        match_ms = _ms_since(match_start)
+        timing = schemas.IdentifyTiming(
+            decode=decode_ms,
+            detect=result.detect_ms,
+            embed=result.embed_ms,
+            match=match_ms,
+            total=_ms_since(start),
+        )
+        self.metrics.observe_stages(timing.model_dump())
+        height, width = image.shape[:2]
+        return schemas.IdentifyResponse(
+            faces=faces,
+            image=schemas.ImageSize(width=width, height=height),
+            model=self.model_id,
+            detector=self.recognizer.backend.detector,
+            cutoff_distance=cutoff,
+            timing_ms=timing,
+        )
+
+    def detect(self, data: bytes) -> schemas.DetectResponse:
+        start = time.perf_counter()
+        image = decode_image(data, self.settings.max_pixels)
+        decode_ms = _ms_since(start)
+        result = self.recognizer.run(image, embed=False)
+        timing = schemas.DetectTiming(
+            decode=decode_ms, detect=result.detect_ms, total=_ms_since(start)
+        )
+        self.metrics.observe_stages(timing.model_dump())
+        height, width = image.shape[:2]
+        return schemas.DetectResponse(
+            faces=[_detected(face) for face in result.faces],
+            image=schemas.ImageSize(width=width, height=height),
+            detector=self.recognizer.backend.detector,
+            timing_ms=timing,
+        )
+
+    def enrollment_embeddings(self, images: list[UploadedImage]) -> np.ndarray:
+        """One embedding per image, shape (n, 128); 422 naming every image without exactly one face.
+
+        Nothing is written here, so a rejected enrollment stores nothing.
+        """
+        if not images:
+            raise EnrollmentRejected("an enrollment needs at least one image")
+        rejected: list[dict[str, str | int | None]] = []
+        embeddings: list[np.ndarray] = []
+        for index, upload in enumerate(images):
+            try:
+                image = decode_image(upload.data, self.settings.max_pixels)
+            except ApiError as error:
+                error.message = f"image {index} ({upload.label}): {error.message}"
+                raise
+            faces = self.recognizer.run(image).faces
+            if len(faces) != 1:
+                reason = "no face found" if not faces else f"{len(faces)} faces found, expected 1"
+                rejected.append({"index": index, "image": upload.label, "reason": reason})
+                continue
+            assert faces[0].embedding is not None
+            embeddings.append(faces[0].embedding)
+        if rejected:
+            summary = "; ".join(
+                f"image {r['index']} ({r['image']}): {r['reason']}" for r in rejected
+            )
+            raise EnrollmentRejected(
+                f"every image must hold exactly one face: {summary}", details=rejected
+            )
+        return np.stack(embeddings).astype(np.float32)
+
+    def enroll(self, name: str, images: list[UploadedImage]) -> schemas.Identity:
+        validate_name(name)  # 422 before any model work
+        embeddings = self.enrollment_embeddings(images)
+        record = self.gallery.enroll(name, self.model_id, embeddings)
+        self.refresh_gallery_metrics()
+        return to_identity(record)
+
+    def add_images(self, identity_id: str, images: list[UploadedImage]) -> schemas.Identity:
+        self.gallery.get(identity_id)  # 404 before any model work
+        embeddings = self.enrollment_embeddings(images)
+        record = self.gallery.add_images(identity_id, self.model_id, embeddings)
+        self.refresh_gallery_metrics()
+        return to_identity(record)
+
+    def delete(self, identity_id: str) -> None:
+        self.gallery.delete(identity_id)
+        self.refresh_gallery_metrics()

@@ -1,0 +1,55 @@
+"""The recognition server's one settings object (``ACTIVEFACE_*`` environment, then CLI flags)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from activeface.paths import default_data_dir
+from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
+
+BackendName = Literal["dlib"]
+DetectorName = Literal["mmod", "hog"]
+
+
+class ServerSettings(BaseSettings):
+    """Settings of ``activeface server``; every field is also ``ACTIVEFACE_<FIELD>`` in the env."""
+
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    data_dir: Path = Field(default_factory=default_data_dir)
+    api_key: SecretStr | None = Field(
+        default=None,
+        description="Key for gallery writes; when unset a random key is kept in data_dir/api_key.",
+    )
+    backend: BackendName = "dlib"
+    detector: DetectorName = Field(
+        default="mmod", description="mmod: dlib's CNN face detector; hog: dlib's HOG detector."
+    )
+    upsample: int = Field(
+        default=0, ge=0, le=2, description="Times the image is upsampled before detection."
+    )
+    cutoff_distance: float = Field(
+        default=DEFAULT_CUTOFF_DISTANCE,
+        gt=0.0,
+        description="Cut-off a of eq. 3-4: a face is that identity when d < a.",
+    )
+    max_body_bytes: int = Field(default=10 * 1024 * 1024, gt=0)
+    max_pixels: int = Field(default=40_000_000, gt=0, description="Decompression-bomb guard.")
+    cors_origins: list[str] = Field(
+        default_factory=list, description="Origins allowed by CORS; empty means CORS is closed."
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    @property
+    def gallery_path(self) -> Path:
+        return self.data_dir / "gallery.sqlite3"
+
+    @property
+    def api_key_path(self) -> Path:
+        return self.data_dir / "api_key"

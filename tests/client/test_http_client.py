@@ -1,0 +1,70 @@
+"""The typed client: real calls against the server, plus retry rules on a fake transport."""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+
+from activeface.client.http import RecognitionClient, ServiceError, ServiceUnavailable
+from activeface.process import ServerProcess, free_port
+from activeface.samples import load_photo, to_array, variant
+
+
+def test_client_round_trip_against_the_real_server(server: ServerProcess, api_key: str) -> None:
+    with RecognitionClient(server.url, api_key=api_key, timeout_s=60) as client:
+        assert client.ready().status == "ready"
+        identity = client.enroll("client_hopper", [to_array(load_photo("grace_hopper"))])
+        try:
+            assert client.get_identity(identity.id).num_images == 1
+            assert identity.id in {i.id for i in client.list_identities()}
+            result = client.identify(to_array(variant(load_photo("grace_hopper"))))
+            assert result.faces[0].identity in {"client_hopper", "grace_hopper"}
+        finally:
+            client.delete_identity(identity.id)
+        with pytest.raises(ServiceError) as raised:
+            client.get_identity(identity.id)
+        assert raised.value.status == 404 and raised.value.code == "identity_not_found"
+
+
+def test_client_without_key_gets_a_typed_401(server: ServerProcess) -> None:
+    with RecognitionClient(server.url) as client, pytest.raises(ServiceError) as raised:
+        client.enroll("nobody", [to_array(load_photo("grace_hopper"))])
+    assert raised.value.status == 401 and raised.value.code == "missing_api_key"
+
+
+def test_connection_refused_is_retried_then_reported() -> None:
+    client = RecognitionClient(f"http://127.0.0.1:{free_port()}", retries=2, backoff_s=0.01)
+    with pytest.raises(ServiceUnavailable, match="3 tries"):
+        client.list_identities()
+
+
+def test_retryable_statuses_are_retried_until_success() -> None:
+    answers = [503, 502, 200]
+    seen: list[int] = []
+
+    def fake_server(request: httpx.Request) -> httpx.Response:
+        status = answers[len(seen)]
+        seen.append(status)
+        return httpx.Response(
+            status, json=[] if status == 200 else {"error": {"code": "x", "message": "busy"}}
+        )
+
+    client = RecognitionClient(
+        "http://fake", retries=3, backoff_s=0.0, transport=httpx.MockTransport(fake_server)
+    )
+    assert client.list_identities() == []
+    assert seen == [503, 502, 200]
+
+
+def test_client_errors_are_not_retried() -> None:
+    calls: list[httpx.Request] = []
+
+    def fake_server(request: httpx.Request) -> httpx.Response:
+        calls.append(request)
+        return httpx.Response(422, json={"error": {"code": "undecodable_image", "message": "bad"}})
+
+    client = RecognitionClient("http://fake", transport=httpx.MockTransport(fake_server))
+    with pytest.raises(ServiceError) as raised:
+        client.identify(b"\xff\xd8\xffnot-really")
+    assert raised.value.code == "undecodable_image"
+    assert len(calls) == 1

@@ -1,0 +1,61 @@
+"""The console script end to end: gallery and identify commands against a real server."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from activeface.process import ServerProcess
+from activeface.samples import load_photo, variant
+
+
+def _cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-P", "-m", "activeface", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        timeout=120,
+    )
+
+
+def test_help_lists_the_commands() -> None:
+    result = _cli("--help", env={})
+    assert result.returncode == 0
+    for command in ("server", "gallery", "identify", "demo", "bench"):
+        assert command in result.stdout
+
+
+def test_gallery_enroll_list_identify_delete(
+    server: ServerProcess, api_key: str, tmp_path: Path
+) -> None:
+    env = {"ACTIVEFACE_SERVER_URL": server.url, "ACTIVEFACE_API_KEY": api_key}
+    enroll_image = tmp_path / "hopper.jpg"
+    query_image = tmp_path / "query.jpg"
+    load_photo("grace_hopper").save(enroll_image)
+    variant(load_photo("grace_hopper")).save(query_image)
+
+    enrolled = _cli("gallery", "enroll", "cli_hopper", str(enroll_image), env=env)
+    assert enrolled.returncode == 0, enrolled.stderr
+    identity_id = json.loads(enrolled.stdout)["id"]
+    listed = json.loads(_cli("gallery", "list", env=env).stdout)
+    assert "cli_hopper" in {item["name"] for item in listed}
+    identified = json.loads(_cli("identify", str(query_image), env=env).stdout)
+    assert identified["faces"][0]["identity"] in {"cli_hopper", "grace_hopper"}
+    deleted = _cli("gallery", "delete", identity_id, env=env)
+    assert deleted.returncode == 0
+    listed = json.loads(_cli("gallery", "list", env=env).stdout)
+    assert "cli_hopper" not in {item["name"] for item in listed}
+
+
+def test_service_errors_are_reported_without_a_traceback(server: ServerProcess) -> None:
+    result = _cli(
+        "gallery", "delete", "no-such-id",
+        env={"ACTIVEFACE_SERVER_URL": server.url, "ACTIVEFACE_API_KEY": "wrong"},
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "403 wrong_api_key" in result.stderr
+    assert "Traceback" not in result.stderr
