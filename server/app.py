@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
@@ -129,8 +129,13 @@ async def _read_uploads(images: list[UploadFile]) -> list[UploadedImage]:
     ]
 
 
-def create_app(settings: ServerSettings, backend: FaceBackend | None = None) -> FastAPI:
-    """The service app. Models load in the background at start; ``/readyz`` says when they are."""
+def create_app(
+    settings: ServerSettings, backend_factory: Callable[[], FaceBackend] | None = None
+) -> FastAPI:
+    """The service app. Models load in the background at start; ``/readyz`` says when they are.
+
+    ``backend_factory`` replaces the backend named by the settings (tests use it).
+    """
     metrics = ServerMetrics()
     gallery = Gallery(settings.gallery_path)
     api_key = load_or_create_api_key(
@@ -141,9 +146,10 @@ def create_app(settings: ServerSettings, backend: FaceBackend | None = None) -> 
 
     def load_models() -> None:
         try:
-            loaded = backend or create_backend(
-                settings.backend, settings.detector, settings.upsample
-            )
+            if backend_factory is not None:
+                loaded = backend_factory()
+            else:
+                loaded = create_backend(settings.backend, settings.detector, settings.upsample)
             holder["service"] = RecognitionService(settings, Recognizer(loaded), gallery, metrics)
             logger.info("models loaded: backend=%s detector=%s", loaded.name, loaded.detector)
         except BaseException as error:  # reported by /readyz, never silently lost
