@@ -146,10 +146,8 @@ def create_app(
 
     def load_models() -> None:
         try:
-            if backend_factory is not None:
-                loaded = backend_factory()
-            else:
-                loaded = create_backend(settings.backend, settings.detector, settings.upsample)
+            factory = backend_factory or (lambda: create_backend(settings))
+            loaded = factory()
             holder["service"] = RecognitionService(settings, Recognizer(loaded), gallery, metrics)
             logger.info("models loaded: backend=%s detector=%s", loaded.name, loaded.detector)
         except BaseException as error:  # reported by /readyz, never silently lost

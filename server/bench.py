@@ -31,8 +31,8 @@ class BenchOptions:
     requests: int = 20
     concurrency: int = 4
     concurrent_requests: int = 20
-    backend: str = "dlib"
-    detector: str = "mmod"
+    server_args: tuple[str, ...] = ()
+    """Flags for ``activeface server`` (backend, detector, min face size...)."""
 
 
 def benchmark_image() -> bytes:
@@ -52,14 +52,14 @@ def _identify(client: httpx.Client, image: bytes) -> float:
 
 def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
     image = benchmark_image()
-    args = ["--backend", options.backend, "--detector", options.detector]
     with (
         tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,
         ServerProcess(
-            Path(data_dir), extra_args=args, env={"ACTIVEFACE_API_KEY": "bench"}
+            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": "bench"}
         ) as server,
         httpx.Client(base_url=server.url, timeout=120.0) as client,
     ):
+        ready = client.get("/readyz").json()
         _identify(client, image)  # warm-up: first-call allocations
         latencies = [
             _identify(client, image)
@@ -87,8 +87,9 @@ def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
         "rps": round(rps, 2),
         "concurrency": options.concurrency,
         "image": f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
-        "backend": options.backend,
-        "detector": options.detector,
+        "backend": ready["backend"],
+        "detector": ready["detector"],
+        "server_args": list(options.server_args),
         "requests": options.requests,
         "machine": describe_machine(),
     }

@@ -7,11 +7,26 @@ from typing import Any
 
 
 def _add_model_flags(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=["dlib"], default=None, help="recognizer backend")
+    parser.add_argument(
+        "--backend", choices=["onnx", "dlib"], default=None, help="recognizer (default onnx)"
+    )
     parser.add_argument(
         "--detector", choices=["mmod", "hog"], default=None, help="face detector (default mmod)"
     )
     parser.add_argument("--upsample", type=int, default=None, help="detector upsampling (0-2)")
+    parser.add_argument(
+        "--min-face-px", dest="min_face_px", type=int, default=None,
+        help="onnx MMOD: skip pyramid levels for faces smaller than this (0: all, as dlib)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--onnx-threads", dest="onnx_threads", type=int, default=None,
+        help="ONNX Runtime intra-op threads (0: ORT default)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--onnx-provider", dest="onnx_providers", action="append", default=None,
+        help="ONNX Runtime execution provider, repeatable, in order of preference",
+    )  # fmt: skip
+    parser.add_argument("--cache-dir", dest="cache_dir", default=None, help="model cache dir")
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
@@ -42,6 +57,27 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     _add_model_flags(bench)
     bench.set_defaults(run=run_bench)
 
+    recognizer = bench_subparsers.add_parser(
+        "recognizer", help="ONNX vs dlib-bin: embedding and MMOD detection speed and parity"
+    )
+    recognizer.add_argument("--json", action="store_true", help="print one JSON object")
+    recognizer.add_argument("--runs", type=int, default=20, help="runs per median")
+    recognizer.add_argument(
+        "--min-face-px", dest="min_face_px", type=int, default=0,
+        help="also time ONNX MMOD with this minimum face size (0: full pyramid only)",
+    )  # fmt: skip
+    recognizer.add_argument("--onnx-threads", dest="onnx_threads", type=int, default=0)
+    recognizer.set_defaults(run=run_bench_recognizer)
+
+    models = subparsers.add_parser("models", help="the converted ONNX models in the cache")
+    actions = models.add_subparsers(dest="models_action", required=True, metavar="ACTION")
+    convert = actions.add_parser(
+        "convert", help="convert dlib's .dat networks to ONNX into the cache (with a manifest)"
+    )
+    convert.add_argument("--cache-dir", dest="cache_dir", default=None, help="model cache dir")
+    convert.add_argument("--force", action="store_true", help="convert even if up to date")
+    convert.set_defaults(run=run_convert)
+
 
 def run_server(args: argparse.Namespace) -> int:
     import uvicorn
@@ -59,12 +95,54 @@ def run_server(args: argparse.Namespace) -> int:
 def run_bench(args: argparse.Namespace) -> int:
     from activeface.server.bench import BenchOptions, print_report, run_server_benchmark
 
+    server_args: list[str] = []
+    for dest, flag in _SERVER_FLAGS.items():
+        value = getattr(args, dest)
+        for item in value if isinstance(value, list) else [value]:
+            if item is not None:
+                server_args.append(f"{flag}={item}")
     options = BenchOptions(
         requests=args.requests,
         concurrency=args.concurrency,
         concurrent_requests=args.concurrent_requests,
-        backend=args.backend or "dlib",
-        detector=args.detector or "mmod",
+        server_args=tuple(server_args),
     )
     print_report(run_server_benchmark(options), as_json=args.json)
+    return 0
+
+
+# Flags of ``bench server`` handed on to the ``activeface server`` it starts: dest -> flag.
+_SERVER_FLAGS = {
+    "backend": "--backend",
+    "detector": "--detector",
+    "upsample": "--upsample",
+    "min_face_px": "--min-face-px",
+    "onnx_threads": "--onnx-threads",
+    "onnx_providers": "--onnx-provider",
+    "cache_dir": "--cache-dir",
+}
+
+
+def run_bench_recognizer(args: argparse.Namespace) -> int:
+    from activeface.server.bench import print_report
+    from activeface.server.bench_recognizer import run_recognizer_benchmark
+
+    report = run_recognizer_benchmark(
+        runs=args.runs, min_face_px=args.min_face_px, onnx_threads=args.onnx_threads
+    )
+    print_report(report, as_json=args.json)
+    return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from activeface.paths import default_cache_dir
+    from activeface.server.model_cache import ensure_models, read_manifest
+
+    cache_dir = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    ensure_models(cache_dir, force=args.force)
+    manifest = {name: vars(record) for name, record in read_manifest(cache_dir).items()}
+    print(json.dumps({"cache_dir": str(cache_dir), "models": manifest}, indent=2))
     return 0

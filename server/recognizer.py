@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import dlib
@@ -18,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activeface.server.imaging import RgbImage
-from activeface.server.settings import DetectorName
+from activeface.server.settings import DetectorName, ServerSettings
 
 #: Side of the aligned face chip in pixels and dlib's padding around the landmarks' face box.
 CHIP_SIZE_PX = 150
@@ -76,42 +77,30 @@ def _to_dlib_rect(detection: Detection) -> dlib.rectangle:
     return dlib.rectangle(detection.x1, detection.y1, detection.x2 - 1, detection.y2 - 1)
 
 
-class DlibBackend:
-    """dlib-bin running the pretrained models of the ``face-recognition-models`` package.
+def _from_dlib_corners(left: int, top: int, right: int, bottom: int, score: float) -> Detection:
+    return Detection(left, top, right + 1, bottom + 1, score)
 
-    dlib's network objects keep per-call state, so calls are serialised with a lock.
+
+class _DlibStages:
+    """The dlib parts every backend shares: the 5-point landmarks and dlib's HOG detector.
+
+    dlib's objects keep per-call scratch state, so each call holds the lock.
     """
 
-    name = "dlib"
-    model_id = DLIB_RESNET_MODEL_ID
-
-    def __init__(self, detector: DetectorName = "mmod", upsample: int = 0) -> None:
-        self.detector: str = detector
+    def __init__(self, upsample: int) -> None:
         self._upsample = upsample
         self._lock = threading.Lock()
-        if detector == "mmod":
-            self._mmod = dlib.cnn_face_detection_model_v1(
-                face_recognition_models.cnn_face_detector_model_location()
-            )
-        else:
-            self._hog = dlib.get_frontal_face_detector()
+        self._hog = dlib.get_frontal_face_detector()
         self._shape_predictor = dlib.shape_predictor(
             face_recognition_models.pose_predictor_five_point_model_location()
         )
-        self._resnet = dlib.face_recognition_model_v1(
-            face_recognition_models.face_recognition_model_location()
-        )
 
-    def detect(self, image: RgbImage) -> list[Detection]:
+    def detect_hog(self, image: RgbImage) -> list[Detection]:
         with self._lock:
-            if self.detector == "mmod":
-                found = self._mmod(image, self._upsample)
-                boxes = [(d.rect, float(d.confidence)) for d in found]
-            else:
-                rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
-                boxes = list(zip(rects, (float(s) for s in scores), strict=True))
+            rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
         return [
-            Detection(r.left(), r.top(), r.right() + 1, r.bottom() + 1, score) for r, score in boxes
+            _from_dlib_corners(r.left(), r.top(), r.right(), r.bottom(), float(score))
+            for r, score in zip(rects, scores, strict=True)
         ]
 
     def landmarks(self, image: RgbImage, detection: Detection) -> Landmarks:
@@ -119,12 +108,110 @@ class DlibBackend:
             shape = self._shape_predictor(image, _to_dlib_rect(detection))
         return np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float32)
 
+
+class DlibBackend:
+    """dlib-bin running the pretrained models of the ``face-recognition-models`` package."""
+
+    name = "dlib"
+    model_id = DLIB_RESNET_MODEL_ID
+
+    def __init__(self, detector: DetectorName = "mmod", upsample: int = 0) -> None:
+        self.detector: str = detector
+        self._upsample = upsample
+        self._shared = _DlibStages(upsample)
+        self._lock = threading.Lock()
+        self._mmod = (
+            dlib.cnn_face_detection_model_v1(
+                face_recognition_models.cnn_face_detector_model_location()
+            )
+            if detector == "mmod"
+            else None
+        )
+        self._resnet = dlib.face_recognition_model_v1(
+            face_recognition_models.face_recognition_model_location()
+        )
+
+    def detect(self, image: RgbImage) -> list[Detection]:
+        if self._mmod is None:
+            return self._shared.detect_hog(image)
+        with self._lock:
+            found = self._mmod(image, self._upsample)
+        return [
+            _from_dlib_corners(
+                d.rect.left(), d.rect.top(), d.rect.right(), d.rect.bottom(), float(d.confidence)
+            )
+            for d in found
+        ]
+
+    def landmarks(self, image: RgbImage, detection: Detection) -> Landmarks:
+        return self._shared.landmarks(image, detection)
+
     def embed(self, chips: list[RgbImage]) -> Embeddings:
         if not chips:
             return np.zeros((0, 128), dtype=np.float32)
         with self._lock:
             vectors = self._resnet.compute_face_descriptor(chips)
         return np.array([np.asarray(v) for v in vectors], dtype=np.float32)
+
+
+class OnnxBackend:
+    """dlib's MMOD detector and ResNet embedding converted to ONNX, run by ONNX Runtime.
+
+    Numerically the same networks as :class:`DlibBackend` (see docs/benchmarks.md for the
+    parity checks), so both share one ``model_id``. Landmarks (a regression-tree ensemble, ~1 ms)
+    and the HOG detector stay dlib's. ``min_face_px`` trades the smallest faces for speed.
+    """
+
+    name = "onnx"
+    model_id = DLIB_RESNET_MODEL_ID
+
+    def __init__(
+        self,
+        model_paths: dict[str, Path],
+        *,
+        detector: DetectorName = "mmod",
+        upsample: int = 0,
+        threads: int = 0,
+        providers: list[str] | None = None,
+        min_face_px: int = 0,
+    ) -> None:
+        from activeface.server.onnx_runtime import MmodDetector, ResnetEmbedder
+
+        self.detector: str = detector
+        self._upsample = upsample
+        self._shared = _DlibStages(upsample)
+        chosen = providers or default_providers()
+        self._embedder = ResnetEmbedder(model_paths["resnet"], threads, chosen)
+        self._mmod = (
+            MmodDetector(model_paths["mmod"], threads, chosen, min_face_size=min_face_px or None)
+            if detector == "mmod"
+            else None
+        )
+
+    def detect(self, image: RgbImage) -> list[Detection]:
+        if self._mmod is None:
+            return self._shared.detect_hog(image)
+        return [
+            _from_dlib_corners(*corners_and_score)
+            for corners_and_score in self._mmod.detect(image, self._upsample)
+        ]
+
+    def landmarks(self, image: RgbImage, detection: Detection) -> Landmarks:
+        return self._shared.landmarks(image, detection)
+
+    def embed(self, chips: list[RgbImage]) -> Embeddings:
+        if not chips:
+            return np.zeros((0, 128), dtype=np.float32)
+        return self._embedder.embed(np.stack(chips)).astype(np.float32)
+
+
+def default_providers() -> list[str]:
+    """The fastest installed ONNX Runtime execution providers, CPU last."""
+    import onnxruntime
+
+    preferred = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    available = set(onnxruntime.get_available_providers())
+    return [p for p in preferred if p in available] or ["CPUExecutionProvider"]
 
 
 def align_chip(image: RgbImage, detection: Detection, landmarks: Landmarks) -> RgbImage:
@@ -190,8 +277,17 @@ class Recognizer:
         )
 
 
-def create_backend(name: str, detector: DetectorName, upsample: int) -> FaceBackend:
-    """The backend called ``name`` with its models loaded."""
-    if name == "dlib":
-        return DlibBackend(detector=detector, upsample=upsample)
-    raise ValueError(f"unknown recognizer backend {name!r}")
+def create_backend(settings: ServerSettings) -> FaceBackend:
+    """The backend the settings name, with its models loaded (converted first if needed)."""
+    if settings.backend == "dlib":
+        return DlibBackend(detector=settings.detector, upsample=settings.upsample)
+    from activeface.server.model_cache import ensure_models
+
+    return OnnxBackend(
+        ensure_models(settings.cache_dir),
+        detector=settings.detector,
+        upsample=settings.upsample,
+        threads=settings.onnx_threads,
+        providers=settings.onnx_providers or None,
+        min_face_px=settings.min_face_px,
+    )

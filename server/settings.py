@@ -8,10 +8,10 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from activeface.paths import default_data_dir
+from activeface.paths import default_cache_dir, default_data_dir
 from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 
-BackendName = Literal["dlib"]
+BackendName = Literal["onnx", "dlib"]
 DetectorName = Literal["mmod", "hog"]
 
 
@@ -27,7 +27,28 @@ class ServerSettings(BaseSettings):
         default=None,
         description="Key for gallery writes; when unset a random key is kept in data_dir/api_key.",
     )
-    backend: BackendName = "dlib"
+    cache_dir: Path = Field(
+        default_factory=default_cache_dir,
+        description="Converted ONNX models live in cache_dir/models.",
+    )
+    backend: BackendName = Field(
+        default="onnx",
+        description="onnx: dlib's networks converted to ONNX (same numbers, faster); dlib-bin.",
+    )
+    onnx_threads: int = Field(
+        default=0, ge=0, description="ONNX Runtime intra-op threads; 0 lets ORT use every core."
+    )
+    onnx_providers: list[str] = Field(
+        default_factory=list,
+        description="ONNX Runtime execution providers in order; empty picks TensorRT, CUDA, CPU "
+        "from those installed.",
+    )
+    min_face_px: int = Field(
+        default=0,
+        ge=0,
+        description="onnx MMOD: skip pyramid levels that only find faces smaller than this "
+        "(pixels); 0 keeps every level, as dlib does (faces from ~80 px).",
+    )
     detector: DetectorName = Field(
         default="mmod", description="mmod: dlib's CNN face detector; hog: dlib's HOG detector."
     )

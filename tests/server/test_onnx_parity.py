@@ -1,0 +1,201 @@
+"""The ONNX conversion of dlib's networks against dlib-bin itself, on real photos and drawings.
+
+Acceptance of the ONNX backend: embeddings within 1e-4 (max-abs) on >= 50 aligned chips with the
+same gallery decisions, and MMOD detections with the same count and IoU >= 0.9 on >= 20 frames of
+different scales.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image, ImageDraw, ImageEnhance, ImageOps
+
+from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
+from activeface.samples import load_photo, to_array
+from activeface.server.model_cache import ensure_models, read_manifest, sha256_file
+from activeface.server.recognizer import (
+    DlibBackend,
+    Landmarks,
+    OnnxBackend,
+    Recognizer,
+    align_chip,
+)
+
+PEOPLE = ("grace_hopper", "eileen_collins")
+
+
+@pytest.fixture(scope="module")
+def model_paths(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return ensure_models(tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="module")
+def dlib_mmod() -> DlibBackend:
+    return DlibBackend(detector="mmod")
+
+
+@pytest.fixture(scope="module")
+def onnx_mmod(model_paths: dict[str, Path]) -> OnnxBackend:
+    return OnnxBackend(model_paths, threads=2)
+
+
+def _jpeg(image: Image.Image, quality: int) -> Image.Image:
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=quality)
+    return Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")
+
+
+def _variants(photo: Image.Image) -> list[Image.Image]:
+    """26 images of one face: scales, rotations, crops, mirror, light, JPEG, noise, grey."""
+    w, h = photo.size
+    rng = np.random.default_rng(3)
+    noisy = np.clip(np.asarray(photo, dtype=np.float32) + rng.normal(0, 12, (h, w, 3)), 0, 255)
+    out = [photo, ImageOps.mirror(photo), ImageOps.grayscale(photo).convert("RGB")]
+    out += [photo.resize((int(w * s), int(h * s))) for s in (0.6, 0.8, 1.25, 1.5)]
+    out += [photo.rotate(a, expand=True, fillcolor=(40, 40, 40)) for a in (-20, -10, 5, 10, 20)]
+    out += [photo.crop((0, 0, int(w * 0.85), int(h * 0.9))), photo.crop((w // 8, h // 10, w, h))]
+    out += [ImageEnhance.Brightness(photo).enhance(f) for f in (0.55, 0.8, 1.3)]
+    out += [ImageEnhance.Contrast(photo).enhance(f) for f in (0.5, 1.5)]
+    out += [ImageEnhance.Color(photo).enhance(f) for f in (0.3, 1.8)]
+    out += [_jpeg(photo, q) for q in (15, 40, 75)]
+    out += [Image.fromarray(noisy.astype(np.uint8)), _jpeg(ImageOps.mirror(photo).rotate(12), 35)]
+    return out
+
+
+def _drawn_chips(count: int) -> list[np.ndarray]:
+    """Chips with no real face: flat, noise, gradients and drawn faces."""
+    rng = np.random.default_rng(11)
+    chips = [np.zeros((150, 150, 3), np.uint8), np.full((150, 150, 3), 255, np.uint8)]
+    chips.append(rng.integers(0, 256, (150, 150, 3), dtype=np.uint8))
+    while len(chips) < count:
+        image = Image.new("RGB", (150, 150), tuple(int(v) for v in rng.integers(0, 256, 3)))
+        draw = ImageDraw.Draw(image)
+        draw.ellipse((30, 15, 120, 140), fill=tuple(int(v) for v in rng.integers(120, 240, 3)))
+        for x in (58, 92):
+            draw.ellipse((x - 8, 60, x + 8, 72), fill=(250, 250, 250))
+            draw.ellipse((x - 3, 62, x + 3, 70), fill=(30, 20, 10))
+        draw.arc((55, 95, 95, 120), 10, 170, fill=(150, 40, 40), width=4)
+        chips.append(np.asarray(image, dtype=np.uint8).copy())
+    return chips
+
+
+@pytest.fixture(scope="module")
+def chips_by_person(dlib_mmod: DlibBackend) -> dict[str, list[np.ndarray]]:
+    hog = Recognizer(DlibBackend(detector="hog"))
+    chips: dict[str, list[np.ndarray]] = {}
+    for person in PEOPLE:
+        chips[person] = []
+        for image in _variants(load_photo(person)):
+            array = to_array(image)
+            faces = hog.run(array, embed=False).faces
+            if faces:
+                landmarks: Landmarks = faces[0].landmarks
+                chips[person].append(align_chip(array, faces[0].detection, landmarks))
+    return chips
+
+
+def test_embeddings_match_dlib_within_1e_4(
+    chips_by_person: dict[str, list[np.ndarray]], dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend
+) -> None:
+    chips = [chip for person in PEOPLE for chip in chips_by_person[person]] + _drawn_chips(10)
+    assert len(chips) >= 50
+    reference = dlib_mmod.embed(chips)
+    converted = onnx_mmod.embed(chips)
+    assert converted.shape == reference.shape == (len(chips), 128)
+    assert float(np.abs(converted - reference).max()) <= 1e-4
+    # One at a time too: the batch dimension must not change the numbers.
+    single = np.concatenate([onnx_mmod.embed([chip]) for chip in chips[:5]])
+    assert float(np.abs(single - reference[:5]).max()) <= 1e-4
+
+
+def test_gallery_decisions_are_the_same(
+    chips_by_person: dict[str, list[np.ndarray]], dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend
+) -> None:
+    decisions = []
+    for backend in (dlib_mmod, onnx_mmod):
+        gallery = backend.embed([chips_by_person[p][0] for p in PEOPLE])
+        for person in PEOPLE:
+            queries = backend.embed(chips_by_person[person][1:])
+            distances = np.linalg.norm(queries[:, None, :] - gallery[None, :, :], axis=2)
+            nearest = distances.argmin(axis=1)
+            accepted = distances.min(axis=1) < DEFAULT_CUTOFF_DISTANCE
+            decisions.append(list(zip(nearest.tolist(), accepted.tolist(), strict=True)))
+    half = len(decisions) // 2
+    assert decisions[:half] == decisions[half:]
+    # And the decisions are meaningful: most variants are recognised as their own person.
+    for index, person_decisions in enumerate(decisions[:half]):
+        correct = [nearest == index and ok for nearest, ok in person_decisions]
+        assert sum(correct) >= 0.8 * len(correct)
+
+
+def _frames() -> list[np.ndarray]:
+    """21 frames, 320x240 to 1024x768, faces from ~80 px to ~300 px, one or two people."""
+    frames = []
+    sizes = [(320, 240), (400, 300), (480, 360), (512, 384), (640, 480), (800, 600), (1024, 768)]
+    rng = np.random.default_rng(5)
+    for index in range(21):
+        width, height = sizes[index % len(sizes)]
+        canvas = Image.new("RGB", (width, height), tuple(int(v) for v in rng.integers(30, 220, 3)))
+        people = PEOPLE[: 1 + index % 2] if width >= 480 else PEOPLE[index % 2 : index % 2 + 1]
+        for slot, person in enumerate(people):
+            photo = load_photo(person)
+            scale = float(rng.uniform(0.45, 0.95)) * height / photo.height
+            resized = photo.resize((int(photo.width * scale), int(photo.height * scale)))
+            x = slot * width // 2 + int(
+                rng.integers(0, max(1, width // len(people) - resized.width))
+            )
+            y = int(rng.integers(0, max(1, height - resized.height)))
+            canvas.paste(resized, (x, y))
+        frames.append(to_array(canvas))
+    return frames
+
+
+def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    inter_w = min(a[2], b[2]) - max(a[0], b[0])
+    inter_h = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(0, inter_w) * max(0, inter_h)
+    area = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / area
+
+
+def test_mmod_detections_match_dlib_on_frames_of_different_scales(
+    dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend
+) -> None:
+    frames = _frames()
+    assert len(frames) >= 20
+    faces_seen = 0
+    for frame in frames:
+        reference = dlib_mmod.detect(frame)
+        converted = onnx_mmod.detect(frame)
+        assert len(converted) == len(reference), frame.shape
+        for ours, theirs in zip(converted, reference, strict=True):
+            box_ours = (ours.x1, ours.y1, ours.x2, ours.y2)
+            box_theirs = (theirs.x1, theirs.y1, theirs.x2, theirs.y2)
+            assert _iou(box_ours, box_theirs) >= 0.9
+            assert ours.score == pytest.approx(theirs.score, abs=1e-3)
+        faces_seen += len(reference)
+    assert faces_seen >= 20
+
+
+def test_manifest_records_both_models_with_checksums(
+    model_paths: dict[str, Path], tmp_path: Path
+) -> None:
+    cache_dir = model_paths["resnet"].parent.parent
+    manifest = read_manifest(cache_dir)
+    assert set(manifest) == {"resnet", "mmod"}
+    for name, record in manifest.items():
+        assert record.sha256 == sha256_file(model_paths[name])
+        assert len(record.source_sha256) == 64
+        assert record.source_file.endswith(".dat")
+
+
+def test_an_altered_model_file_is_converted_again(tmp_path: Path) -> None:
+    paths = ensure_models(tmp_path)
+    original = paths["resnet"].read_bytes()
+    paths["resnet"].write_bytes(original[:-10] + b"0123456789")
+    repaired = ensure_models(tmp_path)
+    assert repaired["resnet"].read_bytes() == original
