@@ -30,7 +30,7 @@ IMAGE_SIZE = (640, 480)
 class BenchOptions:
     requests: int = 20
     concurrency: int = 4
-    concurrent_requests: int = 20
+    concurrent_requests: int = 60
     server_args: tuple[str, ...] = ()
     """Flags for ``activeface server`` (backend, detector, min face size...)."""
 

@@ -19,6 +19,10 @@ def _add_model_flags(parser: argparse.ArgumentParser) -> None:
         help="onnx MMOD: skip pyramid levels for faces smaller than this (0: all, as dlib)",
     )  # fmt: skip
     parser.add_argument(
+        "--max-face-px", dest="max_face_px", type=int, default=None,
+        help="onnx MMOD: skip pyramid levels for faces larger than this (0: all, as dlib)",
+    )  # fmt: skip
+    parser.add_argument(
         "--onnx-threads", dest="onnx_threads", type=int, default=None,
         help="ONNX Runtime intra-op threads (0: ORT default)",
     )  # fmt: skip
@@ -51,7 +55,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     bench.add_argument("--requests", type=int, default=20, help="sequential requests (p50/p99)")
     bench.add_argument("--concurrency", type=int, default=4, help="concurrent clients for rps")
     bench.add_argument(
-        "--concurrent-requests", dest="concurrent_requests", type=int, default=20,
+        "--concurrent-requests", dest="concurrent_requests", type=int, default=60,
         help="requests sent by the concurrent clients in all",
     )  # fmt: skip
     _add_model_flags(bench)
@@ -117,6 +121,7 @@ _SERVER_FLAGS = {
     "detector": "--detector",
     "upsample": "--upsample",
     "min_face_px": "--min-face-px",
+    "max_face_px": "--max-face-px",
     "onnx_threads": "--onnx-threads",
     "onnx_providers": "--onnx-provider",
     "cache_dir": "--cache-dir",

@@ -14,6 +14,7 @@ models' metadata.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections import OrderedDict
@@ -26,6 +27,7 @@ import onnx
 import onnx.compose
 import onnxruntime as ort
 from numpy.typing import NDArray
+from PIL import Image
 
 from activeface.server.mmod_pyramid import (
     Rect,
@@ -83,6 +85,9 @@ def create_session(
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Several sessions (embedder, detector, per-size pyramids) share the cores: threads that
+    # spin after a run would steal them from the next session's run.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     data = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     chosen = list(providers) if providers is not None else ["CPUExecutionProvider"]
     return ort.InferenceSession(data, so, providers=chosen)
@@ -554,6 +559,8 @@ class MmodDetector:
             if not pyr.rects:
                 return []
             s, rects, levels = self.scores(pyr.canvas), pyr.rects, pyr.levels
+        elif first > 0:
+            return self._pruned_detections(img, sizes[first : last + 1], first)
         else:
             merged = self._merged(img.shape[0], img.shape[1], first, last)
             if not merged.rects:
@@ -562,6 +569,42 @@ class MmodDetector:
             out = merged.session.run(["scores"], {"rgb": np.ascontiguousarray(img)})[0][0]
             s = np.asarray(out, dtype=np.float32)
         return scores_to_detections(s, rects, levels, self.meta, self.adjust_threshold)
+
+    def _pruned_detections(
+        self, img: NDArray[np.uint8], kept: list[tuple[int, int]], first: int
+    ) -> list[MmodDetection]:
+        """Speed mode: shrink the image straight to the first kept level, detect from there.
+
+        Chaining dlib's resizes through levels that are then thrown away costs a few ms of a
+        pruned 640x480 detection; parity with dlib is given up once levels are skipped anyway.
+        (Measured: building the canvas in numpy instead was slower than the in-graph pyramid.)
+        """
+        rows, cols = kept[0]
+        small = np.asarray(
+            Image.fromarray(img).resize((cols, rows), Image.Resampling.BILINEAR), dtype=np.uint8
+        )
+        merged = self._merged(rows, cols, 0, len(kept) - 1)
+        if not merged.rects:
+            return []
+        out = merged.session.run(["scores"], {"rgb": np.ascontiguousarray(small)})[0][0]
+        found = scores_to_detections(
+            np.asarray(out, dtype=np.float32),
+            merged.rects,
+            merged.levels,
+            self.meta,
+            self.adjust_threshold,
+        )
+        scale_x, scale_y = img.shape[1] / cols, img.shape[0] / rows
+        return [
+            dataclasses.replace(
+                d,
+                left=round(d.left * scale_x),
+                top=round(d.top * scale_y),
+                right=round((d.right + 1) * scale_x) - 1,
+                bottom=round((d.bottom + 1) * scale_y) - 1,
+            )
+            for d in found
+        ]
 
     def detect(
         self, image_rgb: NDArray[Any], upsample: int = 0
@@ -584,8 +627,6 @@ class MmodDetector:
             img = np.clip(img, 0, 255).astype(np.uint8)
         factor = 2**upsample
         if upsample:
-            from PIL import Image
-
             size = (img.shape[1] * factor, img.shape[0] * factor)
             img = np.asarray(Image.fromarray(img).resize(size, Image.Resampling.BILINEAR))
         dets = self.raw_detections(img)

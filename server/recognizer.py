@@ -159,7 +159,8 @@ class OnnxBackend:
 
     Numerically the same networks as :class:`DlibBackend` (see docs/benchmarks.md for the
     parity checks), so both share one ``model_id``. Landmarks (a regression-tree ensemble, ~1 ms)
-    and the HOG detector stay dlib's. ``min_face_px`` trades the smallest faces for speed.
+    and the HOG detector stay dlib's. ``min_face_px`` / ``max_face_px`` (0: off) skip pyramid
+    levels that only find faces outside that size range, trading those faces for speed.
     """
 
     name = "onnx"
@@ -174,6 +175,7 @@ class OnnxBackend:
         threads: int = 0,
         providers: list[str] | None = None,
         min_face_px: int = 0,
+        max_face_px: int = 0,
     ) -> None:
         from activeface.server.onnx_runtime import MmodDetector, ResnetEmbedder
 
@@ -250,7 +252,11 @@ def clip_detection(detection: Detection, width: int, height: int) -> Detection:
 
 
 class Recognizer:
-    """Runs a backend's stages over an image and times them."""
+    """Runs a backend's stages over an image and times them.
+
+    Safe to call from several threads: backends serialise what is not thread-safe themselves
+    (measured: serialising whole runs lowers throughput on 2 cores, see docs/benchmarks.md).
+    """
 
     def __init__(self, backend: FaceBackend) -> None:
         self.backend = backend
@@ -290,4 +296,5 @@ def create_backend(settings: ServerSettings) -> FaceBackend:
         threads=settings.onnx_threads,
         providers=settings.onnx_providers or None,
         min_face_px=settings.min_face_px,
+        max_face_px=settings.max_face_px,
     )

@@ -49,6 +49,12 @@ class ServerSettings(BaseSettings):
         description="onnx MMOD: skip pyramid levels that only find faces smaller than this "
         "(pixels); 0 keeps every level, as dlib does (faces from ~80 px).",
     )
+    max_face_px: int = Field(
+        default=0,
+        ge=0,
+        description="onnx MMOD: skip pyramid levels that only find faces larger than this "
+        "(pixels); 0 keeps every level.",
+    )
     detector: DetectorName = Field(
         default="mmod", description="mmod: dlib's CNN face detector; hog: dlib's HOG detector."
     )

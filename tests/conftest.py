@@ -34,11 +34,24 @@ def collins_jpeg() -> bytes:
     return to_jpeg(load_photo("eileen_collins"))
 
 
-@pytest.fixture(scope="session")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    """``activeface server`` as a child process (HOG detector: fast on CI's 2 cores)."""
-    data_dir: Path = tmp_path_factory.mktemp("server-data")
+@pytest.fixture(
+    scope="session",
+    params=[("onnx", "mmod"), ("dlib", "hog")],
+    ids=["onnx-mmod", "dlib-hog"],
+)
+def server(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ServerProcess]:
+    """``activeface server`` as a child process, once per backend.
+
+    dlib-bin's MMOD takes seconds per image here, so the dlib backend runs with dlib's HOG
+    detector; the ONNX backend runs the default MMOD detector.
+    """
+    backend, detector = request.param
+    data_dir: Path = tmp_path_factory.mktemp(f"server-{backend}")
     with ServerProcess(
-        data_dir, extra_args=["--detector", "hog"], env={"ACTIVEFACE_API_KEY": API_KEY}
+        data_dir,
+        extra_args=["--backend", backend, "--detector", detector],
+        env={"ACTIVEFACE_API_KEY": API_KEY},
     ) as process:
         yield process

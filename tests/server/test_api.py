@@ -57,7 +57,7 @@ def test_health_and_readiness(http: httpx.Client) -> None:
     ready = http.get("/readyz").json()
     assert ready["status"] == "ready"
     assert ready["model"] == "dlib_face_recognition_resnet_model_v1"
-    assert ready["detector"] == "hog"
+    assert (ready["backend"], ready["detector"]) in {("onnx", "mmod"), ("dlib", "hog")}
 
 
 def test_enrolled_person_is_identified_from_another_image(

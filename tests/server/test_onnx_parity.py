@@ -199,3 +199,26 @@ def test_an_altered_model_file_is_converted_again(tmp_path: Path) -> None:
     paths["resnet"].write_bytes(original[:-10] + b"0123456789")
     repaired = ensure_models(tmp_path)
     assert repaired["resnet"].read_bytes() == original
+
+
+def test_min_face_speed_mode_keeps_large_faces_and_drops_small_ones(
+    model_paths: dict[str, Path], onnx_mmod: OnnxBackend
+) -> None:
+    pruned = OnnxBackend(model_paths, threads=2, min_face_px=140, max_face_px=480)
+    photo = load_photo("grace_hopper")
+    large = to_array(photo.resize((410, 480)))  # face ~135 px
+    small = Image.new("RGB", (640, 480), (128, 128, 128))
+    small.paste(photo.resize((256, 300)), (40, 40))  # face ~85 px
+    full_large = onnx_mmod.detect(large)
+    assert len(full_large) == 1
+    [found] = pruned.detect(large)
+    reference = full_large[0]
+    assert (
+        _iou(
+            (found.x1, found.y1, found.x2, found.y2),
+            (reference.x1, reference.y1, reference.x2, reference.y2),
+        )
+        >= 0.6
+    )
+    assert len(onnx_mmod.detect(to_array(small))) == 1
+    assert pruned.detect(to_array(small)) == []
