@@ -40,6 +40,7 @@ def run(detector: str = "mmod", json_path: Path | None = None) -> int:
             ).start()
         try:
             with RecognitionClient(server.url, api_key=api_key, timeout_s=120.0) as client:
+                ready = client.ready()
                 with console.status("enrolling grace_hopper from one photo…"):
                     identity = client.enroll("grace_hopper", [to_jpeg(load_photo("grace_hopper"))])
                 console.print(f"enrolled [bold]{identity.name}[/bold] (id {identity.id})")
@@ -60,7 +61,9 @@ def run(detector: str = "mmod", json_path: Path | None = None) -> int:
                     )
         finally:
             server.stop()
-    table = Table(title=f"activeface recognition service (detector: {detector}, cut-off 0.6)")
+    table = Table(
+        title=f"activeface recognition service ({ready.backend} backend, {ready.detector} detector)"
+    )
     for column in ("query", "recognised as", "distance", "confidence", "server ms", "correct"):
         table.add_column(column)
     for row in rows:
