@@ -30,7 +30,6 @@ File format notes (learned from reading dlib's sources, re-implemented here):
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Literal
@@ -352,30 +351,6 @@ class DlibNet:
     layers: list[Layer]
     loss: LossMetric | LossMmod
     file_size: int = 0
-
-    def summary(self) -> str:
-        """One line per layer, for eyeballing a parsed file."""
-        lines = [f"input: {type(self.input).__name__}"]
-        for i, layer in enumerate(self.layers):
-            if isinstance(layer, ConvLayer):
-                d = (
-                    f"con {layer.num_filters}x{layer.weights.shape[1]}x{layer.nr}x{layer.nc}"
-                    f" s{layer.stride_y} p{layer.padding_y}"
-                )
-            elif isinstance(layer, PoolLayer):
-                d = f"{layer.kind}_pool {layer.nr}x{layer.nc} s{layer.stride_y} p{layer.padding_y}"
-            elif isinstance(layer, FcLayer):
-                d = f"fc {layer.num_inputs}->{layer.num_outputs}"
-            else:
-                fields = ", ".join(
-                    f"{k}={v}"
-                    for k, v in dataclasses.asdict(layer).items()
-                    if not isinstance(v, np.ndarray)
-                )
-                d = f"{type(layer).__name__}({fields})"
-            lines.append(f"{i:3d} {d}")
-        lines.append(f"loss: {type(self.loss).__name__}")
-        return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------

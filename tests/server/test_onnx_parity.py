@@ -16,7 +16,9 @@ from PIL import Image, ImageDraw, ImageEnhance, ImageOps
 
 from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 from activeface.samples import load_photo, to_array
+from activeface.server.dlib_format import DlibFormatError, read_mmod, read_resnet
 from activeface.server.model_cache import ensure_models, read_manifest, sha256_file
+from activeface.server.onnx_runtime import MmodDetector
 from activeface.server.recognizer import (
     DlibBackend,
     Landmarks,
@@ -154,7 +156,7 @@ def _frames() -> list[np.ndarray]:
     return frames
 
 
-def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+def _iou(a: tuple[int, ...], b: tuple[int, ...]) -> float:
     inter_w = min(a[2], b[2]) - max(a[0], b[0])
     inter_h = min(a[3], b[3]) - max(a[1], b[1])
     inter = max(0, inter_w) * max(0, inter_h)
@@ -163,20 +165,22 @@ def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
 
 
 def test_mmod_detections_match_dlib_on_frames_of_different_scales(
-    dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend
+    dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend, model_paths: dict[str, Path]
 ) -> None:
+    # The bit-exact numpy pyramid (dlib's resize reproduced) on every third frame.
+    exact = MmodDetector(model_paths["mmod"], 2, pyramid="numpy")
     frames = _frames()
     assert len(frames) >= 20
     faces_seen = 0
-    for frame in frames:
-        reference = dlib_mmod.detect(frame)
-        converted = onnx_mmod.detect(frame)
-        assert len(converted) == len(reference), frame.shape
-        for ours, theirs in zip(converted, reference, strict=True):
-            box_ours = (ours.x1, ours.y1, ours.x2, ours.y2)
-            box_theirs = (theirs.x1, theirs.y1, theirs.x2, theirs.y2)
-            assert _iou(box_ours, box_theirs) >= 0.9
-            assert ours.score == pytest.approx(theirs.score, abs=1e-3)
+    for index, frame in enumerate(frames):
+        reference = [(d.x1, d.y1, d.x2 - 1, d.y2 - 1, d.score) for d in dlib_mmod.detect(frame)]
+        converted = [(d.x1, d.y1, d.x2 - 1, d.y2 - 1, d.score) for d in onnx_mmod.detect(frame)]
+        candidates = [converted] + ([exact.detect(frame)] if index % 3 == 0 else [])
+        for found in candidates:
+            assert len(found) == len(reference), frame.shape
+            for ours, theirs in zip(found, reference, strict=True):
+                assert _iou(ours[:4], theirs[:4]) >= 0.9
+                assert ours[4] == pytest.approx(theirs[4], abs=1e-3)
         faces_seen += len(reference)
     assert faces_seen >= 20
 
@@ -222,3 +226,15 @@ def test_min_face_speed_mode_keeps_large_faces_and_drops_small_ones(
     )
     assert len(onnx_mmod.detect(to_array(small))) == 1
     assert pruned.detect(to_array(small)) == []
+
+
+@pytest.mark.parametrize("cut", [0, 10, 1000, -7])
+def test_truncated_or_foreign_files_raise_a_format_error(cut: int) -> None:
+    import face_recognition_models
+
+    data = Path(face_recognition_models.cnn_face_detector_model_location()).read_bytes()
+    broken = b"" if cut == 0 else data[:cut]
+    with pytest.raises(DlibFormatError):
+        read_mmod(broken)
+    with pytest.raises(DlibFormatError):
+        read_resnet(data)  # a detector file is not an embedding network
