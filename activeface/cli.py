@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import warnings
 from collections.abc import Sequence
 
 from activeface import __version__
@@ -17,6 +18,7 @@ from activeface import __version__
 def build_parser() -> argparse.ArgumentParser:
     from activeface.client import commands as client_commands
     from activeface.server import commands as server_commands
+    from activeface.sim import commands as sim_commands
 
     parser = argparse.ArgumentParser(
         prog="activeface",
@@ -28,10 +30,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench_subparsers = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
     server_commands.register(subparsers, bench_subparsers)
     client_commands.register(subparsers, bench_subparsers)
+    sim_commands.register(subparsers, bench_subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # face-recognition-models finds its files through pkg_resources, which warns on import.
+    warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -10,6 +10,12 @@ from __future__ import annotations
 #: dlib's documented operating point for real photos (LFW): same person when d < 0.6.
 DEFAULT_CUTOFF_DISTANCE = 0.6
 
+#: The cut-off for simulated (rendered MakeHuman) people, used by the server, the env's reward
+#: and the evaluation whenever they work on them. Rendered faces sit closer together in dlib's
+#: embedding space than real ones; at 0.6 most impostor pairs would be accepted. Calibrated on
+#: held-out build seeds, see docs/humans.md.
+SIMULATED_CUTOFF_DISTANCE = 0.43
+
 
 def confidence(distance: float, cutoff_distance: float) -> float:
     """Confidence of a match at Euclidean ``distance`` for cut-off ``cutoff_distance`` (eq. 4).
