@@ -148,7 +148,7 @@ def write_preview(dirs: list[Path], report: CheckReport, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    views = ((1.0, 0.0, "frontal 1 m"), (1.0, 45.0, "45° 1 m"), (1.5, 180.0, "back 1.5 m"))
+    views = ((0.7, 0.0, "frontal"), (0.7, 45.0, "45°"), (0.9, 180.0, "back"))
     rows = len(dirs) + 1
     figure, axes = plt.subplots(rows, 3, figsize=(7.5, 2.1 * rows), squeeze=False)
     with PersonScene() as scene:
