@@ -185,7 +185,13 @@ class OnnxBackend:
         chosen = providers or default_providers()
         self._embedder = ResnetEmbedder(model_paths["resnet"], threads, chosen)
         self._mmod = (
-            MmodDetector(model_paths["mmod"], threads, chosen, min_face_size=min_face_px or None)
+            MmodDetector(
+                model_paths["mmod"],
+                threads,
+                chosen,
+                min_face_size=min_face_px or None,
+                max_face_size=max_face_px or None,
+            )
             if detector == "mmod"
             else None
         )

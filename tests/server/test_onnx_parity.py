@@ -226,6 +226,10 @@ def test_min_face_speed_mode_keeps_large_faces_and_drops_small_ones(
     )
     assert len(onnx_mmod.detect(to_array(small))) == 1
     assert pruned.detect(to_array(small)) == []
+    # And the other end: levels for faces over ~85 px dropped keeps only the small face.
+    small_only = OnnxBackend(model_paths, threads=2, max_face_px=85)
+    assert small_only.detect(large) == []
+    assert len(small_only.detect(to_array(small))) == 1
 
 
 @pytest.mark.parametrize("cut", [0, 10, 1000, -7])
