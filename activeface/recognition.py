@@ -7,6 +7,8 @@ distance) with confidence ``c = 1 - d / a`` (eq. 4); otherwise the face is unkno
 
 from __future__ import annotations
 
+from typing import Final
+
 #: dlib's documented operating point for real photos (LFW): same person when d < 0.6.
 DEFAULT_CUTOFF_DISTANCE = 0.6
 
@@ -15,6 +17,12 @@ DEFAULT_CUTOFF_DISTANCE = 0.6
 #: embedding space than real ones; at 0.6 most impostor pairs would be accepted. Calibrated on
 #: held-out build seeds, see docs/humans.md.
 SIMULATED_CUTOFF_DISTANCE = 0.43
+
+#: The detector for simulated people: dlib's HOG upsampled once (rendered faces at 2 m are ~40 px
+#: at 640x480, below MMOD's ~80 px), with MMOD (also upsampled once) on images where HOG finds
+#: nothing: HOG misses some faces under raking light that MMOD finds.
+SIMULATED_DETECTOR: Final = "hog+mmod"
+SIMULATED_UPSAMPLE: Final = 1
 
 
 def confidence(distance: float, cutoff_distance: float) -> float:

@@ -11,7 +11,16 @@ def _add_model_flags(parser: argparse.ArgumentParser) -> None:
         "--backend", choices=["onnx", "dlib"], default=None, help="recognizer (default onnx)"
     )
     parser.add_argument(
-        "--detector", choices=["mmod", "hog"], default=None, help="face detector (default mmod)"
+        "--people",
+        choices=["real", "simulated"],
+        default=None,
+        help="simulated: cut-off, detector and upsampling for rendered MakeHuman people",
+    )
+    parser.add_argument(
+        "--detector",
+        choices=["mmod", "hog", "hog+mmod"],
+        default=None,
+        help="face detector (default mmod; hog+mmod: MMOD only where HOG finds nothing)",
     )
     parser.add_argument("--upsample", type=int, default=None, help="detector upsampling (0-2)")
     parser.add_argument(
@@ -118,6 +127,7 @@ def run_bench(args: argparse.Namespace) -> int:
 # Flags of ``bench server`` handed on to the ``activeface server`` it starts: dest -> flag.
 _SERVER_FLAGS = {
     "backend": "--backend",
+    "people": "--people",
     "detector": "--detector",
     "upsample": "--upsample",
     "min_face_px": "--min-face-px",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -95,6 +96,20 @@ class _DlibStages:
             face_recognition_models.pose_predictor_five_point_model_location()
         )
 
+    def detect(
+        self,
+        image: RgbImage,
+        detector: str,
+        detect_mmod: Callable[[RgbImage], list[Detection]],
+    ) -> list[Detection]:
+        """Run ``detector`` ("hog", "mmod" or "hog+mmod"): MMOD is the backend's own network."""
+        if detector == "mmod":
+            return detect_mmod(image)
+        found = self.detect_hog(image)
+        if found or detector == "hog":
+            return found
+        return detect_mmod(image)
+
     def detect_hog(self, image: RgbImage) -> list[Detection]:
         with self._lock:
             rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
@@ -124,7 +139,7 @@ class DlibBackend:
             dlib.cnn_face_detection_model_v1(
                 face_recognition_models.cnn_face_detector_model_location()
             )
-            if detector == "mmod"
+            if detector != "hog"
             else None
         )
         self._resnet = dlib.face_recognition_model_v1(
@@ -132,8 +147,10 @@ class DlibBackend:
         )
 
     def detect(self, image: RgbImage) -> list[Detection]:
-        if self._mmod is None:
-            return self._shared.detect_hog(image)
+        return self._shared.detect(image, self.detector, self._detect_mmod)
+
+    def _detect_mmod(self, image: RgbImage) -> list[Detection]:
+        assert self._mmod is not None
         with self._lock:
             found = self._mmod(image, self._upsample)
         return [
@@ -192,13 +209,15 @@ class OnnxBackend:
                 min_face_size=min_face_px or None,
                 max_face_size=max_face_px or None,
             )
-            if detector == "mmod"
+            if detector != "hog"
             else None
         )
 
     def detect(self, image: RgbImage) -> list[Detection]:
-        if self._mmod is None:
-            return self._shared.detect_hog(image)
+        return self._shared.detect(image, self.detector, self._detect_mmod)
+
+    def _detect_mmod(self, image: RgbImage) -> list[Detection]:
+        assert self._mmod is not None
         return [
             _from_dlib_corners(*corners_and_score)
             for corners_and_score in self._mmod.detect(image, self._upsample)

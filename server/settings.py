@@ -5,14 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.paths import default_cache_dir, default_data_dir
-from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
+from activeface.recognition import (
+    DEFAULT_CUTOFF_DISTANCE,
+    SIMULATED_CUTOFF_DISTANCE,
+    SIMULATED_DETECTOR,
+    SIMULATED_UPSAMPLE,
+)
 
 BackendName = Literal["onnx", "dlib"]
-DetectorName = Literal["mmod", "hog"]
+DetectorName = Literal["mmod", "hog", "hog+mmod"]
+PeopleKind = Literal["real", "simulated"]
 
 
 class ServerSettings(BaseSettings):
@@ -30,6 +36,12 @@ class ServerSettings(BaseSettings):
     cache_dir: Path = Field(
         default_factory=default_cache_dir,
         description="Converted ONNX models live in cache_dir/models.",
+    )
+    people: PeopleKind = Field(
+        default="real",
+        description="simulated: defaults for rendered MakeHuman people (cut-off "
+        f"{SIMULATED_CUTOFF_DISTANCE}, detector {SIMULATED_DETECTOR}, upsample "
+        f"{SIMULATED_UPSAMPLE}); fields set explicitly still win.",
     )
     backend: BackendName = Field(
         default="onnx",
@@ -56,7 +68,9 @@ class ServerSettings(BaseSettings):
         "(pixels); 0 keeps every level.",
     )
     detector: DetectorName = Field(
-        default="mmod", description="mmod: dlib's CNN face detector; hog: dlib's HOG detector."
+        default="mmod",
+        description="mmod: dlib's CNN face detector; hog: dlib's HOG detector; hog+mmod: HOG, "
+        "and MMOD only on images where HOG finds no face (HOG's speed, MMOD's recall).",
     )
     upsample: int = Field(
         default=0, ge=0, le=2, description="Times the image is upsampled before detection."
@@ -80,3 +94,16 @@ class ServerSettings(BaseSettings):
     @property
     def api_key_path(self) -> Path:
         return self.data_dir / "api_key"
+
+    @model_validator(mode="after")
+    def _simulated_defaults(self) -> ServerSettings:
+        if self.people == "simulated":
+            simulated: dict[str, object] = {
+                "cutoff_distance": SIMULATED_CUTOFF_DISTANCE,
+                "detector": SIMULATED_DETECTOR,
+                "upsample": SIMULATED_UPSAMPLE,
+            }
+            for name, value in simulated.items():
+                if name not in self.model_fields_set:
+                    setattr(self, name, value)
+        return self

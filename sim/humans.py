@@ -1222,7 +1222,7 @@ def export_person(person: Person, out_dir: Path) -> dict[str, str]:
 #: Harsh side lights at the edge of :func:`render.random_light`'s range (azimuth +-60 deg).
 _SIDE_L = Light(azimuth_deg=60.0, elevation_deg=60.0, ambient=0.5, diffuse=0.6)
 _SIDE_R = Light(azimuth_deg=-60.0, elevation_deg=60.0, ambient=0.5, diffuse=0.6)
-#: Screening: views every person must be detected in (distance m, yaw deg, light), the first
+#: Screening: views every person must show a face in (distance m, yaw deg, light), the first
 #: being the gallery view that gives the embedding; they cover the query range's corners
 #: (2 m, +-30 deg, side light). A new person's embedding must be at least SCREEN_MIN_DIST from
 #: those of people already accepted.
@@ -1239,21 +1239,41 @@ SCREEN_VIEWS: tuple[tuple[float, float, Light], ...] = (
     (2.0, -25.0, Light()),
 )
 SCREEN_MIN_DIST = 0.5
-SCREEN_ATTEMPTS = 8
+SCREEN_ATTEMPTS = 16
 #: Screening renders only the central 1/SCREEN_CROP of the 640x480 view (same pixel scale).
 SCREEN_CROP = 2.0
+
+
+@dataclass(frozen=True)
+class ScreenResult:
+    """How a candidate did in screening; candidates compare by :attr:`score`."""
+
+    embedding: NDArray[np.float64] | None
+    """Frontal 1 m embedding, shape (128,); None when no face was found there."""
+    nearest_distance: float
+    """Embedding distance to the nearest person accepted before (inf for the first)."""
+    views_found: int
+    """SCREEN_VIEWS with a face before the first miss (0 when the distance test failed)."""
+
+    @property
+    def passed(self) -> bool:
+        return self.views_found == len(SCREEN_VIEWS)
+
+    @property
+    def score(self) -> tuple[float, int]:
+        return (min(self.nearest_distance, SCREEN_MIN_DIST), self.views_found)
 
 
 def build_people(seed: int, count: int, out_root: Path, screen: bool = True) -> list[Path]:
     """Build and export ``count`` people for ``seed`` under ``out_root/seed_<seed>/person_XX``.
 
-    With ``screen``, each candidate is rendered in :data:`SCREEN_VIEWS` and run through dlib
-    (HOG, upsample 1; ResNet embedding of the frontal 1 m render); a candidate is accepted when
-    the face is found in every view and its embedding is at least :data:`SCREEN_MIN_DIST` from
-    every person accepted before it; otherwise the next attempt (a new deterministic parameter
-    draw) is tried, up to :data:`SCREEN_ATTEMPTS`, keeping the best candidate if none passes.
-    Candidates are written under ``person_XX_tryK`` (PyBullet caches meshes and textures by
-    file name, so every candidate needs its own path); the kept one is renamed ``person_XX``.
+    With ``screen``, each candidate goes through :meth:`_Screen.evaluate`: its frontal 1 m
+    embedding must be at least :data:`SCREEN_MIN_DIST` from every person accepted before it, and
+    dlib's HOG detector (upsampled once) must find its face in every one of :data:`SCREEN_VIEWS`.
+    Otherwise the next attempt (a new deterministic parameter draw) is tried, up to
+    :data:`SCREEN_ATTEMPTS`, keeping the best candidate if none passes. Candidates are written
+    under ``person_XX_tryK`` (PyBullet caches meshes and textures by file name, so every
+    candidate needs its own path); the kept one is renamed ``person_XX``.
     """
     lib = TargetLibrary()
     dirs = []
@@ -1266,7 +1286,7 @@ def build_people(seed: int, count: int, out_root: Path, screen: bool = True) -> 
                 export_person(build_person(sample_params(seed, i, lib, 0), lib), d)
                 dirs.append(d)
                 continue
-            best: tuple[tuple[int, float], Path, NDArray[np.float64] | None] | None = None
+            best: tuple[ScreenResult, Path] | None = None
             tries: list[Path] = []
             for attempt in range(SCREEN_ATTEMPTS):
                 t = d.with_name(f"{d.name}_try{attempt}")
@@ -1274,16 +1294,10 @@ def build_people(seed: int, count: int, out_root: Path, screen: bool = True) -> 
                     shutil.rmtree(t)
                 export_person(build_person(sample_params(seed, i, lib, attempt), lib), t)
                 tries.append(t)
-                found, emb = checker.evaluate(t)
-                dmin = (
-                    min((float(np.linalg.norm(emb - a)) for a in accepted), default=9.0)
-                    if emb is not None
-                    else 0.0
-                )
-                score = (found, min(dmin, SCREEN_MIN_DIST))
-                if best is None or score > best[0]:
-                    best = (score, t, emb)
-                if found == len(SCREEN_VIEWS) and dmin >= SCREEN_MIN_DIST:
+                result = checker.evaluate(t, accepted)
+                if best is None or result.score > best[0].score:
+                    best = (result, t)
+                if result.passed:
                     break
             assert best is not None
             if d.exists():
@@ -1292,8 +1306,8 @@ def build_people(seed: int, count: int, out_root: Path, screen: bool = True) -> 
             for t in tries:
                 if t.exists():
                     shutil.rmtree(t)
-            if best[2] is not None:
-                accepted.append(best[2])
+            if best[0].embedding is not None:
+                accepted.append(best[0].embedding)
             dirs.append(d)
     finally:
         if checker is not None:
@@ -1305,31 +1319,35 @@ class _Screen:
     """The recognizer and one PyBullet client used by :func:`build_people` to screen candidates."""
 
     def __init__(self) -> None:
-        from activeface.sim.humans_check import check_recognizer
+        from activeface.sim.recognition import simulated_recognizer
 
         self.scene = PersonScene()
-        self.recognizer = check_recognizer()
+        # HOG alone must find the face: a margin under the simulated detector, whose MMOD
+        # fallback then covers harsher light than the screening views have.
+        self.recognizer = simulated_recognizer(detector="hog")
 
-    def evaluate(self, person_dir: Path) -> tuple[int, NDArray[np.float64] | None]:
-        """(number of SCREEN_VIEWS detected before the first miss, frontal 1 m embedding or None).
+    def evaluate(self, person_dir: Path, accepted: list[NDArray[np.float64]]) -> ScreenResult:
+        """Screen the candidate in ``person_dir`` against the ``accepted`` embeddings.
 
-        Views are tried in order and the first miss ends the screening; the embedding is
-        computed only when every view has a face.
+        The cheap, most selective test comes first: the gallery view's embedding against
+        ``accepted``; then the other views in order, the first miss ending the screening.
         """
         self.scene.load_person(person_dir)
-        frontal = None
-        for k, (dist, yaw, light) in enumerate(SCREEN_VIEWS):
-            img = self.scene.render(dist, yaw, light, crop=SCREEN_CROP)
-            if not self.recognizer.run(img, embed=False).faces:
-                return k, None
-            if k == 0:
-                frontal = img
-        assert frontal is not None
-        faces = self.recognizer.run(frontal).faces
-        embedding = faces[0].embedding if faces else None
-        if embedding is None:
-            return 0, None
-        return len(SCREEN_VIEWS), embedding.astype(np.float64)
+        (distance_m, yaw_deg, light), *others = SCREEN_VIEWS
+        faces = self.recognizer.run(
+            self.scene.render(distance_m, yaw_deg, light, crop=SCREEN_CROP)
+        ).faces
+        if not faces or faces[0].embedding is None:
+            return ScreenResult(None, 0.0, 0)
+        embedding = faces[0].embedding.astype(np.float64)
+        nearest = min((float(np.linalg.norm(embedding - a)) for a in accepted), default=np.inf)
+        if nearest < SCREEN_MIN_DIST:
+            return ScreenResult(embedding, nearest, 0)
+        for k, (distance_m, yaw_deg, light) in enumerate(others, start=1):
+            image = self.scene.render(distance_m, yaw_deg, light, crop=SCREEN_CROP)
+            if not self.recognizer.run(image, embed=False).faces:
+                return ScreenResult(embedding, nearest, k)
+        return ScreenResult(embedding, nearest, len(SCREEN_VIEWS))
 
     def close(self) -> None:
         """Disconnect the PyBullet client."""

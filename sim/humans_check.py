@@ -5,11 +5,12 @@ Protocol (640x480, 60 degrees vertical field of view, camera at eye height):
 - queries: ``queries_per_person`` renders at U[0.7, 2.0] m and yaw U[-30, 30] degrees with a
   random light;
 - backs: yaw 180 +- 20 degrees at 1.0 and 1.5 m, which must show no face.
-Recognizer: the service's pipeline in-process (dlib's HOG detector upsampled once, 5-point
-landmarks, dlib's alignment, dlib's ResNet run by ONNX Runtime). Top-1: the nearest gallery
-identity is the right one (a query with no face is a miss). Impostor pairs: each detected query
-against every other person's gallery embedding. False rejects: queries not accepted as the right
-person at the cut-off (undetected ones included).
+Recognizer: the service's pipeline in-process with the simulated-people detector (dlib's HOG
+upsampled once, MMOD where HOG finds nothing), 5-point landmarks, dlib's alignment, dlib's
+ResNet run by ONNX Runtime). Top-1: the nearest gallery identity is the right one (a query with
+no face is a miss). Impostor pairs: each detected query against every other person's gallery
+embedding. False rejects: queries not accepted as the right person at the cut-off (undetected
+ones included).
 """
 
 from __future__ import annotations
@@ -22,10 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.progress import track
 
-from activeface.paths import default_cache_dir
-from activeface.server.model_cache import ensure_models
-from activeface.server.recognizer import OnnxBackend, Recognizer
+from activeface.recognition import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE
+from activeface.server.recognizer import Recognizer
 from activeface.sim.person_scene import Light, PersonScene, random_light
+from activeface.sim.recognition import simulated_recognizer
 
 GALLERY_DISTANCE_M = 1.0
 QUERY_DISTANCE_M = (0.7, 2.0)
@@ -68,12 +69,6 @@ def people_dirs(root: Path) -> list[Path]:
     return found
 
 
-def check_recognizer() -> Recognizer:
-    return Recognizer(
-        OnnxBackend(ensure_models(default_cache_dir()), detector="hog", upsample=1, threads=0)
-    )
-
-
 def _largest_embedding(
     recognizer: Recognizer, image: NDArray[np.uint8]
 ) -> NDArray[np.float32] | None:
@@ -86,7 +81,7 @@ def check_people(
 ) -> CheckReport:
     """Render, recognise and score ``dirs`` (see the module docstring for the protocol)."""
     start = time.perf_counter()
-    recognizer = check_recognizer()
+    recognizer = simulated_recognizer()
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xC4EC]))
     gallery: list[NDArray[np.float32] | None] = []
     queries: list[tuple[int, NDArray[np.float32] | None]] = []
@@ -123,7 +118,7 @@ def check_people(
     return CheckReport(
         count=len(dirs),
         cutoff_distance=cutoff_distance,
-        detector="hog (upsample 1)",
+        detector=f"{SIMULATED_DETECTOR} (upsample {SIMULATED_UPSAMPLE})",
         queries=total,
         detect_rate_frontal=float(enrolled.mean()),
         detect_rate_query=detected / total,

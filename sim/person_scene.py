@@ -55,6 +55,64 @@ def random_light(rng: np.random.Generator) -> Light:
     )
 
 
+def load_person_body(
+    client: int, person_dir: Path, yaw_deg: float = 0.0
+) -> tuple[int, dict[str, Any]]:
+    """Load the person exported in ``person_dir``, turned ``yaw_deg`` about z (0: facing +x).
+
+    Returns the body id and the identity card. PyBullet caches meshes and textures by file
+    name, so every person (and every build attempt) must live at its own path.
+    """
+    shape = pybullet.createVisualShape(
+        pybullet.GEOM_MESH, fileName=str(person_dir / "person.obj"), physicsClientId=client
+    )
+    orientation = pybullet.getQuaternionFromEuler([0.0, 0.0, math.radians(yaw_deg)])
+    body = pybullet.createMultiBody(
+        baseMass=0, baseVisualShapeIndex=shape, baseOrientation=orientation,
+        physicsClientId=client,
+    )  # fmt: skip
+    texture = pybullet.loadTexture(str(person_dir / "texture.png"), physicsClientId=client)
+    pybullet.changeVisualShape(
+        body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=client
+    )
+    card: dict[str, Any] = json.loads((person_dir / "identity.json").read_text())
+    return body, card
+
+
+def render_camera(
+    client: int,
+    camera_m: tuple[float, float, float],
+    target_m: tuple[float, float, float],
+    light: Light,
+    light_azimuth_deg: float,
+    width_px: int,
+    height_px: int,
+    fov_deg: float = FOV_DEG,
+    far_m: float = 30.0,
+) -> NDArray[np.uint8]:
+    """TinyRenderer RGB image, shape (height_px, width_px, 3), of a camera at ``camera_m``
+    looking at ``target_m`` (z up); the light comes from world azimuth ``light_azimuth_deg``
+    (degrees from +x) at ``light.elevation_deg``. Nothing beyond ``far_m`` is drawn."""
+    view = pybullet.computeViewMatrix(list(camera_m), list(target_m), [0, 0, 1])
+    projection = pybullet.computeProjectionMatrixFOV(fov_deg, width_px / height_px, 0.05, far_m)
+    azimuth = math.radians(light_azimuth_deg)
+    elevation = math.radians(light.elevation_deg)
+    direction = [
+        math.cos(elevation) * math.cos(azimuth),
+        math.cos(elevation) * math.sin(azimuth),
+        math.sin(elevation),
+    ]
+    _, _, rgba, _, _ = pybullet.getCameraImage(
+        width_px, height_px, view, projection,
+        lightDirection=direction, lightColor=list(light.colour), lightDistance=10.0,
+        lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
+        lightSpecularCoeff=light.specular, shadow=0,
+        renderer=pybullet.ER_TINY_RENDERER, physicsClientId=client,
+    )  # fmt: skip
+    pixels = np.asarray(rgba, dtype=np.uint8).reshape(height_px, width_px, 4)
+    return np.ascontiguousarray(pixels[:, :, :3])
+
+
 class PersonScene:
     """A PyBullet DIRECT client with a floor and at most one person; a context manager."""
 
@@ -66,29 +124,10 @@ class PersonScene:
         self._eye_center_m: tuple[float, float, float] = (0.0, 0.0, 1.6)
 
     def load_person(self, person_dir: Path) -> dict[str, Any]:
-        """Show the person exported in ``person_dir`` (replacing any other); returns its card.
-
-        PyBullet caches meshes and textures by file name, so every person (and every build
-        attempt) must live at its own path.
-        """
+        """Show the person exported in ``person_dir`` (replacing any other); returns its card."""
         if self._body is not None:
             pybullet.removeBody(self._body, physicsClientId=self._client)
-        shape = pybullet.createVisualShape(
-            pybullet.GEOM_MESH,
-            fileName=str(person_dir / "person.obj"),
-            physicsClientId=self._client,
-        )
-        self._body = pybullet.createMultiBody(
-            baseMass=0, baseVisualShapeIndex=shape, physicsClientId=self._client
-        )
-        texture = pybullet.loadTexture(
-            str(person_dir / "texture.png"), physicsClientId=self._client
-        )
-        pybullet.changeVisualShape(
-            self._body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1],
-            physicsClientId=self._client,
-        )  # fmt: skip
-        card: dict[str, Any] = json.loads((person_dir / "identity.json").read_text())
+        self._body, card = load_person_body(self._client, person_dir)
         x, y, z = (float(value) for value in card["eye_center_m"])
         self._eye_center_m = (x, y, z)
         return card
@@ -109,28 +148,19 @@ class PersonScene:
         """
         light = light or Light()
         fov_deg = math.degrees(2 * math.atan(math.tan(math.radians(FOV_DEG / 2)) / crop))
-        width_px, height_px = round(width_px / crop), round(height_px / crop)
         ex, ey, ez = self._eye_center_m
         yaw = math.radians(yaw_deg)
-        camera = [ex + distance_m * math.cos(yaw), ey + distance_m * math.sin(yaw), ez]
-        view = pybullet.computeViewMatrix(camera, [ex, ey, ez], [0, 0, 1])
-        projection = pybullet.computeProjectionMatrixFOV(fov_deg, width_px / height_px, 0.05, 30.0)
-        azimuth = yaw + math.radians(light.azimuth_deg)
-        elevation = math.radians(light.elevation_deg)
-        direction = [
-            math.cos(elevation) * math.cos(azimuth),
-            math.cos(elevation) * math.sin(azimuth),
-            math.sin(elevation),
-        ]
-        _, _, rgba, _, _ = pybullet.getCameraImage(
-            width_px, height_px, view, projection,
-            lightDirection=direction, lightColor=list(light.colour), lightDistance=10.0,
-            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
-            lightSpecularCoeff=light.specular, shadow=0,
-            renderer=pybullet.ER_TINY_RENDERER, physicsClientId=self._client,
-        )  # fmt: skip
-        pixels = np.asarray(rgba, dtype=np.uint8).reshape(height_px, width_px, 4)
-        return np.ascontiguousarray(pixels[:, :, :3])
+        camera = (ex + distance_m * math.cos(yaw), ey + distance_m * math.sin(yaw), ez)
+        return render_camera(
+            self._client,
+            camera,
+            self._eye_center_m,
+            light,
+            yaw_deg + light.azimuth_deg,
+            round(width_px / crop),
+            round(height_px / crop),
+            fov_deg,
+        )
 
     def close(self) -> None:
         pybullet.disconnect(self._client)

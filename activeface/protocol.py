@@ -1,0 +1,150 @@
+"""The Zenoh contract between drones (real or simulated), edge processes and tools.
+
+Key expressions (``<drone>`` is the drone id):
+
+- ``activeface/<drone>/camera/rgb``: payload raw RGB8 bytes, row-major, H x W x 3 (or JPEG);
+  attachment a UTF-8 JSON :class:`FrameInfo`.
+- ``activeface/<drone>/camera/hires``: queryable; each reply has the same layout.
+- ``activeface/<drone>/cmd``: payload a UTF-8 JSON :class:`Command`.
+- ``activeface/<drone>/recognition``: payload a UTF-8 JSON :class:`RecognitionEvent`.
+- ``activeface/<drone>/state``: payload a UTF-8 JSON :class:`DroneState` (simulator ground truth,
+  for evaluation only).
+
+Decoders raise :class:`MessageError` on anything malformed; receivers count and drop those.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Literal, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+PREFIX = "activeface"
+
+
+def key(drone_id: str, topic: str) -> str:
+    """Key expression of ``topic`` (e.g. ``"camera/rgb"``) for ``drone_id``."""
+    if not drone_id or any(c in drone_id for c in "/*$?#"):
+        raise ValueError(f"drone id must be a non-empty key chunk without / * $ ? #: {drone_id!r}")
+    return f"{PREFIX}/{drone_id}/{topic}"
+
+
+CAMERA_RGB = "camera/rgb"
+CAMERA_HIRES = "camera/hires"
+CMD = "cmd"
+RECOGNITION = "recognition"
+STATE = "state"
+
+
+class MessageError(ValueError):
+    """A message that does not follow the contract (bad JSON, fields, sizes or encoding)."""
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    def to_json_bytes(self) -> bytes:
+        return self.model_dump_json().encode()
+
+
+class FrameInfo(_Message):
+    """Attachment of a camera frame."""
+
+    frame_id: int = Field(ge=0)
+    width: int = Field(gt=0, le=16384)
+    height: int = Field(gt=0, le=16384)
+    encoding: Literal["rgb8", "jpeg"] = "rgb8"
+    stamp_ns: int = Field(ge=0, description="Capture time, ns since the Unix epoch.")
+
+
+class Command(_Message):
+    """An action for the drone, chosen from the frame ``frame_id``."""
+
+    frame_id: int = Field(ge=0)
+    action: int
+    action_name: str = ""
+    probs: list[float] = Field(default_factory=list)
+    policy_ms: float = 0.0
+
+
+class Pose(_Message):
+    """Drone pose around the person: ``radius_m`` from the eyes' vertical axis, ``arc_deg``
+    around it (0: in front of the face, positive towards the person's left)."""
+
+    radius_m: float
+    arc_deg: float
+    x_m: float
+    y_m: float
+    z_m: float
+    heading_deg: float = Field(description="Camera heading in the world, degrees from +x.")
+
+
+class DroneState(_Message):
+    """Simulator ground truth after a frame (never read by the edge)."""
+
+    frame_id: int = Field(ge=0)
+    pose: Pose
+    person: str
+    person_yaw_deg: float
+    actions_applied: int
+    actions_rejected: int = Field(description="Unknown or malformed commands dropped so far.")
+
+
+class RecognitionEvent(_Message):
+    """The outcome of one recognition call made on a *stay*."""
+
+    frame_id: int = Field(ge=0)
+    identity: str | None
+    distance: float | None
+    confidence: float
+    latency_ms: float
+    faces: int = 0
+    error: str | None = None
+
+
+MessageT = TypeVar("MessageT", bound=_Message)
+
+
+def decode_json(model: type[MessageT], data: bytes | None) -> MessageT:
+    """Parse ``data`` (UTF-8 JSON) as ``model``; :class:`MessageError` when it does not fit."""
+    if data is None:
+        raise MessageError(f"missing {model.__name__}")
+    try:
+        return model.model_validate_json(data)
+    except (ValidationError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise MessageError(f"bad {model.__name__}: {error}") from None
+
+
+def encode_frame(image: NDArray[np.uint8], frame_id: int, stamp_ns: int) -> tuple[bytes, bytes]:
+    """(payload, attachment) of an RGB8 frame of shape (H, W, 3)."""
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    height, width = image.shape[:2]
+    info = FrameInfo(frame_id=frame_id, width=width, height=height, stamp_ns=stamp_ns)
+    return np.ascontiguousarray(image).tobytes(), info.to_json_bytes()
+
+
+def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[NDArray[np.uint8], FrameInfo]:
+    """The (H, W, 3) uint8 image and its info; JPEG payloads are decoded with Pillow."""
+    info = decode_json(FrameInfo, attachment)
+    if info.encoding == "jpeg":
+        import io
+
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(io.BytesIO(payload)) as jpeg:
+                image = np.asarray(jpeg.convert("RGB"), dtype=np.uint8)
+        except (UnidentifiedImageError, OSError) as error:
+            raise MessageError(f"bad JPEG frame: {error}") from None
+        if image.shape[:2] != (info.height, info.width):
+            raise MessageError(f"JPEG is {image.shape[1]}x{image.shape[0]}, info says otherwise")
+        return image, info
+    expected = info.width * info.height * 3
+    if len(payload) != expected:
+        raise MessageError(f"rgb8 frame has {len(payload)} bytes, expected {expected}")
+    image = np.frombuffer(payload, dtype=np.uint8).reshape(info.height, info.width, 3)
+    return image, info

@@ -1,0 +1,297 @@
+"""The simulated world: a square room, one person at its centre, a drone with two cameras.
+
+Geometry (metres, degrees, z up): the person stands at the origin facing world heading
+``person_yaw_deg`` (degrees from +x). The drone flies at the person's eye height on a circle
+around the eyes' vertical axis; its pose is two integers on the action grid,
+``radius_steps`` (radius = ``radius_steps * RADIUS_STEP_M``) and ``arc_steps`` (angle around the
+person = ``arc_steps * arc_step_deg``, 0 in front of the face, positive towards the person's
+left), and its cameras always look at the midpoint of the eyes. Integer poses keep every pose
+exactly on the grid, so a render cache can serve them.
+
+Cameras: the *policy* camera (default 400 x 300, the paper's input) renders every frame; the
+*recognition* camera (default 1024 x 768) renders only on demand. Both share the vertical field
+of view and the pose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import pybullet
+import pybullet_data
+from numpy.typing import NDArray
+from PIL import Image
+
+from activeface.actions import Action
+from activeface.paths import default_cache_dir
+from activeface.protocol import Pose
+from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
+
+RADIUS_STEP_M = 0.1
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything about the world that changes pixels or the action geometry."""
+
+    room_side_m: float = 50.0
+    policy_width_px: int = 400
+    policy_height_px: int = 300
+    hires_width_px: int = 1024
+    hires_height_px: int = 768
+    fov_deg: float = FOV_DEG
+    arc_step_deg: float = 5.0
+    min_distance_m: float = 0.5
+    max_distance_m: float = 20.0
+    props_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_distance_m < self.max_distance_m < self.room_side_m / 2:
+            raise ValueError("need 0 < min_distance_m < max_distance_m < room_side_m / 2")
+        if not 0 < self.arc_step_deg <= 90 or (360 / self.arc_step_deg) % 1:
+            raise ValueError("arc_step_deg must divide 360 and be in (0, 90]")
+
+    @property
+    def min_radius_steps(self) -> int:
+        return round(self.min_distance_m / RADIUS_STEP_M)
+
+    @property
+    def max_radius_steps(self) -> int:
+        return round(self.max_distance_m / RADIUS_STEP_M)
+
+    @property
+    def arc_positions(self) -> int:
+        """Distinct arc poses around the person (360 / arc_step_deg)."""
+        return round(360 / self.arc_step_deg)
+
+
+@dataclass(frozen=True)
+class GridPose:
+    """A drone pose on the action grid (see the module docstring)."""
+
+    radius_steps: int
+    arc_steps: int
+
+    @property
+    def distance_m(self) -> float:
+        return self.radius_steps * RADIUS_STEP_M
+
+
+def apply_action(pose: GridPose, action: Action, config: WorldConfig) -> GridPose:
+    """The pose after ``action``; a move past the distance limits leaves the pose unchanged.
+
+    FORWARD/BACKWARD change the radius by one 0.1 m step. LEFT/RIGHT move one arc step along
+    the circle: the drone faces the person, so its own left is clockwise seen from above,
+    towards the person's right (decreasing arc angle).
+    """
+    if action is Action.FORWARD:
+        radius = pose.radius_steps - 1
+        return replace(pose, radius_steps=radius) if radius >= config.min_radius_steps else pose
+    if action is Action.BACKWARD:
+        radius = pose.radius_steps + 1
+        return replace(pose, radius_steps=radius) if radius <= config.max_radius_steps else pose
+    if action is Action.LEFT:
+        return replace(pose, arc_steps=(pose.arc_steps - 1) % config.arc_positions)
+    if action is Action.RIGHT:
+        return replace(pose, arc_steps=(pose.arc_steps + 1) % config.arc_positions)
+    return pose
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What one episode looks like apart from the drone: who, which way they face, the light.
+
+    ``light.azimuth_deg`` is relative to the person's facing direction (0: light from in front).
+    """
+
+    person_dir: Path
+    person_yaw_deg: float
+    light: Light
+
+
+def eye_position_m(card: dict[str, Any], scene: Scene) -> tuple[float, float, float]:
+    """World position of the midpoint of the eyes of the person of ``card`` in ``scene``."""
+    x, y, z = (float(value) for value in card["eye_center_m"])
+    yaw = math.radians(scene.person_yaw_deg)
+    return (x * math.cos(yaw) - y * math.sin(yaw), x * math.sin(yaw) + y * math.cos(yaw), z)
+
+
+def world_pose(
+    config: WorldConfig, scene: Scene, eye_m: tuple[float, float, float], grid: GridPose
+) -> Pose:
+    """The camera's world pose at ``grid``, the person's eyes being at ``eye_m``."""
+    arc_deg = grid.arc_steps * config.arc_step_deg
+    heading = math.radians(scene.person_yaw_deg + arc_deg)
+    ex, ey, ez = eye_m
+    return Pose(
+        radius_m=round(grid.distance_m, 6),
+        arc_deg=(arc_deg + 180.0) % 360.0 - 180.0,
+        x_m=ex + grid.distance_m * math.cos(heading),
+        y_m=ey + grid.distance_m * math.sin(heading),
+        z_m=ez,
+        heading_deg=(scene.person_yaw_deg + arc_deg + 180.0) % 360.0,
+    )
+
+
+class World:
+    """A PyBullet DIRECT client with the room, its props and the current scene's person."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.config = config or WorldConfig()
+        self._client = pybullet.connect(pybullet.DIRECT)
+        pybullet.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
+        self._build_room()
+        self._person_body: int | None = None
+        self._scene: Scene | None = None
+        self._eye_m: tuple[float, float, float] = (0.0, 0.0, 1.6)
+        self.card: dict[str, Any] = {}
+
+    # -- scene -------------------------------------------------------------------------------
+
+    def set_scene(self, scene: Scene) -> None:
+        """Show ``scene``'s person (reloaded only when the person or their heading changes)."""
+        previous = self._scene
+        self._scene = scene
+        if (
+            previous is not None
+            and previous.person_dir == scene.person_dir
+            and previous.person_yaw_deg == scene.person_yaw_deg
+        ):
+            return
+        if self._person_body is not None:
+            pybullet.removeBody(self._person_body, physicsClientId=self._client)
+        self._person_body, self.card = load_person_body(
+            self._client, scene.person_dir, scene.person_yaw_deg
+        )
+        self._eye_m = eye_position_m(self.card, scene)
+
+    @property
+    def scene(self) -> Scene:
+        if self._scene is None:
+            raise RuntimeError("no scene set: call set_scene first")
+        return self._scene
+
+    # -- cameras -----------------------------------------------------------------------------
+
+    def pose(self, grid: GridPose) -> Pose:
+        """World pose of the drone's camera at ``grid`` (for ``info`` and the state topic)."""
+        return world_pose(self.config, self.scene, self._eye_m, grid)
+
+    def render_policy(self, grid: GridPose) -> NDArray[np.uint8]:
+        """Policy camera frame, uint8 (policy_height_px, policy_width_px, 3)."""
+        return self._render(grid, self.config.policy_width_px, self.config.policy_height_px)
+
+    def render_hires(self, grid: GridPose) -> NDArray[np.uint8]:
+        """Recognition camera frame, uint8 (hires_height_px, hires_width_px, 3)."""
+        return self._render(grid, self.config.hires_width_px, self.config.hires_height_px)
+
+    def _render(self, grid: GridPose, width_px: int, height_px: int) -> NDArray[np.uint8]:
+        scene = self.scene
+        pose = self.pose(grid)
+        return render_camera(
+            self._client,
+            (pose.x_m, pose.y_m, pose.z_m),
+            self._eye_m,
+            scene.light,
+            scene.person_yaw_deg + scene.light.azimuth_deg,
+            width_px,
+            height_px,
+            self.config.fov_deg,
+            far_m=self.config.room_side_m * 1.5,
+        )
+
+    # -- room --------------------------------------------------------------------------------
+
+    def _build_room(self) -> None:
+        """Floor, four textured walls and a few props along them (from ``props_seed``)."""
+        client = self._client
+        half = self.config.room_side_m / 2
+        rng = np.random.default_rng(np.random.SeedSequence([self.config.props_seed, 0x200]))
+        pybullet.loadURDF("plane.urdf", physicsClientId=client)
+        wall_texture = pybullet.loadTexture(
+            str(_wall_texture(self.config.props_seed)), physicsClientId=client
+        )
+        height_m = 6.0
+        for angle in (0.0, 90.0, 180.0, 270.0):
+            rad = math.radians(angle)
+            body = _box(
+                client,
+                (0.2, half, height_m / 2),
+                (half * math.cos(rad), half * math.sin(rad), height_m / 2),
+                angle,
+                (1.0, 1.0, 1.0),
+            )
+            pybullet.changeVisualShape(
+                body, -1, textureUniqueId=wall_texture, physicsClientId=client
+            )
+        for _ in range(10):
+            angle = float(rng.uniform(0, 360))
+            distance = float(rng.uniform(half * 0.85, half * 0.95))
+            size = rng.uniform((0.3, 0.3, 0.4), (1.5, 1.5, 2.5))
+            colour = rng.uniform(0.15, 0.95, 3)
+            rad = math.radians(angle)
+            _box(
+                client,
+                (float(size[0]), float(size[1]), float(size[2])),
+                (distance * math.cos(rad), distance * math.sin(rad), float(size[2])),
+                float(rng.uniform(0, 90)),
+                (float(colour[0]), float(colour[1]), float(colour[2])),
+            )
+
+    def close(self) -> None:
+        pybullet.disconnect(self._client)
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _box(
+    client: int,
+    half_extents_m: tuple[float, float, float],
+    position_m: tuple[float, float, float],
+    yaw_deg: float,
+    rgb: tuple[float, float, float],
+) -> int:
+    shape = pybullet.createVisualShape(
+        pybullet.GEOM_BOX, halfExtents=list(half_extents_m), rgbaColor=[*rgb, 1.0],
+        physicsClientId=client,
+    )  # fmt: skip
+    return int(
+        pybullet.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=shape,
+            basePosition=list(position_m),
+            baseOrientation=pybullet.getQuaternionFromEuler([0, 0, math.radians(yaw_deg)]),
+            physicsClientId=client,
+        )
+    )
+
+
+def _wall_texture(seed: int) -> Path:
+    """A painted-panel wall texture for ``seed``, written once into the cache directory."""
+    path = default_cache_dir() / "world" / f"wall_{seed}.png"
+    if path.exists():
+        return path
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x3A11]))
+    panels = rng.uniform(0.35, 0.85, (4, 16, 3))
+    image = np.kron(panels, np.ones((64, 32, 1)))
+    image *= 1.0 - 0.08 * rng.random(image.shape[:2])[:, :, None]
+    image[:, ::32] *= 0.6  # panel seams
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".tmp.png")
+    Image.fromarray((image * 255).astype(np.uint8)).save(partial)
+    partial.replace(path)
+    return path
