@@ -20,8 +20,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import face_recognition_models
 import onnx
+
+from activeface.server import model_files
 
 logger = logging.getLogger(__name__)
 
@@ -57,13 +58,13 @@ def _sources() -> list[ModelSource]:
     return [
         ModelSource(
             "resnet",
-            Path(face_recognition_models.face_recognition_model_location()),
+            model_files.resnet_dat(),
             "dlib_face_recognition_resnet_model_v1.onnx",
             lambda data: build_embedding_model(read_resnet(data)),
         ),
         ModelSource(
             "mmod",
-            Path(face_recognition_models.cnn_face_detector_model_location()),
+            model_files.mmod_dat(),
             "mmod_human_face_detector.onnx",
             lambda data: build_detector_model(read_mmod(data)),
         ),

@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Protocol
 
 import dlib
-import face_recognition_models
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.server import model_files
 from activeface.server.imaging import RgbImage
 from activeface.server.settings import DetectorName, ServerSettings
 
@@ -92,9 +92,7 @@ class _DlibStages:
         self._upsample = upsample
         self._lock = threading.Lock()
         self._hog = dlib.get_frontal_face_detector()
-        self._shape_predictor = dlib.shape_predictor(
-            face_recognition_models.pose_predictor_five_point_model_location()
-        )
+        self._shape_predictor = dlib.shape_predictor(str(model_files.five_point_dat()))
 
     def detect(
         self,
@@ -136,15 +134,11 @@ class DlibBackend:
         self._shared = _DlibStages(upsample)
         self._lock = threading.Lock()
         self._mmod = (
-            dlib.cnn_face_detection_model_v1(
-                face_recognition_models.cnn_face_detector_model_location()
-            )
+            dlib.cnn_face_detection_model_v1(str(model_files.mmod_dat()))
             if detector != "hog"
             else None
         )
-        self._resnet = dlib.face_recognition_model_v1(
-            face_recognition_models.face_recognition_model_location()
-        )
+        self._resnet = dlib.face_recognition_model_v1(str(model_files.resnet_dat()))
 
     def detect(self, image: RgbImage) -> list[Detection]:
         return self._shared.detect(image, self.detector, self._detect_mmod)

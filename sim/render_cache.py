@@ -125,6 +125,11 @@ def plan_scenes(
     return scenes, owners
 
 
+def cache_size_bytes(root: Path) -> int:
+    """Bytes of every file under ``root``."""
+    return sum(path.stat().st_size for path in root.rglob("*") if path.is_file())
+
+
 def _row_path(root: Path, scene: int, radius_steps: int) -> Path:
     return root / f"scene_{scene:03d}" / f"r{radius_steps:04d}.npz"
 

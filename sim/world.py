@@ -171,6 +171,11 @@ class World:
         self._eye_m = eye_position_m(self.card, scene)
 
     @property
+    def eye_m(self) -> tuple[float, float, float]:
+        """World position of the midpoint of the current person's eyes."""
+        return self._eye_m
+
+    @property
     def scene(self) -> Scene:
         if self._scene is None:
             raise RuntimeError("no scene set: call set_scene first")

@@ -16,6 +16,7 @@ from PIL import Image, ImageDraw, ImageEnhance, ImageOps
 
 from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 from activeface.samples import load_photo, to_array
+from activeface.server import model_files
 from activeface.server.dlib_format import DlibFormatError, read_mmod, read_resnet
 from activeface.server.model_cache import ensure_models, read_manifest, sha256_file
 from activeface.server.onnx_runtime import MmodDetector
@@ -234,9 +235,8 @@ def test_min_face_speed_mode_keeps_large_faces_and_drops_small_ones(
 
 @pytest.mark.parametrize("cut", [0, 10, 1000, -7])
 def test_truncated_or_foreign_files_raise_a_format_error(cut: int) -> None:
-    import face_recognition_models
 
-    data = Path(face_recognition_models.cnn_face_detector_model_location()).read_bytes()
+    data = model_files.mmod_dat().read_bytes()
     broken = b"" if cut == 0 else data[:cut]
     with pytest.raises(DlibFormatError):
         read_mmod(broken)

@@ -63,3 +63,24 @@ def test_mmod_detector_finds_the_face_the_hog_detector_finds(hog: Recognizer) ->
     inter = max(0, min(a.x2, b.x2) - max(a.x1, b.x1)) * max(0, min(a.y2, b.y2) - max(a.y1, b.y1))
     assert inter / (a.area_px + b.area_px - inter) > 0.5
     assert mmod_faces[0].embedding is None
+
+
+def test_hog_mmod_runs_mmod_only_where_hog_finds_nothing() -> None:
+    from activeface.server.recognizer import Detection, _DlibStages
+
+    stages = _DlibStages(upsample=0)
+    fake_mmod_calls: list[tuple[int, ...]] = []
+    fake_box = Detection(1, 2, 30, 40, 0.9)
+
+    def fake_mmod(image: np.ndarray) -> list[Detection]:
+        fake_mmod_calls.append(image.shape)
+        return [fake_box]
+
+    photo = to_array(load_photo("grace_hopper").resize((384, 450)))
+    blank = np.full((200, 200, 3), 127, dtype=np.uint8)
+    assert stages.detect(photo, "hog+mmod", fake_mmod) == stages.detect_hog(photo)
+    assert fake_mmod_calls == []
+    assert stages.detect(blank, "hog+mmod", fake_mmod) == [fake_box]
+    assert stages.detect(blank, "hog", fake_mmod) == []
+    assert stages.detect(photo, "mmod", fake_mmod) == [fake_box]
+    assert len(fake_mmod_calls) == 2

@@ -13,7 +13,7 @@ from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.humans import build_people
 from activeface.sim.humans_check import check_people, people_dirs
 
-SEED = 7
+SEED = 7  # the seed of the ``people`` fixture (conftest.py)
 
 
 def _obj_vertices(path: Path) -> np.ndarray:
@@ -27,11 +27,6 @@ def _digests(root: Path) -> dict[str, str]:
         for path in sorted(root.rglob("*"))
         if path.is_file()
     }
-
-
-@pytest.fixture(scope="module")
-def people(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    return build_people(seed=SEED, count=3, out_root=tmp_path_factory.mktemp("people"))
 
 
 def test_same_seed_gives_the_same_files(people: list[Path], tmp_path: Path) -> None:

@@ -1,0 +1,130 @@
+"""The Zenoh drone node, driven through real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from activeface import protocol
+from activeface.process import free_port
+from activeface.protocol import Command, DroneState
+from activeface.sim.drone import DroneNode, DroneSettings
+from activeface.zenoh_session import ZenohSettings, open_session
+
+DRONE = "t1"
+
+
+class _Edge:
+    """The test's side: a second Zenoh session that sees frames and states."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.frames: queue.Queue[tuple[np.ndarray, protocol.FrameInfo]] = queue.Queue()
+        self.states: queue.Queue[DroneState] = queue.Queue()
+        self._subscribers = [
+            session.declare_subscriber(protocol.key(DRONE, protocol.CAMERA_RGB), self._on_frame),
+            session.declare_subscriber(protocol.key(DRONE, protocol.STATE), self._on_state),
+        ]
+        self.cmd = session.declare_publisher(protocol.key(DRONE, protocol.CMD))
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        attachment = sample.attachment.to_bytes() if sample.attachment else None
+        self.frames.put(protocol.decode_frame(sample.payload.to_bytes(), attachment))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        self.states.put(protocol.decode_json(DroneState, sample.payload.to_bytes()))
+
+    def next_state(self, frame_id: int) -> DroneState:
+        """The first state of ``frame_id`` (lockstep re-sends frame 0 until a command)."""
+        while True:
+            state = self.states.get(timeout=20)
+            if state.frame_id == frame_id:
+                return state
+
+    def next_frame(self, frame_id: int) -> tuple[np.ndarray, protocol.FrameInfo]:
+        while True:
+            image, info = self.frames.get(timeout=20)
+            if info.frame_id == frame_id:
+                return image, info
+
+    def send(self, frame_id: int, action: int) -> None:
+        self.cmd.put(Command(frame_id=frame_id, action=action, action_name="").to_json_bytes())
+
+
+@pytest.fixture()
+def node_and_edge(people: list[Path]) -> Iterator[tuple[DroneNode, _Edge]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DroneSettings(
+        drone=DRONE,
+        human=people[0],
+        setup=2,
+        distance_m=2.0,
+        arc_deg=0.0,
+        policy_width_px=80,
+        policy_height_px=60,
+        hires_width_px=320,
+        hires_height_px=240,
+        resend_s=0.2,
+        zenoh_listen=[endpoint],
+    )
+    node = DroneNode(settings, people[0])
+    with open_session(settings) as node_session:
+        thread = threading.Thread(target=node.run, args=(node_session,), daemon=True)
+        thread.start()
+        with open_session(ZenohSettings(zenoh_connect=[endpoint])) as edge_session:
+            yield node, _Edge(edge_session)
+        node.stop()
+        thread.join(timeout=10)
+    node.close()
+
+
+def test_lockstep_frame_command_next_frame_carries_the_new_pose(
+    node_and_edge: tuple[DroneNode, _Edge],
+) -> None:
+    node, edge = node_and_edge
+    image, info = edge.next_frame(0)
+    assert image.shape == (60, 80, 3) and info.encoding == "rgb8"
+    start = edge.next_state(0).pose
+    assert start.radius_m == pytest.approx(2.0)
+
+    edge.send(0, 1)  # forward
+    assert edge.next_state(1).pose.radius_m == pytest.approx(1.9)
+    edge.next_frame(1)
+    edge.send(1, 3)  # left: one arc step
+    after = edge.next_state(2).pose
+    assert after.radius_m == pytest.approx(1.9)
+    assert after.arc_deg == pytest.approx(-5.0)
+
+    # Malformed and unknown commands are counted and dropped; stale ones are ignored.
+    edge.cmd.put(b"not json")
+    edge.cmd.put(json.dumps({"frame_id": 2}).encode())
+    edge.send(2, 9)
+    edge.send(0, 1)
+    edge.send(2, 2)  # backward: still served
+    state = edge.next_state(3)
+    assert state.pose.radius_m == pytest.approx(2.0)
+    assert state.actions_rejected == 3
+    assert node.counters.stale == 1
+
+
+def test_hires_queryable_returns_the_recognition_camera_frame(
+    node_and_edge: tuple[DroneNode, _Edge],
+) -> None:
+    _, edge = node_and_edge
+    edge.next_frame(0)
+    replies = list(edge.session.get(protocol.key(DRONE, protocol.CAMERA_HIRES), timeout=20))
+    assert len(replies) == 1
+    sample = replies[0].ok
+    assert sample is not None
+    attachment = sample.attachment.to_bytes() if sample.attachment else None
+    image, info = protocol.decode_frame(sample.payload.to_bytes(), attachment)
+    assert (info.width, info.height) == (320, 240)
+    assert image.shape == (240, 320, 3)
+    assert image.std() > 10  # a rendered scene, not a blank frame

@@ -1,0 +1,71 @@
+"""The Zenoh contract's codecs: frames round-trip; anything malformed is a MessageError."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from activeface import protocol
+from activeface.protocol import Command, FrameInfo, MessageError
+
+
+def test_rgb8_frames_round_trip_with_their_attachment() -> None:
+    image = np.random.default_rng(0).integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    payload, attachment = protocol.encode_frame(image, frame_id=7, stamp_ns=123)
+    assert len(payload) == 30 * 40 * 3
+    assert json.loads(attachment) == {
+        "frame_id": 7, "width": 40, "height": 30, "encoding": "rgb8", "stamp_ns": 123,
+    }  # fmt: skip
+    decoded, info = protocol.decode_frame(payload, attachment)
+    assert np.array_equal(decoded, image) and info.frame_id == 7
+
+
+def test_jpeg_frames_decode_too() -> None:
+    image = np.full((24, 32, 3), 128, dtype=np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="JPEG")
+    info = FrameInfo(frame_id=1, width=32, height=24, encoding="jpeg", stamp_ns=0)
+    decoded, _ = protocol.decode_frame(buffer.getvalue(), info.to_json_bytes())
+    assert decoded.shape == (24, 32, 3)
+
+
+@pytest.mark.parametrize(
+    ("payload", "attachment"),
+    [
+        (b"\x00" * 10, None),  # no attachment
+        (b"\x00" * 10, b"{not json"),
+        (b"\x00" * 10, b'{"frame_id": 1, "width": 4, "height": 1, "stamp_ns": 0}'),  # size
+        (b"\x00" * 12, b'{"frame_id": -1, "width": 4, "height": 1, "stamp_ns": 0}'),
+        (
+            b"\x00" * 12,
+            b'{"frame_id": 1, "width": 4, "height": 1, "stamp_ns": 0, "encoding": "bgr8"}',
+        ),
+        (
+            b"not a jpeg",
+            b'{"frame_id": 1, "width": 4, "height": 1, "stamp_ns": 0, "encoding": "jpeg"}',
+        ),
+        (b"\x00" * 12, b"\xff\xfe"),  # not UTF-8
+    ],
+)
+def test_malformed_frames_are_message_errors(payload: bytes, attachment: bytes | None) -> None:
+    with pytest.raises(MessageError):
+        protocol.decode_frame(payload, attachment)
+
+
+def test_commands_decode_and_reject_garbage() -> None:
+    command = protocol.decode_json(Command, b'{"frame_id": 3, "action": 1, "extra": true}')
+    assert command.action == 1 and command.probs == []
+    for bad in (b"", b"[]", b'{"action": 1}', b'{"frame_id": "x", "action": 1}', None):
+        with pytest.raises(MessageError):
+            protocol.decode_json(Command, bad)
+
+
+def test_keys_follow_the_contract_and_refuse_wildcards() -> None:
+    assert protocol.key("d1", protocol.CAMERA_RGB) == "activeface/d1/camera/rgb"
+    for bad in ("", "a/b", "*", "x$y"):
+        with pytest.raises(ValueError):
+            protocol.key(bad, protocol.CMD)
