@@ -70,6 +70,9 @@ def _register_sim(subparsers: Any) -> None:
     sim.add_argument("--seed", type=int, help="heading, light and start angle")
     sim.add_argument("--distance-m", dest="distance_m", type=float, help="start distance")
     sim.add_argument("--arc-deg", dest="arc_deg", type=float, help="start angle (0: frontal)")
+    sim.add_argument(
+        "--renderer", choices=["tiny", "egl"], help="TinyRenderer (default) or PyBullet's EGL"
+    )
     add_zenoh_flags(sim)
     sim.set_defaults(run=run_drone)
     actions = sim.add_subparsers(dest="sim_action", metavar="ACTION")

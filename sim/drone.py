@@ -58,6 +58,7 @@ class DroneSettings(BaseSettings, ZenohSettings):
     policy_height_px: int = Field(default=300, gt=0)
     hires_width_px: int = Field(default=1024, gt=0)
     hires_height_px: int = Field(default=768, gt=0)
+    renderer: Literal["tiny", "egl"] = "tiny"
     resend_s: float = Field(default=1.0, gt=0)
 
 
@@ -81,6 +82,7 @@ class DroneNode:
             policy_height_px=settings.policy_height_px,
             hires_width_px=settings.hires_width_px,
             hires_height_px=settings.hires_height_px,
+            renderer=settings.renderer,
         )
         rng = np.random.default_rng(settings.seed)
         light = random_light(rng) if settings.seed else Light()

@@ -18,7 +18,6 @@ Two implementations share the episode logic: :class:`ActiveFaceEnv` renders and 
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, SupportsFloat
 
@@ -128,7 +127,12 @@ class _ActiveFaceBase(gym.Env[Observation, np.int64]):
         if chosen is Action.STAY:
             result = self._recognize(self._grid)
             reward = result.reward(self._person, self.cutoff_distance)
-            recognition = {**asdict(result), "reward": reward}
+            recognition = {
+                "faces": result.faces,
+                "nearest": result.nearest,
+                "distance": result.distance,
+                "reward": reward,
+            }
         else:
             moved = apply_action(self._grid, chosen, self.config)
             if moved != self._grid:
@@ -258,6 +262,7 @@ class CachedActiveFaceEnv(_ActiveFaceBase):
         )
         self.scene_indices = scene_indices or list(range(len(self.cache.scenes)))
         self._scene_index = self.scene_indices[0]
+        self._poses: dict[tuple[int, GridPose], dict[str, float]] = {}
 
     def _choose_scene(self, options: dict[str, Any]) -> int:
         if "scene_index" in options:
@@ -274,4 +279,9 @@ class CachedActiveFaceEnv(_ActiveFaceBase):
         return self.cache.recognition(self._scene_index, grid)
 
     def _pose_info(self, grid: GridPose) -> dict[str, Any]:
-        return {"pose": self.cache.pose(self._scene_index, grid).model_dump()}
+        # Memoised: building the pose costs more than the rest of a cached step.
+        key = (self._scene_index, grid)
+        pose = self._poses.get(key)
+        if pose is None:
+            pose = self._poses[key] = self.cache.pose(self._scene_index, grid).model_dump()
+        return {"pose": dict(pose)}

@@ -89,10 +89,12 @@ def render_camera(
     height_px: int,
     fov_deg: float = FOV_DEG,
     far_m: float = 30.0,
+    renderer: int = pybullet.ER_TINY_RENDERER,
 ) -> NDArray[np.uint8]:
     """TinyRenderer RGB image, shape (height_px, width_px, 3), of a camera at ``camera_m``
     looking at ``target_m`` (z up); the light comes from world azimuth ``light_azimuth_deg``
-    (degrees from +x) at ``light.elevation_deg``. Nothing beyond ``far_m`` is drawn."""
+    (degrees from +x) at ``light.elevation_deg`` (the light arguments are TinyRenderer's).
+    Nothing beyond ``far_m`` is drawn."""
     view = pybullet.computeViewMatrix(list(camera_m), list(target_m), [0, 0, 1])
     projection = pybullet.computeProjectionMatrixFOV(fov_deg, width_px / height_px, 0.05, far_m)
     azimuth = math.radians(light_azimuth_deg)
@@ -107,7 +109,7 @@ def render_camera(
         lightDirection=direction, lightColor=list(light.colour), lightDistance=10.0,
         lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
         lightSpecularCoeff=light.specular, shadow=0,
-        renderer=pybullet.ER_TINY_RENDERER, physicsClientId=client,
+        renderer=renderer, physicsClientId=client,
     )  # fmt: skip
     pixels = np.asarray(rgba, dtype=np.uint8).reshape(height_px, width_px, 4)
     return np.ascontiguousarray(pixels[:, :, :3])

@@ -15,11 +15,12 @@ of view and the pose.
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pybullet
@@ -31,6 +32,8 @@ from activeface.actions import Action
 from activeface.paths import default_cache_dir
 from activeface.protocol import Pose
 from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
+
+log = logging.getLogger(__name__)
 
 RADIUS_STEP_M = 0.1
 
@@ -49,6 +52,9 @@ class WorldConfig:
     min_distance_m: float = 0.5
     max_distance_m: float = 20.0
     props_seed: int = 0
+    renderer: Literal["tiny", "egl"] = "tiny"
+    """tiny: TinyRenderer (CPU, deterministic; caches are built with it). egl: PyBullet's EGL
+    plugin (GPU OpenGL) where it loads, else TinyRenderer with a warning."""
 
     def __post_init__(self) -> None:
         if not 0 < self.min_distance_m < self.max_distance_m < self.room_side_m / 2:
@@ -91,14 +97,14 @@ def apply_action(pose: GridPose, action: Action, config: WorldConfig) -> GridPos
     """
     if action is Action.FORWARD:
         radius = pose.radius_steps - 1
-        return replace(pose, radius_steps=radius) if radius >= config.min_radius_steps else pose
+        return GridPose(radius, pose.arc_steps) if radius >= config.min_radius_steps else pose
     if action is Action.BACKWARD:
         radius = pose.radius_steps + 1
-        return replace(pose, radius_steps=radius) if radius <= config.max_radius_steps else pose
+        return GridPose(radius, pose.arc_steps) if radius <= config.max_radius_steps else pose
     if action is Action.LEFT:
-        return replace(pose, arc_steps=(pose.arc_steps - 1) % config.arc_positions)
+        return GridPose(pose.radius_steps, (pose.arc_steps - 1) % config.arc_positions)
     if action is Action.RIGHT:
-        return replace(pose, arc_steps=(pose.arc_steps + 1) % config.arc_positions)
+        return GridPose(pose.radius_steps, (pose.arc_steps + 1) % config.arc_positions)
     return pose
 
 
@@ -145,6 +151,7 @@ class World:
         self.config = config or WorldConfig()
         self._client = pybullet.connect(pybullet.DIRECT)
         pybullet.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
+        self._renderer = self._load_renderer()
         self._build_room()
         self._person_body: int | None = None
         self._scene: Scene | None = None
@@ -208,7 +215,25 @@ class World:
             height_px,
             self.config.fov_deg,
             far_m=self.config.room_side_m * 1.5,
+            renderer=self._renderer,
         )
+
+    def _load_renderer(self) -> int:
+        if self.config.renderer == "tiny":
+            return int(pybullet.ER_TINY_RENDERER)
+        import pkgutil
+
+        loader = pkgutil.get_loader("eglRenderer")
+        plugin = -1
+        if loader is not None:
+            filename = loader.get_filename()  # type: ignore[attr-defined]
+            plugin = pybullet.loadPlugin(
+                filename, "_eglRendererPlugin", physicsClientId=self._client
+            )
+        if plugin < 0:
+            log.warning("PyBullet's EGL renderer did not load; using TinyRenderer")
+            return int(pybullet.ER_TINY_RENDERER)
+        return int(pybullet.ER_BULLET_HARDWARE_OPENGL)
 
     # -- room --------------------------------------------------------------------------------
 
