@@ -19,7 +19,7 @@ $(VENV)/.deps-server: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[server,sim,dev]'
+	$(BIN)/pip install --quiet -e '.[server,sim,train,dev]'
 	touch $@
 
 demo: $(VENV)/.deps-server

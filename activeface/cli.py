@@ -18,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     from activeface.client import commands as client_commands
     from activeface.server import commands as server_commands
     from activeface.sim import commands as sim_commands
+    from activeface.training import commands as training_commands
 
     parser = argparse.ArgumentParser(
         prog="activeface",
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     server_commands.register(subparsers, bench_subparsers)
     client_commands.register(subparsers, bench_subparsers)
     sim_commands.register(subparsers, bench_subparsers)
+    training_commands.register(subparsers, bench_subparsers)
     return parser
 
 

@@ -10,10 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import zenoh
 from pydantic import BaseModel, Field
+
+if TYPE_CHECKING:
+    import zenoh
 
 ZenohMode = Literal["peer", "client", "router"]
 
@@ -50,6 +52,8 @@ def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """The zenoh Config that :func:`open_session` uses."""
+    import zenoh  # here, not at the top: the CLI adds these flags on installs without zenoh
+
     mode = settings.zenoh_mode
     if settings.zenoh_config is not None:
         config = zenoh.Config.from_file(str(settings.zenoh_config))
@@ -68,4 +72,6 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """A new session; the caller closes it (``with open_session(...) as session``)."""
+    import zenoh
+
     return zenoh.open(zenoh_config(settings))

@@ -90,6 +90,10 @@ def _register_sim(subparsers: Any) -> None:
     build.add_argument("--workers", type=int, default=1, help="processes")
     build.add_argument("--policy-size", dest="policy_size", type=_size, default=(400, 300))
     build.add_argument("--hires-size", dest="hires_size", type=_size, default=(1024, 768))
+    build.add_argument(
+        "--obs-size", dest="obs_size", type=_size, default=(0, 0),
+        help="store observations resized to WxH (default: the policy camera's size)",
+    )  # fmt: skip
     build.add_argument("--min-distance-m", dest="min_distance_m", type=float, default=0.5)
     build.add_argument("--max-distance-m", dest="max_distance_m", type=float, default=20.0)
     build.add_argument("--arc-step-deg", dest="arc_step_deg", type=float, default=5.0)
@@ -124,6 +128,8 @@ def cache_spec(args: argparse.Namespace) -> Any:
         policy_height_px=args.policy_size[1],
         hires_width_px=args.hires_size[0],
         hires_height_px=args.hires_size[1],
+        observation_width_px=args.obs_size[0],
+        observation_height_px=args.obs_size[1],
         min_distance_m=args.min_distance_m,
         max_distance_m=args.max_distance_m,
         arc_step_deg=args.arc_step_deg,
@@ -171,7 +177,7 @@ def run_cache_info(args: argparse.Namespace) -> int:
     spec = CacheSpec.from_json((args.dir / MANIFEST).read_text())
     rows = len(spec.scenes) * len(spec.radius_steps)
     config = spec.config
-    frame_bytes = config.policy_width_px * config.policy_height_px * 3
+    frame_bytes = config.observation_size[0] * config.observation_size[1] * 3
     print(
         json.dumps(
             {

@@ -1,6 +1,7 @@
 """``activeface/ActiveFace-v0``: the paper's task as a gymnasium env, live or from a render cache.
 
-Observation: the policy camera frame, uint8 (H, W, 3). Actions: :func:`activeface.actions.
+Observation: the policy camera frame, uint8 (H, W, 3), resized to ``config.observation_size``
+when that differs (as the edge resizes frames for a policy). Actions: :func:`activeface.actions.
 actions_for` ``setup`` (setup 1: stay/forward/backward, the person centred in front; setup 2:
 all five from any angle). Reward (eq. 3): on *stay*, the real recognizer runs on the recognition
 camera's frame against the gallery of every person the env knows; the reward is the confidence
@@ -29,6 +30,7 @@ from activeface.actions import Action, actions_for
 from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.person_scene import random_light
 from activeface.sim.recognition import Recognition
+from activeface.sim.render_cache import RenderCache
 from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, WorldConfig, apply_action
 
 EPISODE_STEPS = 1000
@@ -68,9 +70,8 @@ class _ActiveFaceBase(gym.Env[Observation, np.int64]):
         )
         if self._start_steps[0] > self._start_steps[1]:
             raise ValueError(f"start distance range {start_distance_m} is outside the limits")
-        self.observation_space = gym.spaces.Box(
-            0, 255, (config.policy_height_px, config.policy_width_px, 3), np.uint8
-        )
+        width_px, height_px = config.observation_size
+        self.observation_space = gym.spaces.Box(0, 255, (height_px, width_px, 3), np.uint8)
         self.action_space = gym.spaces.Discrete(len(self.actions))
         self._grid = GridPose(self._start_steps[0], 0)
         self._steps = 0
@@ -218,7 +219,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         return person
 
     def _observe(self, grid: GridPose) -> Observation:
-        return self.world.render_policy(grid)
+        return self.world.render_observation(grid)
 
     def _recognize(self, grid: GridPose) -> Recognition:
         return self.recognizer.recognize(self.world.render_hires(grid))
@@ -233,13 +234,15 @@ class ActiveFaceEnv(_ActiveFaceBase):
 class CachedActiveFaceEnv(_ActiveFaceBase):
     """The same task served from a render cache (no rendering, no recognizer: ~µs per step).
 
-    Each reset draws one of the cache's scenes (``scene_indices`` limits the draw: hold scenes
-    or people out this way; ``reset(options={"scene_index": i})`` picks one) and a start pose.
+    ``cache_dir`` is a cache directory or an already loaded :class:`RenderCache` (vectorised
+    envs share one in memory). Each reset draws one of the cache's scenes (``scene_indices``
+    limits the draw: hold scenes or people out this way; ``reset(options={"scene_index": i})``
+    picks one) and a start pose.
     """
 
     def __init__(
         self,
-        cache_dir: Path,
+        cache_dir: Path | RenderCache,
         *,
         setup: int = 2,
         scene_indices: list[int] | None = None,
@@ -248,9 +251,11 @@ class CachedActiveFaceEnv(_ActiveFaceBase):
         cutoff_distance: float = SIMULATED_CUTOFF_DISTANCE,
         render_mode: str | None = None,
     ) -> None:
-        from activeface.sim.render_cache import RenderCache
-
-        self.cache = RenderCache.load(Path(cache_dir))
+        self.cache = (
+            cache_dir if isinstance(cache_dir, RenderCache) else RenderCache.load(Path(cache_dir))
+        )
+        if setup == 2 and len(self.cache.spec.arcs) != self.cache.config.arc_positions:
+            raise ValueError("this render cache holds arc 0 only (setup 1); build one for setup 2")
         super().__init__(
             setup=setup,
             config=self.cache.config,

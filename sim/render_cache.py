@@ -171,13 +171,14 @@ def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
     world.set_scene(spec.scenes[scene_index])
     config = spec.config
     count = len(spec.arcs)
-    obs = np.empty((count, config.policy_height_px, config.policy_width_px, 3), np.uint8)
+    width_px, height_px = config.observation_size
+    obs = np.empty((count, height_px, width_px, 3), np.uint8)
     faces = np.zeros(count, np.uint8)
     nearest = np.full(count, -1, np.int16)
     distance = np.full(count, np.nan, np.float32)
     for k, arc in enumerate(spec.arcs):
         grid = GridPose(radius_steps, arc)
-        obs[k] = world.render_policy(grid)
+        obs[k] = world.render_observation(grid)
         result = recognizer.recognize(world.render_hires(grid))
         faces[k] = min(result.faces, 255)
         if result.nearest is not None and result.distance is not None:

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.actions import Action
+from activeface.frames import resize_frame
 from activeface.paths import default_cache_dir
 from activeface.protocol import Pose
 from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
@@ -47,6 +48,10 @@ class WorldConfig:
     policy_height_px: int = 300
     hires_width_px: int = 1024
     hires_height_px: int = 768
+    observation_width_px: int = 0
+    observation_height_px: int = 0
+    """The env's observation: the policy frame resized to this (0: the policy camera's size)
+    with :func:`activeface.frames.resize_frame`, as the edge resizes frames for a policy."""
     fov_deg: float = FOV_DEG
     arc_step_deg: float = 5.0
     min_distance_m: float = 0.5
@@ -61,6 +66,14 @@ class WorldConfig:
             raise ValueError("need 0 < min_distance_m < max_distance_m < room_side_m / 2")
         if not 0 < self.arc_step_deg <= 90 or (360 / self.arc_step_deg) % 1:
             raise ValueError("arc_step_deg must divide 360 and be in (0, 90]")
+
+    @property
+    def observation_size(self) -> tuple[int, int]:
+        """(width, height) of the env's observations."""
+        return (
+            self.observation_width_px or self.policy_width_px,
+            self.observation_height_px or self.policy_height_px,
+        )
 
     @property
     def min_radius_steps(self) -> int:
@@ -197,6 +210,11 @@ class World:
     def render_policy(self, grid: GridPose) -> NDArray[np.uint8]:
         """Policy camera frame, uint8 (policy_height_px, policy_width_px, 3)."""
         return self._render(grid, self.config.policy_width_px, self.config.policy_height_px)
+
+    def render_observation(self, grid: GridPose) -> NDArray[np.uint8]:
+        """The env's observation: the policy frame at ``config.observation_size``."""
+        width_px, height_px = self.config.observation_size
+        return resize_frame(self.render_policy(grid), width_px, height_px)
 
     def render_hires(self, grid: GridPose) -> NDArray[np.uint8]:
         """Recognition camera frame, uint8 (hires_height_px, hires_width_px, 3)."""

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
+
+if TYPE_CHECKING:
+    from activeface.sim.world import WorldConfig
 
 API_KEY = "test-key-0123456789"
 
@@ -55,3 +59,33 @@ def server(
         env={"ACTIVEFACE_API_KEY": API_KEY},
     ) as process:
         yield process
+
+
+# -- simulator fixtures: a few real generated people, built once per test session ----------
+
+PEOPLE_SEED = 7
+
+
+@pytest.fixture(scope="session")
+def people(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Three screened people from seed 7."""
+    from activeface.sim.humans import build_people
+
+    return build_people(seed=PEOPLE_SEED, count=3, out_root=tmp_path_factory.mktemp("people"))
+
+
+@pytest.fixture(scope="session")
+def small_world() -> WorldConfig:
+    """Small frames keep the real renderer and recognizer quick; the 480x360 recognition
+    camera shows a face of ~55 px at 1 m, which the simulated detector finds."""
+    from activeface.sim.world import WorldConfig
+
+    return WorldConfig(
+        policy_width_px=80,
+        policy_height_px=60,
+        hires_width_px=480,
+        hires_height_px=360,
+        min_distance_m=0.5,
+        max_distance_m=1.0,
+        arc_step_deg=60.0,
+    )

@@ -1,0 +1,108 @@
+"""PPO with the paper's network on a real (small) render cache, resume, and ONNX export parity."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from activeface.sim.render_cache import CacheSpec, RenderCache, build, person_digest, plan_scenes
+from activeface.sim.world import WorldConfig
+from activeface.training.export import export_policy, onnx_probs, sample_frames, sb3_probs
+from activeface.training.policy import PaperCnn
+from activeface.training.train import TrainOptions, train
+
+
+@pytest.fixture(scope="module")
+def setup1_cache(
+    people: list[Path], small_world: WorldConfig, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    scenes, owners = plan_scenes(people, scenes_per_person=1, seed=0)
+    spec = CacheSpec(
+        config=small_world,
+        people=people,
+        people_sha256=[person_digest(p) for p in people],
+        scenes=scenes,
+        scene_person=owners,
+        arcs=[0],
+    )
+    root = tmp_path_factory.mktemp("cache_s1")
+    for _ in build(root, spec, workers=2):
+        pass
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(setup1_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    options = TrainOptions(
+        setup=1, steps=256, out=out, cache=setup1_cache, envs=2, holdout=1, episode_steps=50,
+        n_steps=64, batch_size=64, epochs=1, checkpoint_every=128, eval_starts_m=[0.5, 1.0],
+    )  # fmt: skip
+    train(options)
+    return out
+
+
+def test_the_trunk_is_the_papers() -> None:
+    import gymnasium as gym
+
+    trunk = PaperCnn(gym.spaces.Box(0, 255, (3, 120, 160), np.uint8))
+    convs = [m for m in trunk.convs if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.out_channels, c.kernel_size, c.stride) for c in convs] == [
+        (16, (8, 8), (4, 4)),
+        (32, (4, 4), (2, 2)),
+    ]
+    assert trunk.fc[0].out_features == 256
+    assert trunk.fc[0].in_features == 32 * 13 * 18  # 160x120 -> 39x29 -> 18x13
+
+
+def test_training_writes_a_model_checkpoints_logs_and_a_summary(run: Path) -> None:
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["steps"] == 256
+    assert summary["held_out_people"] == [2] and summary["train_people"] == [0, 1]
+    assert (run / "final.zip").exists() and (run / "vecnormalize.pkl").exists()
+    assert sorted(p.name for p in (run / "checkpoints").glob("ppo_*_steps.zip")) == [
+        "ppo_128_steps.zip",
+        "ppo_256_steps.zip",
+    ]
+    assert any((run / "tensorboard").rglob("events.out.tfevents.*"))
+    evaluation = summary["evaluation_held_out"]
+    assert len(evaluation["cells"]) == 2 and 0.0 <= evaluation["mean_confidence"] < 1.0
+
+
+def test_resume_goes_on_from_the_latest_checkpoint(run: Path, setup1_cache: Path) -> None:
+    options = TrainOptions(
+        setup=1, steps=384, out=run, cache=setup1_cache, envs=2, holdout=1, episode_steps=50,
+        n_steps=64, batch_size=64, epochs=1, checkpoint_every=128, eval_starts_m=[1.0],
+        resume=True,
+    )  # fmt: skip
+    assert train(options)["steps"] == 384
+
+
+def test_export_matches_sb3_and_takes_the_contracts_uint8_frame(
+    run: Path, setup1_cache: Path, tmp_path: Path
+) -> None:
+    from stable_baselines3 import PPO
+
+    out = tmp_path / "policy-test.onnx"
+    card = export_policy(run, out)
+    graph = onnx.load(str(out)).graph
+    (frame,) = graph.input
+    assert frame.name == "frame"
+    assert frame.type.tensor_type.elem_type == onnx.TensorProto.UINT8
+    assert [d.dim_value for d in frame.type.tensor_type.shape.dim] == [60, 80, 3]
+    assert [o.name for o in graph.output] == ["probs", "value"]
+
+    frames = sample_frames(RenderCache.load(setup1_cache), 100, seed=1)
+    model = PPO.load(run / "final.zip", device="cpu")
+    assert np.abs(onnx_probs(out, frames) - sb3_probs(model, frames)).max() <= 1e-5
+    assert card["parity"]["onnx_vs_sb3_max_abs_diff_probs_100_frames"] <= 1e-5
+    assert card["actions"] == ["stay", "forward", "backward"]
+    assert card["input"]["shape"] == [60, 80, 3]
+    int8 = out.with_suffix(".int8.onnx")
+    assert int8.stat().st_size < out.stat().st_size
+    assert onnx_probs(int8, frames[:5]).shape == (5, 3)

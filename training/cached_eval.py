@@ -1,0 +1,92 @@
+"""A quick evaluation on a render cache: where does a controller end up recognising the person?
+
+"Confidence reached" (as in the paper's tables): the confidence of the last recognition (the
+last *stay*) within the step budget, 0 when that recognition was not the right person (or there
+was none). Also: success (that confidence > 0), steps to the first correct recognition, and
+recognizer calls (stays).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activeface.actions import Action
+from activeface.sim.env import CachedActiveFaceEnv
+from activeface.sim.render_cache import RenderCache
+
+Controller = Callable[[NDArray[np.uint8]], int]
+
+
+def run_episode(
+    env: CachedActiveFaceEnv | Any, controller: Controller, max_steps: int, **options: Any
+) -> dict[str, Any]:
+    """One episode of ``controller`` in ``env`` (live or cached) from ``options``."""
+    frame, _ = env.reset(options=options)
+    last_confidence = 0.0
+    first_correct: int | None = None
+    calls = 0
+    for step in range(1, max_steps + 1):
+        action = controller(frame)
+        frame, reward, _, _, info = env.step(action)
+        if env.actions[action] is Action.STAY:
+            calls += 1
+            last_confidence = float(reward)
+            if last_confidence > 0 and first_correct is None:
+                first_correct = step
+    return {
+        "confidence": last_confidence,
+        "success": last_confidence > 0,
+        "steps_to_first_correct": first_correct,
+        "recognizer_calls": calls,
+        "final_distance_m": info["distance_m"],
+    }
+
+
+def evaluate_on_cache(
+    controller: Controller,
+    cache: RenderCache,
+    *,
+    setup: int,
+    scenes: list[int],
+    starts_m: list[float],
+    angles_deg: list[float] | None = None,
+    max_steps: int = 400,
+) -> dict[str, Any]:
+    """Every scene x start distance (x start angle for setup 2); per-start means and overall."""
+    env = CachedActiveFaceEnv(cache, setup=setup, episode_steps=max_steps)
+    if angles_deg is None:
+        angles_deg = [0.0] if setup == 1 else [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
+    cells = []
+    for distance_m in starts_m:
+        for angle_deg in angles_deg:
+            runs = [
+                run_episode(
+                    env,
+                    controller,
+                    max_steps,
+                    scene_index=scene,
+                    distance_m=distance_m,
+                    arc_deg=angle_deg,
+                )
+                for scene in scenes
+            ]
+            cells.append(
+                {
+                    "distance_m": distance_m,
+                    "angle_deg": angle_deg,
+                    "confidence": float(np.mean([r["confidence"] for r in runs])),
+                    "success_rate": float(np.mean([r["success"] for r in runs])),
+                    "recognizer_calls": float(np.mean([r["recognizer_calls"] for r in runs])),
+                }
+            )
+    return {
+        "episodes": len(cells) * len(scenes),
+        "max_steps": max_steps,
+        "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
+        "success_rate": float(np.mean([c["success_rate"] for c in cells])),
+        "cells": cells,
+    }

@@ -1,0 +1,77 @@
+"""``activeface train`` and ``activeface export``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any, bench_subparsers: Any) -> None:
+    train = subparsers.add_parser("train", help="PPO with the paper's network on a render cache")
+    train.add_argument("--setup", type=int, choices=[1, 2], required=True)
+    train.add_argument("--steps", type=int, required=True, help="total environment steps")
+    train.add_argument("--out", type=Path, required=True, help="run directory, e.g. runs/s1")
+    train.add_argument("--cache", type=Path, required=True, help="`sim cache build` output")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--envs", type=int, default=8, help="vectorised envs")
+    train.add_argument("--holdout", type=int, default=3, help="people never trained on (last N)")
+    train.add_argument("--episode-steps", dest="episode_steps", type=int, default=1000)
+    train.add_argument("--n-steps", dest="n_steps", type=int, default=256, help="PPO rollout")
+    train.add_argument("--batch-size", dest="batch_size", type=int, default=256)
+    train.add_argument("--epochs", type=int, default=4)
+    train.add_argument("--ent-coef", dest="ent_coef", type=float, default=0.01)
+    train.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=100_000)
+    train.add_argument("--torch-threads", dest="torch_threads", type=int, default=2)
+    train.add_argument("--resume", action="store_true", help="go on from the latest checkpoint")
+    train.set_defaults(run=run_train)
+
+    export = subparsers.add_parser("export", help="a trained run to ONNX (+ int8, model card)")
+    export.add_argument("run_dir", type=Path, metavar="RUN", help="a `train --out` directory")
+    export.add_argument("--out", type=Path, required=True, help="e.g. models/policy-setup1.onnx")
+    export.set_defaults(run=run_export)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from activeface.training.train import TrainOptions, train
+
+    options = TrainOptions(
+        setup=args.setup,
+        steps=args.steps,
+        out=args.out,
+        cache=args.cache,
+        seed=args.seed,
+        envs=args.envs,
+        holdout=args.holdout,
+        episode_steps=args.episode_steps,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        epochs=args.epochs,
+        ent_coef=args.ent_coef,
+        checkpoint_every=args.checkpoint_every,
+        torch_threads=args.torch_threads,
+        resume=args.resume,
+    )
+    summary = train(options)
+    evaluation = summary["evaluation_held_out"]
+    print(
+        json.dumps(
+            {
+                "run": str(args.out),
+                "steps": summary["steps"],
+                "wall_s": summary["wall_s"],
+                "held_out_mean_confidence": evaluation["mean_confidence"],
+                "held_out_success_rate": evaluation["success_rate"],
+            }
+        )
+    )
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from activeface.training.export import export_policy
+
+    card = export_policy(args.run_dir, args.out)
+    print(json.dumps({"model": str(args.out), "parity": card["parity"], "files": card["files"]}))
+    return 0
