@@ -45,6 +45,42 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     demo.add_argument("--json", dest="json_path", type=Path, default=None, help="write results")
     demo.set_defaults(run=run_demo)
 
+    _register_edge(subparsers)
+
+
+def _register_edge(subparsers: Any) -> None:
+    from activeface.zenoh_session import add_zenoh_flags
+
+    edge = subparsers.add_parser(
+        "edge", help="the edge process: Zenoh frames -> controller -> commands; recognise on stay"
+    )
+    edge.add_argument("--drone", help="drone id")
+    edge.add_argument("--controller", choices=["policy", "rule", "static"])
+    edge.add_argument("--policy", type=Path, help="exported policy .onnx (model card beside it)")
+    edge.add_argument("--setup", type=int, choices=[1, 2], help="rule/static controllers")
+    edge.add_argument("--server", dest="server_url", help="recognition service URL")
+    edge.add_argument("--target", help="identity the mission looks for (default: anyone)")
+    edge.add_argument("--target-confidence", dest="target_confidence", type=float)
+    edge.add_argument("--max-steps", dest="max_steps", type=int, help="commands per mission")
+    edge.add_argument("--missions", type=int, help="missions to fly (0: forever)")
+    edge.add_argument("--onnx-threads", dest="onnx_threads", type=int)
+    edge.add_argument("--onnx-provider", dest="onnx_providers", action="append", metavar="PROVIDER")
+    edge.add_argument("--metrics-port", dest="metrics_port", type=int, help="Prometheus port")
+    edge.add_argument("--summary", dest="summary_path", type=Path, help="JSON lines per mission")
+    add_zenoh_flags(edge)
+    edge.set_defaults(run=run_edge)
+
+
+def run_edge(args: argparse.Namespace) -> int:
+    import json
+
+    from activeface.client.edge import EdgeSettings, serve
+    from activeface.config import settings_from_args
+
+    summaries = serve(settings_from_args(EdgeSettings, args))
+    print(json.dumps({"missions": summaries}))
+    return 0
+
 
 def _client(args: argparse.Namespace) -> Any:
     from activeface.client.http import RecognitionClient

@@ -1,0 +1,172 @@
+"""Edge controllers: frame in, action out. The learned policy and the paper's two baselines.
+
+- :class:`PolicyController`: the exported ONNX policy (the paper's agent), greedy.
+- :class:`RuleController`: the paper's rule-based agent. A face detector runs on every frame
+  (the recognition service's ``/v1/detect``); without a face it searches (setup 2: arc moves;
+  setup 1: forward); with a face off-centre it arcs to centre it; otherwise it alternates
+  recognising (*stay*) and moving forward while the confidence rises, steps back once when it
+  falls, and then holds (stays) at the maximum.
+- :class:`StaticController`: always *stay*.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activeface.actions import Action, actions_for
+from activeface.frames import resize_frame
+
+
+@dataclass(frozen=True)
+class Decision:
+    action: Action
+    probs: list[float] = field(default_factory=list)
+    policy_ms: float = 0.0
+
+
+class Controller(Protocol):
+    name: str
+    setup: int
+
+    def decide(self, frame: NDArray[np.uint8]) -> Decision:
+        """The action for ``frame`` (H, W, 3) uint8, any size."""
+        ...
+
+    def recognised(self, confidence: float) -> None:
+        """Feedback after a *stay*: the confidence reached (0 when not recognised)."""
+        ...
+
+    def reset(self) -> None:
+        """A new mission starts."""
+        ...
+
+
+class OnnxPolicy:
+    """An exported policy (``.onnx`` + model card ``.json`` beside it) run by ONNX Runtime."""
+
+    def __init__(self, path: Path, threads: int = 1, providers: list[str] | None = None) -> None:
+        import onnxruntime
+
+        card_path = Path(path).with_suffix(".json")
+        if path.name.endswith(".int8.onnx"):
+            card_path = path.with_name(path.name.removesuffix(".int8.onnx") + ".json")
+        self.card: dict[str, Any] = json.loads(card_path.read_text())
+        height_px, width_px, _ = self.card["input"]["shape"]
+        self.input_size = (int(width_px), int(height_px))
+        self.setup = int(self.card["setup"])
+        self.actions = actions_for(self.setup)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self._session = onnxruntime.InferenceSession(
+            str(path), options, providers=providers or ["CPUExecutionProvider"]
+        )
+
+    def probs(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """Action probabilities (n_actions,) for a frame of any size."""
+        resized = resize_frame(frame, *self.input_size)
+        output: NDArray[np.float32] = self._session.run(["probs"], {"frame": resized})[0][0]
+        return output
+
+
+class PolicyController:
+    name = "policy"
+
+    def __init__(self, policy: OnnxPolicy) -> None:
+        self.policy = policy
+        self.setup = policy.setup
+
+    def decide(self, frame: NDArray[np.uint8]) -> Decision:
+        start = time.perf_counter()
+        probs = self.policy.probs(frame)
+        policy_ms = (time.perf_counter() - start) * 1000
+        action = self.policy.actions[int(np.argmax(probs))]
+        return Decision(action, [round(float(p), 6) for p in probs], policy_ms)
+
+    def recognised(self, confidence: float) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+
+class StaticController:
+    name = "static"
+
+    def __init__(self, setup: int = 2) -> None:
+        self.setup = setup
+
+    def decide(self, frame: NDArray[np.uint8]) -> Decision:
+        return Decision(Action.STAY)
+
+    def recognised(self, confidence: float) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+
+FaceBoxes = Callable[[NDArray[np.uint8]], list[tuple[int, int, int, int]]]
+"""A face detector: [x1, y1, x2, y2] boxes, largest first."""
+
+
+class RuleController:
+    """The paper's rule-based agent (see the module docstring)."""
+
+    name = "rule"
+    #: A face whose centre is more than this fraction of the width off-centre is re-centred.
+    CENTRE_TOLERANCE = 0.04
+
+    def __init__(self, detect: FaceBoxes, setup: int = 2) -> None:
+        self.setup = setup
+        self._detect = detect
+        self.reset()
+
+    def reset(self) -> None:
+        self._best = -1.0
+        self._holding = False
+        self._step_back = False
+        self._recognise_next = True
+
+    def decide(self, frame: NDArray[np.uint8]) -> Decision:
+        start = time.perf_counter()
+        action = self._choose(frame)
+        return Decision(action, [], (time.perf_counter() - start) * 1000)
+
+    def _choose(self, frame: NDArray[np.uint8]) -> Action:
+        if self._holding:
+            return Action.STAY
+        if self._step_back:
+            self._holding = True
+            return Action.BACKWARD
+        boxes = self._detect(frame)
+        if not boxes:
+            return Action.RIGHT if self.setup == 2 else Action.FORWARD
+        x1, _, x2, _ = boxes[0]
+        offset = ((x1 + x2) / 2 - frame.shape[1] / 2) / frame.shape[1]
+        if self.setup == 2 and abs(offset) > self.CENTRE_TOLERANCE:
+            # A face right of centre is seen from the person's left: move to the drone's left.
+            return Action.LEFT if offset > 0 else Action.RIGHT
+        if self._recognise_next:
+            self._recognise_next = False
+            return Action.STAY
+        self._recognise_next = True
+        return Action.FORWARD
+
+    def recognised(self, confidence: float) -> None:
+        if self._holding:
+            return
+        if confidence > self._best:
+            self._best = confidence
+            return
+        if self._best > 0:
+            # It fell after a forward step: step back to the best pose and hold there.
+            self._step_back = True

@@ -1,0 +1,396 @@
+"""``activeface edge``: Zenoh frames in, controller, commands out; recognition only on *stay*.
+
+Loop (one thread; Zenoh callbacks only fill the frame slot):
+
+1. take the latest frame (a frame arriving while the controller runs replaces the waiting one;
+   replaced frames are counted as dropped; malformed ones are counted and dropped);
+2. the controller picks an action; publish ``cmd`` with that frame's ``frame_id``;
+3. on *stay*: fetch ``camera/hires`` (falling back to the frame itself), ``POST /v1/identify``
+   through the typed client behind a circuit breaker, publish ``recognition``.
+   While the service is down the edge keeps commanding (a *stay* is then a hover without
+   recognition), reports the outage in the events and retries when the breaker half-opens;
+4. a mission ends when the target identity is recognised at ``target_confidence`` or after
+   ``max_steps`` commands; its JSON summary is logged and appended to ``summary_path``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from activeface import protocol
+from activeface.actions import Action
+from activeface.client.controllers import Controller
+from activeface.client.http import RecognitionClient, ServiceError, ServiceUnavailable
+from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
+from activeface.zenoh_session import ZenohSettings
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger(__name__)
+
+
+class EdgeSettings(BaseSettings, ZenohSettings):
+    """Settings of ``activeface edge``; every field is also ``ACTIVEFACE_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
+
+    drone: str = "sim0"
+    controller: Literal["policy", "rule", "static"] = "policy"
+    policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
+    setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
+    server_url: str = "http://127.0.0.1:8000"
+    onnx_threads: int = Field(default=1, ge=0)
+    onnx_providers: list[str] = Field(default_factory=list)
+    target: str | None = Field(default=None, description="Identity the mission looks for.")
+    target_confidence: float = Field(default=0.5, ge=0, le=1)
+    max_steps: int = Field(default=400, gt=0)
+    missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
+    frame_timeout_s: float = Field(default=10.0, gt=0)
+    hires_timeout_s: float = Field(default=1.0, gt=0)
+    http_timeout_s: float = Field(default=5.0, gt=0)
+    http_retries: int = Field(default=1, ge=0)
+    breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
+    breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
+    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
+    summary_path: Path | None = Field(default=None, description="JSON lines, one per mission.")
+
+
+class FrameSlot:
+    """Latest-frame mailbox between the Zenoh callback and the edge loop."""
+
+    def __init__(self) -> None:
+        self._condition = threading.Condition()
+        self._frame: tuple[NDArray[np.uint8], FrameInfo, float] | None = None
+        self.received = 0
+        self.dropped = 0
+        self.malformed = 0
+
+    def put_sample(self, payload: bytes, attachment: bytes | None) -> None:
+        arrived = time.perf_counter()
+        try:
+            image, info = protocol.decode_frame(payload, attachment)
+        except MessageError as error:
+            with self._condition:
+                self.malformed += 1
+            log.warning("dropped a malformed frame (%d so far): %s", self.malformed, error)
+            return
+        with self._condition:
+            self.received += 1
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = (image, info, arrived)
+            self._condition.notify()
+
+    def wake(self) -> None:
+        """Return a waiting :meth:`take` at once (used when stopping)."""
+        with self._condition:
+            self._condition.notify_all()
+
+    def take(self, timeout_s: float) -> tuple[NDArray[np.uint8], FrameInfo, float] | None:
+        """The waiting frame (image, info, arrival perf_counter), or None after ``timeout_s``."""
+        with self._condition:
+            if self._frame is None:
+                self._condition.wait(timeout_s)
+            frame, self._frame = self._frame, None
+            return frame
+
+
+class CircuitBreaker:
+    """Closed -> open after ``failures`` in a row; one trial call after ``reset_s``."""
+
+    def __init__(self, failures: int, reset_s: float) -> None:
+        self.failures = failures
+        self.reset_s = reset_s
+        self._count = 0
+        self._opened_at: float | None = None
+
+    @property
+    def open(self) -> bool:
+        return self._opened_at is not None
+
+    def allow(self) -> bool:
+        if self._opened_at is None:
+            return True
+        return time.monotonic() - self._opened_at >= self.reset_s  # half-open: one trial
+
+    def success(self) -> None:
+        self._count = 0
+        self._opened_at = None
+
+    def failure(self) -> None:
+        self._count += 1
+        if self._count >= self.failures:
+            self._opened_at = time.monotonic()
+
+
+@dataclass
+class MissionSummary:
+    mission: int
+    controller: str
+    steps: int = 0
+    recognizer_calls: int = 0
+    recognitions_skipped: int = 0
+    best_confidence: float = 0.0
+    identity: str | None = None
+    success: bool = False
+    frames_dropped: int = 0
+    frames_malformed: int = 0
+    service_outages: int = 0
+    wall_s: float = 0.0
+    frame_to_cmd_ms_p50: float | None = None
+    frame_to_cmd_ms_p99: float | None = None
+
+
+class _Metrics:
+    """Prometheus series of one edge process (its own registry)."""
+
+    def __init__(self) -> None:
+        from prometheus_client import CollectorRegistry, Counter, Histogram
+
+        self.registry = CollectorRegistry()
+        ms = (0.1, 0.25, 0.5, 1, 2, 3, 5, 10, 25, 50, 100, 250, 500, 1000, 2500)
+        self.frame_age = Histogram(
+            "activeface_edge_frame_age_ms", "Frame age on arrival (stamp to receipt)",
+            buckets=ms, registry=self.registry,
+        )  # fmt: skip
+        self.policy = Histogram(
+            "activeface_edge_policy_ms", "Controller latency", buckets=ms, registry=self.registry
+        )
+        self.frame_to_cmd = Histogram(
+            "activeface_edge_frame_to_cmd_ms", "Frame arrival to command published",
+            buckets=ms, registry=self.registry,
+        )  # fmt: skip
+        self.recognition = Histogram(
+            "activeface_edge_recognition_ms", "hires fetch + identify round trip",
+            buckets=ms, registry=self.registry,
+        )  # fmt: skip
+        self.frames = Counter(
+            "activeface_edge_frames", "Frames by outcome", ["outcome"], registry=self.registry
+        )
+        self.commands = Counter(
+            "activeface_edge_commands", "Commands by action", ["action"], registry=self.registry
+        )
+
+
+class EdgeNode:
+    """One drone's edge loop. :meth:`run` performs ``settings.missions`` missions."""
+
+    def __init__(
+        self, settings: EdgeSettings, controller: Controller, client: RecognitionClient
+    ) -> None:
+        self.settings = settings
+        self.controller = controller
+        self.client = client
+        self.slot = FrameSlot()
+        self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
+        self.metrics = _Metrics()
+        self._stopping = threading.Event()
+        self.summaries: list[MissionSummary] = []
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self.slot.wake()
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        attachment = sample.attachment.to_bytes() if sample.attachment else None
+        self.slot.put_sample(sample.payload.to_bytes(), attachment)
+
+    def run(self, session: zenoh.Session) -> list[MissionSummary]:
+        drone = self.settings.drone
+        subscriber = session.declare_subscriber(
+            protocol.key(drone, protocol.CAMERA_RGB), self._on_frame
+        )
+        cmd = session.declare_publisher(protocol.key(drone, protocol.CMD))
+        recognition = session.declare_publisher(protocol.key(drone, protocol.RECOGNITION))
+        mission = 0
+        while not self._stopping.is_set():
+            if self.settings.missions and mission >= self.settings.missions:
+                break
+            summary = self._mission(mission, session, cmd, recognition)
+            self.summaries.append(summary)
+            self._report(summary)
+            mission += 1
+        del subscriber
+        return self.summaries
+
+    def _mission(
+        self, index: int, session: zenoh.Session, cmd: zenoh.Publisher, events: zenoh.Publisher
+    ) -> MissionSummary:
+        summary = MissionSummary(index, self.controller.name)
+        self.controller.reset()
+        dropped0, malformed0 = self.slot.dropped, self.slot.malformed
+        latencies: list[float] = []
+        started = time.perf_counter()
+        while summary.steps < self.settings.max_steps and not self._stopping.is_set():
+            taken = self.slot.take(self.settings.frame_timeout_s)
+            if taken is None:
+                if self._stopping.is_set():
+                    break
+                log.warning("no frame for %.1f s from drone %s", self.settings.frame_timeout_s,
+                            self.settings.drone)  # fmt: skip
+                continue
+            frame, info, arrived = taken
+            self.metrics.frame_age.observe(max(0.0, (time.time_ns() - info.stamp_ns) / 1e6))
+            decision = self.controller.decide(frame)
+            command = Command(
+                frame_id=info.frame_id,
+                action=int(decision.action),
+                action_name=decision.action.label,
+                probs=decision.probs,
+                policy_ms=round(decision.policy_ms, 3),
+            )
+            cmd.put(command.to_json_bytes())
+            latency_ms = (time.perf_counter() - arrived) * 1000
+            latencies.append(latency_ms)
+            self.metrics.policy.observe(decision.policy_ms)
+            self.metrics.frame_to_cmd.observe(latency_ms)
+            self.metrics.commands.labels(decision.action.label).inc()
+            summary.steps += 1
+            if decision.action is not Action.STAY:
+                continue
+            event = self._recognise(session, frame, info, summary)
+            if event is None:
+                continue
+            events.put(event.to_json_bytes())
+            self.controller.recognised(event.confidence)
+            if event.confidence > summary.best_confidence:
+                summary.best_confidence = event.confidence
+                summary.identity = event.identity
+            if self._mission_done(event):
+                summary.success = True
+                break
+        summary.frames_dropped = self.slot.dropped - dropped0
+        summary.frames_malformed = self.slot.malformed - malformed0
+        summary.wall_s = round(time.perf_counter() - started, 3)
+        if latencies:
+            summary.frame_to_cmd_ms_p50 = round(float(np.percentile(latencies, 50)), 3)
+            summary.frame_to_cmd_ms_p99 = round(float(np.percentile(latencies, 99)), 3)
+        return summary
+
+    def _mission_done(self, event: RecognitionEvent) -> bool:
+        if event.identity is None or event.confidence < self.settings.target_confidence:
+            return False
+        return self.settings.target is None or event.identity == self.settings.target
+
+    def _hires(self, session: zenoh.Session, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        key = protocol.key(self.settings.drone, protocol.CAMERA_HIRES)
+        try:
+            for reply in session.get(key, timeout=self.settings.hires_timeout_s):
+                sample = reply.ok
+                if sample is None:
+                    continue
+                attachment = sample.attachment.to_bytes() if sample.attachment else None
+                image, _ = protocol.decode_frame(sample.payload.to_bytes(), attachment)
+                return image
+        except MessageError as error:
+            log.warning("bad hires reply, using the policy frame: %s", error)
+        return frame
+
+    def _recognise(
+        self,
+        session: zenoh.Session,
+        frame: NDArray[np.uint8],
+        info: FrameInfo,
+        summary: MissionSummary,
+    ) -> RecognitionEvent | None:
+        if not self.breaker.allow():
+            summary.recognitions_skipped += 1  # hover: the service is known to be down
+            return None
+        start = time.perf_counter()
+        image = self._hires(session, frame)
+        summary.recognizer_calls += 1
+        try:
+            response = self.client.identify(image)
+        except (ServiceUnavailable, ServiceError) as error:
+            was_open = self.breaker.open
+            self.breaker.failure()
+            if self.breaker.open and not was_open:
+                summary.service_outages += 1
+                log.warning("recognition service unavailable: %s", error)
+            return RecognitionEvent(
+                frame_id=info.frame_id, identity=None, distance=None, confidence=0.0,
+                latency_ms=round((time.perf_counter() - start) * 1000, 3), error=str(error),
+            )  # fmt: skip
+        if self.breaker.open:
+            log.info("recognition service is back")
+        self.breaker.success()
+        latency_ms = (time.perf_counter() - start) * 1000
+        self.metrics.recognition.observe(latency_ms)
+        face = response.faces[0] if response.faces else None
+        return RecognitionEvent(
+            frame_id=info.frame_id,
+            identity=face.identity if face else None,
+            distance=face.distance if face else None,
+            confidence=face.confidence if face else 0.0,
+            latency_ms=round(latency_ms, 3),
+            faces=len(response.faces),
+        )
+
+    def _report(self, summary: MissionSummary) -> None:
+        line = json.dumps(asdict(summary))
+        log.info("mission: %s", line)
+        if self.settings.summary_path is not None:
+            with self.settings.summary_path.open("a") as handle:
+                handle.write(line + "\n")
+
+
+def build_controller(settings: EdgeSettings, client: RecognitionClient) -> Controller:
+    from activeface.client.controllers import (
+        OnnxPolicy,
+        PolicyController,
+        RuleController,
+        StaticController,
+    )
+
+    if settings.controller == "policy":
+        if settings.policy is None:  # the setup then comes from the policy's model card
+            raise ValueError("--policy is required with --controller policy")
+        return PolicyController(
+            OnnxPolicy(settings.policy, settings.onnx_threads, settings.onnx_providers or None)
+        )
+    if settings.controller == "static":
+        return StaticController(settings.setup)
+
+    def detect(frame: NDArray[np.uint8]) -> list[tuple[int, int, int, int]]:
+        try:
+            return [face.box for face in client.detect(frame).faces]
+        except (ServiceUnavailable, ServiceError):
+            return []
+
+    return RuleController(detect, settings.setup)
+
+
+def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
+    """Run the edge until its missions are done or SIGINT/SIGTERM."""
+    import signal
+
+    from activeface.zenoh_session import open_session
+
+    client = RecognitionClient(
+        settings.server_url, timeout_s=settings.http_timeout_s, retries=settings.http_retries
+    )
+    node = EdgeNode(settings, build_controller(settings, client), client)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: node.stop())
+    if settings.metrics_port:
+        from prometheus_client import start_http_server
+
+        start_http_server(settings.metrics_port, registry=node.metrics.registry)
+    try:
+        with open_session(settings) as session:
+            summaries = node.run(session)
+    finally:
+        client.close()
+    return [asdict(s) for s in summaries]

@@ -1,0 +1,141 @@
+"""The edge process against real Zenoh sessions and a real recognition server process."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from activeface import protocol
+from activeface.client.controllers import StaticController
+from activeface.client.edge import EdgeNode, EdgeSettings
+from activeface.client.http import RecognitionClient
+from activeface.process import ServerProcess, free_port
+from activeface.protocol import Command, RecognitionEvent
+from activeface.samples import framed, load_photo, to_array
+from activeface.zenoh_session import ZenohSettings, open_session
+
+DRONE = "e1"
+
+
+@pytest.fixture()
+def hopper_server(tmp_path: Path, api_key: str) -> Iterator[ServerProcess]:
+    with ServerProcess(
+        tmp_path / "server",
+        port=free_port(),
+        extra_args=["--detector", "hog"],
+        env={"ACTIVEFACE_API_KEY": api_key},
+    ) as server:
+        with RecognitionClient(server.url, api_key=api_key) as client:
+            client.enroll("grace", [to_array(load_photo("grace_hopper"))])
+        yield server
+
+
+class _Drone:
+    """The test's stand-in for a drone: publishes frames, collects commands and recognitions."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.rgb = session.declare_publisher(protocol.key(DRONE, protocol.CAMERA_RGB))
+        self.commands: queue.Queue[Command] = queue.Queue()
+        self.events: queue.Queue[RecognitionEvent] = queue.Queue()
+        self._subscribers = [
+            session.declare_subscriber(
+                protocol.key(DRONE, protocol.CMD),
+                lambda s: self.commands.put(protocol.decode_json(Command, s.payload.to_bytes())),
+            ),
+            session.declare_subscriber(
+                protocol.key(DRONE, protocol.RECOGNITION),
+                lambda s: self.events.put(
+                    protocol.decode_json(RecognitionEvent, s.payload.to_bytes())
+                ),
+            ),
+        ]
+
+    def send(self, image: np.ndarray, frame_id: int) -> Command:
+        """Publish a frame until a command comes (the edge may still be subscribing)."""
+        payload, attachment = protocol.encode_frame(image, frame_id, 0)
+        for _ in range(30):
+            self.rgb.put(payload, attachment=attachment)
+            try:
+                return self.commands.get(timeout=1)
+            except queue.Empty:
+                continue
+        raise AssertionError(f"no command for frame {frame_id}")
+
+    def last_event(self) -> RecognitionEvent:
+        return self.events.get(timeout=30)
+
+
+@pytest.fixture()
+def edge_and_drone(hopper_server: ServerProcess) -> Iterator[tuple[EdgeNode, _Drone]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = EdgeSettings(
+        drone=DRONE, controller="static", target_confidence=1.0, max_steps=10_000,
+        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=0.3,
+        zenoh_connect=[endpoint],
+    )  # fmt: skip
+    client = RecognitionClient(hopper_server.url, timeout_s=5.0, retries=0)
+    node = EdgeNode(settings, StaticController(), client)
+    with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
+        drone = _Drone(drone_session)
+        with open_session(settings) as edge_session:
+            thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
+            thread.start()
+            yield node, drone
+            node.stop()
+            thread.join(timeout=30)
+    client.close()
+
+
+def _frame() -> np.ndarray:
+    return to_array(framed(load_photo("grace_hopper"), 400, 300))
+
+
+def test_a_frame_gets_a_command_for_its_frame_id_and_a_recognition(
+    edge_and_drone: tuple[EdgeNode, _Drone],
+) -> None:
+    _, drone = edge_and_drone
+    command = drone.send(_frame(), frame_id=41)
+    assert (command.frame_id, command.action, command.action_name) == (41, 0, "stay")
+    event = drone.last_event()
+    assert event.frame_id == 41 and event.identity == "grace" and event.confidence > 0.3
+
+
+def test_malformed_frames_are_counted_and_dropped(edge_and_drone: tuple[EdgeNode, _Drone]) -> None:
+    node, drone = edge_and_drone
+    assert drone.send(_frame(), frame_id=1).frame_id == 1  # the edge is subscribed now
+    drone.rgb.put(b"\x00" * 100, attachment=b'{"frame_id": 1, "width": 400, "height": 300, '
+                  b'"stamp_ns": 0}')  # fmt: skip
+    drone.rgb.put(b"\x00" * 12, attachment=b"not json")
+    drone.rgb.put(b"\x00" * 12)
+    assert drone.send(_frame(), frame_id=2).frame_id == 2
+    assert node.slot.malformed == 3
+
+
+def test_the_edge_survives_a_server_restart_and_recovers(
+    edge_and_drone: tuple[EdgeNode, _Drone], hopper_server: ServerProcess
+) -> None:
+    node, drone = edge_and_drone
+    assert drone.send(_frame(), 1).frame_id == 1
+    assert drone.last_event().identity == "grace"
+    hopper_server.stop()
+    for frame_id in range(2, 6):  # still commanding (hovering) while the service is down
+        assert drone.send(_frame(), frame_id).frame_id == frame_id
+    assert drone.last_event().error is not None
+    hopper_server.start()
+    for frame_id in range(6, 200):
+        drone.send(_frame(), frame_id)
+        try:
+            event = drone.events.get(timeout=2)
+        except queue.Empty:
+            continue
+        if event.identity == "grace":
+            break
+    else:
+        pytest.fail("the edge did not recover after the server came back")
+    assert not node.breaker.open
