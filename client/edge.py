@@ -151,6 +151,7 @@ class MissionSummary:
     wall_s: float = 0.0
     frame_to_cmd_ms_p50: float | None = None
     frame_to_cmd_ms_p99: float | None = None
+    controller_ms_mean: float | None = None
 
 
 class _Metrics:
@@ -232,6 +233,7 @@ class EdgeNode:
         self.controller.reset()
         dropped0, malformed0 = self.slot.dropped, self.slot.malformed
         latencies: list[float] = []
+        controller_ms: list[float] = []
         started = time.perf_counter()
         while summary.steps < self.settings.max_steps and not self._stopping.is_set():
             taken = self.slot.take(self.settings.frame_timeout_s)
@@ -254,6 +256,7 @@ class EdgeNode:
             cmd.put(command.to_json_bytes())
             latency_ms = (time.perf_counter() - arrived) * 1000
             latencies.append(latency_ms)
+            controller_ms.append(decision.policy_ms)
             self.metrics.policy.observe(decision.policy_ms)
             self.metrics.frame_to_cmd.observe(latency_ms)
             self.metrics.commands.labels(decision.action.label).inc()
@@ -277,6 +280,7 @@ class EdgeNode:
         if latencies:
             summary.frame_to_cmd_ms_p50 = round(float(np.percentile(latencies, 50)), 3)
             summary.frame_to_cmd_ms_p99 = round(float(np.percentile(latencies, 99)), 3)
+            summary.controller_ms_mean = round(float(np.mean(controller_ms)), 4)
         return summary
 
     def _mission_done(self, event: RecognitionEvent) -> bool:

@@ -6,7 +6,6 @@ The image is a 640x480 JPEG holding one real face (a shipped public-domain photo
 
 from __future__ import annotations
 
-import json
 import statistics
 import tempfile
 import time
@@ -16,7 +15,6 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from rich.console import Console
 from rich.progress import track
 
 from activeface.machine import describe_machine
@@ -93,12 +91,3 @@ def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
         "requests": options.requests,
         "machine": describe_machine(),
     }
-
-
-def print_report(report: dict[str, object], *, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(report))
-        return
-    console = Console()
-    for key, value in report.items():
-        console.print(f"[bold]{key}[/bold]: {value}")

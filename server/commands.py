@@ -106,7 +106,8 @@ def run_server(args: argparse.Namespace) -> int:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from activeface.server.bench import BenchOptions, print_report, run_server_benchmark
+    from activeface.reporting import print_report
+    from activeface.server.bench import BenchOptions, run_server_benchmark
 
     server_args: list[str] = []
     for dest, flag in _SERVER_FLAGS.items():
@@ -139,7 +140,7 @@ _SERVER_FLAGS = {
 
 
 def run_bench_recognizer(args: argparse.Namespace) -> int:
-    from activeface.server.bench import print_report
+    from activeface.reporting import print_report
     from activeface.server.bench_recognizer import run_recognizer_benchmark
 
     report = run_recognizer_benchmark(

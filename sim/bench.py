@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import statistics
 import tempfile
 import time
@@ -27,7 +26,7 @@ from activeface.sim.world import GridPose, Scene, World, WorldConfig
 CACHED_STEPS = 200_000
 
 
-def _bench_people(humans: Path | None) -> list[Path]:
+def bench_people(humans: Path | None) -> list[Path]:
     from activeface.sim.humans import build_people
     from activeface.sim.humans_check import people_dirs
 
@@ -51,7 +50,7 @@ def run_sim_benchmark(humans: Path | None, live_steps: int = 200) -> dict[str, A
     from activeface.sim.person_scene import Light
     from activeface.sim.render_cache import CacheSpec, build, person_digest
 
-    people = _bench_people(humans)
+    people = bench_people(humans)
     config = WorldConfig()
     with World(config) as world:
         world.set_scene(Scene(people[0], 0.0, Light()))
@@ -98,11 +97,3 @@ def run_sim_benchmark(humans: Path | None, live_steps: int = 200) -> dict[str, A
         "cached_vs_live": round(cached_rate / live_rate, 0),
         "machine": describe_machine(),
     }
-
-
-def print_report(report: dict[str, Any], as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(report))
-        return
-    for name, value in report.items():
-        print(f"{name}: {value}")

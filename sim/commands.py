@@ -197,7 +197,8 @@ def run_cache_info(args: argparse.Namespace) -> int:
 
 
 def run_bench_sim(args: argparse.Namespace) -> int:
-    from activeface.sim.bench import print_report, run_sim_benchmark
+    from activeface.reporting import print_report
+    from activeface.sim.bench import run_sim_benchmark
 
     print_report(run_sim_benchmark(args.humans, live_steps=args.steps), as_json=args.json)
     return 0

@@ -32,6 +32,18 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     export.add_argument("--out", type=Path, required=True, help="e.g. models/policy-setup1.onnx")
     export.set_defaults(run=run_export)
 
+    pipeline = bench_subparsers.add_parser(
+        "pipeline", help="sim (lockstep) + edge + server over Zenoh and HTTP, per controller"
+    )
+    pipeline.add_argument("--policy", type=Path, default=Path("models/policy-setup1.onnx"))
+    pipeline.add_argument("--humans", type=Path, help="people root (default: one built person)")
+    pipeline.add_argument(
+        "--distances-m", dest="distances_m", type=float, nargs="+", default=[2.0, 4.0]
+    )
+    pipeline.add_argument("--max-steps", dest="max_steps", type=int, default=60)
+    pipeline.add_argument("--json", action="store_true", help="print one JSON object")
+    pipeline.set_defaults(run=run_bench_pipeline)
+
 
 def run_train(args: argparse.Namespace) -> int:
     from activeface.training.train import TrainOptions, train
@@ -74,4 +86,13 @@ def run_export(args: argparse.Namespace) -> int:
 
     card = export_policy(args.run_dir, args.out)
     print(json.dumps({"model": str(args.out), "parity": card["parity"], "files": card["files"]}))
+    return 0
+
+
+def run_bench_pipeline(args: argparse.Namespace) -> int:
+    from activeface.reporting import print_report
+    from activeface.training.bench_pipeline import run_pipeline_benchmark
+
+    report = run_pipeline_benchmark(args.policy, args.humans, args.distances_m, args.max_steps)
+    print_report(report, as_json=args.json)
     return 0
