@@ -5,10 +5,17 @@ Importing this package registers ``activeface/ActiveFace-v0`` (live) and
 ``activeface/ActiveFaceCached-v0`` (from a render cache) with gymnasium.
 """
 
-import gymnasium
+import importlib.util
 
-if "activeface/ActiveFace-v0" not in gymnasium.registry:
-    gymnasium.register("activeface/ActiveFace-v0", entry_point="activeface.sim.env:ActiveFaceEnv")
-    gymnasium.register(
-        "activeface/ActiveFaceCached-v0", entry_point="activeface.sim.env:CachedActiveFaceEnv"
-    )
+# Server-only and edge installs import activeface.sim.commands for the CLI, without gymnasium.
+if importlib.util.find_spec("gymnasium") is not None:
+    import gymnasium
+
+    if "activeface/ActiveFace-v0" not in gymnasium.registry:
+        gymnasium.register(
+            "activeface/ActiveFace-v0", entry_point="activeface.sim.env:ActiveFaceEnv"
+        )
+        gymnasium.register(
+            "activeface/ActiveFaceCached-v0",
+            entry_point="activeface.sim.env:CachedActiveFaceEnv",
+        )
