@@ -19,6 +19,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -70,7 +71,8 @@ class EdgeSettings(BaseSettings, ZenohSettings):
 class FrameSlot:
     """Latest-frame mailbox between the Zenoh callback and the edge loop."""
 
-    def __init__(self) -> None:
+    def __init__(self, count: Callable[[str], None] = lambda outcome: None) -> None:
+        self._count = count  # outcome in {"received", "dropped", "malformed"}
         self._condition = threading.Condition()
         self._frame: tuple[NDArray[np.uint8], FrameInfo, float] | None = None
         self.received = 0
@@ -84,14 +86,17 @@ class FrameSlot:
         except MessageError as error:
             with self._condition:
                 self.malformed += 1
+            self._count("malformed")
             log.warning("dropped a malformed frame (%d so far): %s", self.malformed, error)
             return
         with self._condition:
             self.received += 1
             if self._frame is not None:
                 self.dropped += 1
+                self._count("dropped")
             self._frame = (image, info, arrived)
             self._condition.notify()
+        self._count("received")
 
     def wake(self) -> None:
         """Return a waiting :meth:`take` at once (used when stopping)."""
@@ -194,9 +199,9 @@ class EdgeNode:
         self.settings = settings
         self.controller = controller
         self.client = client
-        self.slot = FrameSlot()
-        self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
         self.metrics = _Metrics()
+        self.slot = FrameSlot(lambda outcome: self.metrics.frames.labels(outcome).inc())
+        self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
         self._stopping = threading.Event()
         self.summaries: list[MissionSummary] = []
 
