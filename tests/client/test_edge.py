@@ -139,3 +139,21 @@ def test_the_edge_survives_a_server_restart_and_recovers(
     else:
         pytest.fail("the edge did not recover after the server came back")
     assert not node.breaker.open
+
+
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"
+
+
+def test_the_shipped_policy_commands_frames_of_any_size() -> None:
+    from activeface.client.controllers import OnnxPolicy, PolicyController
+
+    policy = OnnxPolicy(SHIPPED_POLICY)
+    controller = PolicyController(policy)
+    for width_px, height_px in ((400, 300), (160, 120), (1024, 768)):
+        frame = to_array(framed(load_photo("grace_hopper"), width_px, height_px))
+        decision = controller.decide(frame)
+        assert len(decision.probs) == len(policy.actions) == 3
+        assert sum(decision.probs) == pytest.approx(1.0, abs=1e-4)
+        assert decision.action in policy.actions
+    int8 = OnnxPolicy(SHIPPED_POLICY.with_suffix(".int8.onnx"))
+    assert int8.input_size == policy.input_size

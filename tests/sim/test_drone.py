@@ -59,7 +59,10 @@ class _Edge:
 
 
 @pytest.fixture()
-def node_and_edge(people: list[Path]) -> Iterator[tuple[DroneNode, _Edge]]:
+def node_and_edge(
+    people: list[Path], request: pytest.FixtureRequest
+) -> Iterator[tuple[DroneNode, _Edge]]:
+    mode = getattr(request, "param", "lockstep")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = DroneSettings(
         drone=DRONE,
@@ -72,6 +75,8 @@ def node_and_edge(people: list[Path]) -> Iterator[tuple[DroneNode, _Edge]]:
         hires_width_px=320,
         hires_height_px=240,
         resend_s=0.2,
+        mode=mode,
+        fps=20.0,
         zenoh_listen=[endpoint],
     )
     node = DroneNode(settings, people[0])
@@ -128,3 +133,22 @@ def test_hires_queryable_returns_the_recognition_camera_frame(
     assert (info.width, info.height) == (320, 240)
     assert image.shape == (240, 320, 3)
     assert image.std() > 10  # a rendered scene, not a blank frame
+
+
+@pytest.mark.parametrize("node_and_edge", ["realtime"], indirect=True)
+def test_realtime_publishes_at_its_rate_and_applies_the_latest_command(
+    node_and_edge: tuple[DroneNode, _Edge],
+) -> None:
+    _, edge = node_and_edge
+    first = edge.next_state(3)  # frames come without any command
+    assert first.pose.radius_m == pytest.approx(2.0)
+    edge.send(0, 1)
+    edge.send(0, 2)
+    edge.send(0, 2)  # the latest command wins: one backward step, not forward
+    deadline = first.frame_id + 40
+    while True:
+        state = edge.states.get(timeout=20)
+        if state.actions_applied:
+            break
+        assert state.frame_id < deadline
+    assert state.pose.radius_m == pytest.approx(2.1)
