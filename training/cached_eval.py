@@ -22,11 +22,18 @@ Controller = Callable[[NDArray[np.uint8]], int]
 
 
 def run_episode(
-    env: CachedActiveFaceEnv | Any, controller: Controller, max_steps: int, **options: Any
+    env: CachedActiveFaceEnv | Any,
+    controller: Controller,
+    max_steps: int,
+    stop_confidence: float | None = None,
+    **options: Any,
 ) -> dict[str, Any]:
-    """One episode of ``controller`` in ``env`` (live or cached) from ``options``."""
-    frame, _ = env.reset(options=options)
+    """One episode of ``controller`` in ``env`` (live or cached) from ``options``; with
+    ``stop_confidence`` it ends at the first correct recognition at that confidence (as an
+    edge mission does), which saves the live recognizer's time."""
+    frame, info = env.reset(options=options)
     last_confidence = 0.0
+    step = 0
     first_correct: int | None = None
     calls = 0
     for step in range(1, max_steps + 1):
@@ -37,11 +44,14 @@ def run_episode(
             last_confidence = float(reward)
             if last_confidence > 0 and first_correct is None:
                 first_correct = step
+            if stop_confidence is not None and last_confidence >= stop_confidence > 0:
+                break
     return {
         "confidence": last_confidence,
         "success": last_confidence > 0,
         "steps_to_first_correct": first_correct,
         "recognizer_calls": calls,
+        "steps": step,
         "final_distance_m": info["distance_m"],
     }
 

@@ -32,6 +32,22 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     export.add_argument("--out", type=Path, required=True, help="e.g. models/policy-setup1.onnx")
     export.set_defaults(run=run_export)
 
+    evaluate = subparsers.add_parser("eval", help="evaluate policies")
+    eval_actions = evaluate.add_subparsers(dest="eval_action", required=True, metavar="ACTION")
+    live = eval_actions.add_parser("live", help="an exported policy in the live simulator")
+    live.add_argument("--policy", type=Path, required=True)
+    live.add_argument("--humans", type=Path, required=True, help="people never trained on")
+    live.add_argument("--people", type=int, default=4, help="people evaluated (all in gallery)")
+    live.add_argument(
+        "--distances-m", dest="distances_m", type=float, nargs="+",
+        default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 10.0, 15.0, 20.0],
+    )  # fmt: skip
+    live.add_argument("--angles-deg", dest="angles_deg", type=float, nargs="+", default=[0.0])
+    live.add_argument("--max-steps", dest="max_steps", type=int, default=400)
+    live.add_argument("--stop-confidence", dest="stop_confidence", type=float, default=0.3)
+    live.add_argument("--json", dest="json_path", type=Path, help="write the full result here")
+    live.set_defaults(run=run_eval_live)
+
     pipeline = bench_subparsers.add_parser(
         "pipeline", help="sim (lockstep) + edge + server over Zenoh and HTTP, per controller"
     )
@@ -95,4 +111,19 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
 
     report = run_pipeline_benchmark(args.policy, args.humans, args.distances_m, args.max_steps)
     print_report(report, as_json=args.json)
+    return 0
+
+
+def run_eval_live(args: argparse.Namespace) -> int:
+    from activeface.training.live_eval import evaluate_live
+
+    result = evaluate_live(
+        args.policy, args.humans, people=args.people, distances_m=args.distances_m,
+        angles_deg=args.angles_deg, max_steps=args.max_steps,
+        stop_confidence=args.stop_confidence,
+    )  # fmt: skip
+    if args.json_path is not None:
+        args.json_path.write_text(json.dumps(result, indent=1))
+    summary = {k: v for k, v in result.items() if k != "episodes"}
+    print(json.dumps(summary))
     return 0

@@ -99,7 +99,15 @@ def export_policy(run: Path, out: Path, frames_from: RenderCache | None = None) 
     level = root.level
     root.setLevel(logging.WARNING)  # the quantiser logs every tensor at INFO on the root logger
     try:
-        quantize_dynamic(str(out), str(int8), weight_type=QuantType.QInt8)
+        # The fully connected layers hold ~97% of the weights; the convolutions stay float,
+        # which keeps the int8 model's actions those of the float one (per-channel scales).
+        quantize_dynamic(
+            str(out),
+            str(int8),
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            op_types_to_quantize=["MatMul", "Gemm"],
+        )
     finally:
         root.setLevel(level)
 

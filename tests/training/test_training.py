@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -106,3 +107,29 @@ def test_export_matches_sb3_and_takes_the_contracts_uint8_frame(
     int8 = out.with_suffix(".int8.onnx")
     assert int8.stat().st_size < out.stat().st_size
     assert onnx_probs(int8, frames[:5]).shape == (5, 3)
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"
+
+
+def test_the_shipped_int8_policy_acts_as_the_float_one(people: list[Path]) -> None:
+    from activeface.client.controllers import OnnxPolicy
+    from activeface.sim.person_scene import random_light
+    from activeface.sim.world import GridPose, Scene, World
+
+    card = json.loads(SHIPPED.with_suffix(".json").read_text())
+    for name, entry in card["files"].items():
+        assert hashlib.sha256((SHIPPED.parent / name).read_bytes()).hexdigest() == entry["sha256"]
+        assert entry["bytes"] <= 10 * 1024 * 1024
+    assert card["parity"]["int8_same_action_1000_frames"] >= 0.99
+    fp32, int8 = OnnxPolicy(SHIPPED), OnnxPolicy(SHIPPED.with_suffix(".int8.onnx"))
+    rng = np.random.default_rng(0)
+    same = total = 0
+    with World() as world:  # people never trained on, in new lights and distances
+        for person in people:
+            for _ in range(70):
+                world.set_scene(Scene(person, 30.0, random_light(rng)))
+                frame = world.render_policy(GridPose(int(rng.integers(5, 201)), 0))
+                same += int(np.argmax(fp32.probs(frame)) == np.argmax(int8.probs(frame)))
+                total += 1
+    assert same / total >= 0.99
