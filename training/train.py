@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import re
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -119,6 +120,8 @@ def train(options: TrainOptions) -> dict[str, Any]:
             verbose=0,
         )
     remaining = max(0, options.steps - model.num_timesteps)
+    # SB3's progress bar is tqdm's rich bar, which warns that it is experimental.
+    warnings.filterwarnings("ignore", message="rich is experimental")
     model.learn(
         total_timesteps=remaining,
         callback=CheckpointCallback(
