@@ -22,6 +22,7 @@ from pathlib import Path
 
 import onnx
 
+from activeface.digests import sha256_file
 from activeface.server import model_files
 
 logger = logging.getLogger(__name__)
@@ -69,14 +70,6 @@ def _sources() -> list[ModelSource]:
             lambda data: build_detector_model(read_mmod(data)),
         ),
     ]
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def models_dir(cache_dir: Path) -> Path:

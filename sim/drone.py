@@ -163,6 +163,19 @@ class DroneNode:
             query.drop()  # type: ignore[no-untyped-call]  # finalise: the asker stops waiting
         self.counters.hires += 1
 
+    def _next_command(self, timeout_s: float) -> tuple[Command, Action] | None:
+        """Serve the inbox for up to ``timeout_s``: hires queries are answered here; returns a
+        valid command, or None (a query, a dropped command, a stop). Raises queue.Empty when
+        nothing arrived."""
+        kind, item = self._inbox.get(timeout=timeout_s)
+        if kind == "hires":
+            assert isinstance(item, zenoh.Query)
+            self._reply_hires(item)
+        elif kind == "cmd":
+            assert isinstance(item, bytes)
+            return self._decode(item)
+        return None
+
     def run(self, session: zenoh.Session) -> None:
         """Serve on ``session`` until :meth:`stop` (closing the session undeclares it all)."""
         drone = self.settings.drone
@@ -184,27 +197,21 @@ class DroneNode:
         waited_for_first = True
         while not self._stopping.is_set():
             try:
-                kind, item = self._inbox.get(timeout=self.settings.resend_s)
+                decoded = self._next_command(self.settings.resend_s)
             except queue.Empty:
                 if waited_for_first:
                     self._publish(rgb, state)  # nobody has answered yet: late subscribers
                 continue
-            if kind == "hires":
-                assert isinstance(item, zenoh.Query)
-                self._reply_hires(item)
-            elif kind == "cmd":
-                assert isinstance(item, bytes)
-                decoded = self._decode(item)
-                if decoded is None:
-                    continue
-                command, action = decoded
-                if command.frame_id != self._frame_id:
-                    self.counters.stale += 1
-                    continue
-                waited_for_first = False
-                self._apply(action)
-                self._frame_id += 1
-                self._publish(rgb, state)
+            if decoded is None:
+                continue
+            command, action = decoded
+            if command.frame_id != self._frame_id:
+                self.counters.stale += 1
+                continue
+            waited_for_first = False
+            self._apply(action)
+            self._frame_id += 1
+            self._publish(rgb, state)
 
     def _run_realtime(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> None:
         period_s = 1.0 / self.settings.fps
@@ -213,17 +220,11 @@ class DroneNode:
         while not self._stopping.is_set():
             timeout = max(0.0, next_frame - time.monotonic())
             try:
-                kind, item = self._inbox.get(timeout=timeout)
+                decoded = self._next_command(timeout)
             except queue.Empty:
-                kind, item = "tick", None
-            if kind == "hires":
-                assert isinstance(item, zenoh.Query)
-                self._reply_hires(item)
-            elif kind == "cmd":
-                assert isinstance(item, bytes)
-                decoded = self._decode(item)
-                if decoded is not None:
-                    latest = decoded[1]
+                decoded = None
+            if decoded is not None:
+                latest = decoded[1]
             if time.monotonic() >= next_frame:
                 if latest is not None:
                     self._apply(latest)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.digests import sha256_file
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.recognition import Recognition
@@ -35,14 +36,6 @@ from activeface.sim.world import GridPose, Scene, WorldConfig, eye_position_m, w
 
 MANIFEST = "manifest.json"
 VERSION = 1
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def person_digest(person_dir: Path) -> str:

@@ -70,33 +70,50 @@ def evaluate_on_cache(
     env = CachedActiveFaceEnv(cache, setup=setup, episode_steps=max_steps)
     if angles_deg is None:
         angles_deg = [0.0] if setup == 1 else [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
-    cells = []
-    for distance_m in starts_m:
-        for angle_deg in angles_deg:
-            runs = [
-                run_episode(
-                    env,
-                    controller,
-                    max_steps,
-                    scene_index=scene,
-                    distance_m=distance_m,
-                    arc_deg=angle_deg,
-                )
-                for scene in scenes
-            ]
-            cells.append(
-                {
-                    "distance_m": distance_m,
-                    "angle_deg": angle_deg,
-                    "confidence": float(np.mean([r["confidence"] for r in runs])),
-                    "success_rate": float(np.mean([r["success"] for r in runs])),
-                    "recognizer_calls": float(np.mean([r["recognizer_calls"] for r in runs])),
-                }
-            )
+    runs = [
+        {
+            "distance_m": distance_m,
+            "angle_deg": angle_deg,
+            **run_episode(
+                env,
+                controller,
+                max_steps,
+                scene_index=scene,
+                distance_m=distance_m,
+                arc_deg=angle_deg,
+            ),
+        }
+        for distance_m in starts_m
+        for angle_deg in angles_deg
+        for scene in scenes
+    ]
+    cells = summarise_cells(runs, starts_m, angles_deg)
     return {
-        "episodes": len(cells) * len(scenes),
+        "episodes": len(runs),
         "max_steps": max_steps,
         "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
         "success_rate": float(np.mean([c["success_rate"] for c in cells])),
         "cells": cells,
     }
+
+
+def summarise_cells(
+    runs: list[dict[str, Any]], distances_m: list[float], angles_deg: list[float]
+) -> list[dict[str, Any]]:
+    """Per (start distance, start angle) means of :func:`run_episode` results that carry their
+    ``distance_m`` and ``angle_deg``."""
+    cells = []
+    for distance_m in distances_m:
+        for angle_deg in angles_deg:
+            cell = [r for r in runs if (r["distance_m"], r["angle_deg"]) == (distance_m, angle_deg)]
+            cells.append(
+                {
+                    "distance_m": distance_m,
+                    "angle_deg": angle_deg,
+                    "confidence": float(np.mean([r["confidence"] for r in cell])),
+                    "success_rate": float(np.mean([r["success"] for r in cell])),
+                    "steps": float(np.mean([r["steps"] for r in cell])),
+                    "recognizer_calls": float(np.mean([r["recognizer_calls"] for r in cell])),
+                }
+            )
+    return cells

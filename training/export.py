@@ -13,7 +13,6 @@ quantisation) and ``<name>.json``, the model card.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import time
@@ -29,6 +28,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 from activeface.actions import actions_for
+from activeface.digests import sha256_file
 from activeface.sim.render_cache import RenderCache
 
 OPSET = 17
@@ -66,10 +66,6 @@ def onnx_probs(path: Path, frames: NDArray[np.uint8]) -> NDArray[np.float32]:
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     return np.concatenate([session.run(["probs"], {"frame": f})[0] for f in frames])
-
-
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def export_policy(run: Path, out: Path, frames_from: RenderCache | None = None) -> dict[str, Any]:

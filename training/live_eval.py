@@ -21,7 +21,7 @@ from activeface.sim.env import ActiveFaceEnv
 from activeface.sim.humans_check import people_dirs
 from activeface.sim.person_scene import Light
 from activeface.sim.world import Scene, WorldConfig
-from activeface.training.cached_eval import run_episode
+from activeface.training.cached_eval import run_episode, summarise_cells
 
 
 def evaluate_live(
@@ -54,22 +54,7 @@ def evaluate_live(
         )  # fmt: skip
         runs.append({"person": person, "distance_m": distance_m, "angle_deg": angle_deg, **result})
     env.close()
-    cells = []
-    for distance_m in distances_m:
-        for angle_deg in angles_deg:
-            cell = [
-                r for r in runs if r["distance_m"] == distance_m and r["angle_deg"] == angle_deg
-            ]
-            cells.append(
-                {
-                    "distance_m": distance_m,
-                    "angle_deg": angle_deg,
-                    "confidence": float(np.mean([r["confidence"] for r in cell])),
-                    "success_rate": float(np.mean([r["success"] for r in cell])),
-                    "steps": float(np.mean([r["steps"] for r in cell])),
-                    "recognizer_calls": float(np.mean([r["recognizer_calls"] for r in cell])),
-                }
-            )
+    cells = summarise_cells(runs, distances_m, angles_deg)
     return {
         "policy": str(policy_path),
         "humans": str(humans),

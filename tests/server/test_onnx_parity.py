@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw, ImageEnhance, ImageOps
 
+from activeface.digests import sha256_file
 from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 from activeface.samples import load_photo, to_array
 from activeface.server import model_files
 from activeface.server.dlib_format import DlibFormatError, read_mmod, read_resnet
-from activeface.server.model_cache import ensure_models, read_manifest, sha256_file
+from activeface.server.model_cache import ensure_models, read_manifest
 from activeface.server.onnx_runtime import MmodDetector
 from activeface.server.recognizer import (
     DlibBackend,
