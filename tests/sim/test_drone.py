@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import queue
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -42,17 +43,22 @@ class _Edge:
         self.states.put(protocol.decode_json(DroneState, sample.payload.to_bytes()))
 
     def next_state(self, frame_id: int) -> DroneState:
-        """The first state of ``frame_id`` (lockstep re-sends frame 0 until a command)."""
-        while True:
+        """The first state of ``frame_id`` or later (lockstep re-sends frame 0 until a command;
+        realtime may have passed ``frame_id`` before this session subscribed)."""
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
             state = self.states.get(timeout=20)
-            if state.frame_id == frame_id:
+            if state.frame_id >= frame_id:
                 return state
+        raise AssertionError(f"no state for frame {frame_id} or later within 30 s")
 
     def next_frame(self, frame_id: int) -> tuple[np.ndarray, protocol.FrameInfo]:
-        while True:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
             image, info = self.frames.get(timeout=20)
-            if info.frame_id == frame_id:
+            if info.frame_id >= frame_id:
                 return image, info
+        raise AssertionError(f"no frame {frame_id} or later within 30 s")
 
     def send(self, frame_id: int, action: int) -> None:
         self.cmd.put(Command(frame_id=frame_id, action=action, action_name="").to_json_bytes())
@@ -76,7 +82,7 @@ def node_and_edge(
         hires_height_px=240,
         resend_s=0.2,
         mode=mode,
-        fps=20.0,
+        fps=5.0,  # realtime: 200 ms frames, so a burst of commands lands within one
         zenoh_listen=[endpoint],
     )
     node = DroneNode(settings, people[0])
@@ -142,6 +148,7 @@ def test_realtime_publishes_at_its_rate_and_applies_the_latest_command(
     _, edge = node_and_edge
     first = edge.next_state(3)  # frames come without any command
     assert first.pose.radius_m == pytest.approx(2.0)
+    # Right after a frame: the burst below arrives well inside the next 200 ms period.
     edge.send(0, 1)
     edge.send(0, 2)
     edge.send(0, 2)  # the latest command wins: one backward step, not forward
