@@ -14,6 +14,10 @@ $(BIN)/python:
 	$(BIN)/pip install --quiet --upgrade pip
 
 # Dependencies are reinstalled only when pyproject.toml changes.
+$(VENV)/.deps-demo: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[server,sim,edge]'
+	touch $@
+
 $(VENV)/.deps-server: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[server]'
 	touch $@
@@ -22,11 +26,17 @@ $(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[server,sim,train,dev]'
 	touch $@
 
-demo: $(VENV)/.deps-server
+# The browser test drives Debian's Chromium and ChromeDriver, installed once (root or sudo).
+SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+/usr/bin/chromium /usr/bin/chromedriver:
+	$(SUDO) apt-get install -y -q chromium chromium-driver >/dev/null || \
+	  ($(SUDO) apt-get update -q >/dev/null && $(SUDO) apt-get install -y -q chromium chromium-driver >/dev/null)
+
+demo: $(VENV)/.deps-demo
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/activeface demo
 
-test: $(VENV)/.deps-dev
+test: $(VENV)/.deps-dev /usr/bin/chromium /usr/bin/chromedriver
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

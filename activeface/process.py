@@ -22,72 +22,58 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
-class ServerProcess:
-    """``activeface server`` in a child process on loopback; a context manager.
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGTERM it when its parent dies (even by
+    SIGKILL), so no child outlives the demo, a benchmark or a test run."""
+    if sys.platform.startswith("linux"):
+        import ctypes
 
-    On enter it waits for ``/readyz``; on exit it sends SIGTERM, then SIGKILL after a grace
-    period, so no child outlives its parent's ``with`` block.
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+
+
+class ChildProcess:
+    """``activeface <args>`` in a child process, output appended to ``log_path``.
+
+    :meth:`stop` sends SIGTERM, then SIGKILL after a grace period; as a context manager it always
+    stops on exit. The child also gets SIGTERM if this process dies first.
     """
 
     def __init__(
-        self,
-        data_dir: Path,
-        *,
-        port: int | None = None,
-        extra_args: Sequence[str] = (),
-        env: Mapping[str, str] | None = None,
-        ready_timeout_s: float = 120.0,
-        log_path: Path | None = None,
+        self, args: Sequence[str], log_path: Path, env: Mapping[str, str] | None = None
     ) -> None:
-        self.host = "127.0.0.1"
-        self.port = port or free_port(self.host)
-        self.data_dir = data_dir
-        self._args = [
-            # -P: never let the working directory's source folders shadow the installed package.
-            sys.executable, "-P", "-m", "activeface", "server",
-            "--host", self.host, "--port", str(self.port), "--data-dir", str(data_dir),
-            *extra_args,
-        ]  # fmt: skip
+        # -P: never let the working directory's source folders shadow the installed package.
+        self._args = [sys.executable, "-P", "-m", "activeface", *args]
         self._env = {**os.environ, **(env or {})}
-        self._ready_timeout_s = ready_timeout_s
-        self._log_path = log_path or data_dir / "server.log"
+        self.log_path = log_path
         self._process: subprocess.Popen[bytes] | None = None
 
     @property
-    def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
-
-    @property
     def pid(self) -> int:
-        assert self._process is not None, "the server is not running"
+        assert self._process is not None, "the process is not running"
         return self._process.pid
 
-    def start(self) -> ServerProcess:
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        log = self._log_path.open("ab")
-        self._process = subprocess.Popen(
-            self._args, env=self._env, stdout=log, stderr=subprocess.STDOUT
-        )
-        log.close()
-        self._wait_ready()
+    @property
+    def returncode(self) -> int | None:
+        """None while it runs (or before it started)."""
+        return None if self._process is None else self._process.poll()
+
+    def start(self) -> ChildProcess:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("ab") as log:
+            self._process = subprocess.Popen(
+                self._args,
+                env=self._env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                preexec_fn=_die_with_parent,
+            )
         return self
 
-    def _wait_ready(self) -> None:
-        deadline = time.monotonic() + self._ready_timeout_s
-        assert self._process is not None
-        while time.monotonic() < deadline:
-            if self._process.poll() is not None:
-                raise RuntimeError(
-                    f"the server exited with {self._process.returncode}; see {self._log_path}"
-                )
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise TimeoutError(f"the server was not ready within {self._ready_timeout_s} s")
+    def wait(self, timeout_s: float | None = None) -> int:
+        """The exit status; raises subprocess.TimeoutExpired after ``timeout_s``."""
+        assert self._process is not None, "the process was not started"
+        return self._process.wait(timeout=timeout_s)
 
     def kill(self) -> None:
         """SIGKILL, as a crash would: no shutdown handlers run."""
@@ -104,7 +90,7 @@ class ServerProcess:
         except subprocess.TimeoutExpired:
             self.kill()
 
-    def __enter__(self) -> ServerProcess:
+    def __enter__(self) -> ChildProcess:
         return self.start()
 
     def __exit__(
@@ -114,3 +100,54 @@ class ServerProcess:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
+
+
+class ServerProcess(ChildProcess):
+    """``activeface server`` in a child process on loopback; :meth:`start` waits for ``/readyz``."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        port: int | None = None,
+        extra_args: Sequence[str] = (),
+        env: Mapping[str, str] | None = None,
+        ready_timeout_s: float = 120.0,
+        log_path: Path | None = None,
+    ) -> None:
+        self.host = "127.0.0.1"
+        self.port = port or free_port(self.host)
+        self.data_dir = data_dir
+        args = [
+            "server", "--host", self.host, "--port", str(self.port), "--data-dir", str(data_dir),
+            *extra_args,
+        ]  # fmt: skip
+        super().__init__(args, log_path or data_dir / "server.log", env)
+        self._ready_timeout_s = ready_timeout_s
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def start(self) -> ServerProcess:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        super().start()
+        self._wait_ready()
+        return self
+
+    def _wait_ready(self) -> None:
+        deadline = time.monotonic() + self._ready_timeout_s
+        while time.monotonic() < deadline:
+            if self.returncode is not None:
+                raise RuntimeError(f"the server exited with {self.returncode}; see {self.log_path}")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise TimeoutError(f"the server was not ready within {self._ready_timeout_s} s")
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()

@@ -37,6 +37,7 @@ CAMERA_HIRES = "camera/hires"
 CMD = "cmd"
 RECOGNITION = "recognition"
 STATE = "state"
+SIM_RESET = "sim/reset"
 
 
 class MessageError(ValueError):
@@ -91,6 +92,23 @@ class DroneState(_Message):
     person_yaw_deg: float
     actions_applied: int
     actions_rejected: int = Field(description="Unknown or malformed commands dropped so far.")
+
+
+class SimReset(_Message):
+    """A query on the simulator's ``sim/reset`` queryable: start a new episode.
+
+    Simulation only (evaluation and demos), like ``state``; a real drone has no such key. The reply
+    is the :class:`DroneState` of the first frame of the new episode.
+    """
+
+    person: int | None = Field(
+        default=None, ge=0, description="Index under the node's people root; None: keep."
+    )
+    distance_m: float = Field(gt=0, le=1000, description="Start distance, snapped to the grid.")
+    arc_deg: float = Field(default=0.0, ge=-3600, le=3600, description="Start angle; 0: frontal.")
+    seed: int | None = Field(
+        default=None, ge=0, description="Person heading and light; None: heading 0, default light."
+    )
 
 
 class RecognitionEvent(_Message):

@@ -39,10 +39,25 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     identify.set_defaults(run=run_identify)
 
     demo = subparsers.add_parser(
-        "demo", help="start a server, enroll a person, identify them and a stranger"
+        "demo",
+        help="server + simulated drone + edge over Zenoh: fly missions, print a table",
     )
-    demo.add_argument("--detector", choices=["mmod", "hog"], default="mmod")
-    demo.add_argument("--json", dest="json_path", type=Path, default=None, help="write results")
+    demo.add_argument("--episodes", type=int, help="missions to fly (3)")
+    demo.add_argument("--humans", type=int, help="people generated and enrolled (4)")
+    demo.add_argument("--humans-seed", dest="humans_seed", type=int, help="people seed (21)")
+    demo.add_argument("--people-dir", dest="people_dir", type=Path, help="existing people root")
+    demo.add_argument("--setup", type=int, choices=[1, 2], help="1: distance only (default)")
+    demo.add_argument("--controller", choices=["policy", "rule", "static"])
+    demo.add_argument("--policy", type=Path, help="default: models/policy-setup<N>.onnx")
+    demo.add_argument("--min-distance-m", dest="min_distance_m", type=float)
+    demo.add_argument("--max-distance-m", dest="max_distance_m", type=float)
+    demo.add_argument("--max-steps", dest="max_steps", type=int, help="commands per mission")
+    demo.add_argument("--target-confidence", dest="target_confidence", type=float)
+    demo.add_argument("--fps", type=float, help="the sim's frame rate (10)")
+    demo.add_argument("--seed", type=int, help="missions: who and from where (0)")
+    demo.add_argument("--port", type=int, help="server port (default: a free one)")
+    demo.add_argument("--log-dir", dest="log_dir", type=Path, help="keep the child logs here")
+    demo.add_argument("--json", dest="json_path", type=Path, help="write the results")
     demo.set_defaults(run=run_demo)
 
     _register_edge(subparsers)
@@ -67,6 +82,11 @@ def _register_edge(subparsers: Any) -> None:
     edge.add_argument("--onnx-provider", dest="onnx_providers", action="append", metavar="PROVIDER")
     edge.add_argument("--metrics-port", dest="metrics_port", type=int, help="Prometheus port")
     edge.add_argument("--summary", dest="summary_path", type=Path, help="JSON lines per mission")
+    edge.add_argument(
+        "--dashboard", action="store_const", const=True, default=None,
+        help="feed the server's /dashboard (needs the gallery key)",
+    )  # fmt: skip
+    edge.add_argument("--api-key-file", dest="api_key_file", type=Path, help="gallery key file")
     add_zenoh_flags(edge)
     edge.set_defaults(run=run_edge)
 
@@ -77,7 +97,11 @@ def run_edge(args: argparse.Namespace) -> int:
     from activeface.client.edge import EdgeSettings, serve
     from activeface.config import settings_from_args
 
-    summaries = serve(settings_from_args(EdgeSettings, args))
+    try:
+        summaries = serve(settings_from_args(EdgeSettings, args))
+    except ValueError as error:  # a setting that cannot work (no policy, no key, …)
+        print(f"activeface edge: {error}", file=sys.stderr)
+        return 2
     print(json.dumps({"missions": summaries}))
     return 0
 
@@ -130,6 +154,12 @@ def run_identify(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from activeface.client.demo import run
+    from activeface.client.demo import DemoError, DemoSettings, run
+    from activeface.client.http import ServiceError, ServiceUnavailable
+    from activeface.config import settings_from_args
 
-    return run(detector=args.detector, json_path=args.json_path)
+    try:
+        return run(settings_from_args(DemoSettings, args))
+    except (DemoError, ServiceError, ServiceUnavailable) as error:
+        print(f"activeface demo: {error}", file=sys.stderr)
+        return 1

@@ -1,82 +1,321 @@
-"""The demo of what works end to end so far: the recognition service over real HTTP.
+"""``activeface demo``: the whole system on one machine, over the paths a deployment uses.
 
-It starts ``activeface server`` on loopback with a temporary SQLite gallery, enrolls Grace Hopper
-from one photo, then identifies (1) a different image of her (re-framed, mirrored, tilted, relit)
-and (2) a stranger (Eileen Collins), and prints what the service answered.
+1. people: ``activeface humans build`` (kept in the cache dir by seed and count) and each
+   person's gallery image (``humans gallery``: frontal, 1 m);
+2. the recognition server (``--people simulated``, SQLite gallery in a temporary data dir),
+   enrolled with those images over HTTP;
+3. the simulated drone (``activeface sim``, realtime mode) on a loopback Zenoh endpoint;
+4. per mission: a random person and start pose set through the sim's ``sim/reset`` query, then
+   one ``activeface edge`` process flies the mission with the shipped policy, looking for that
+   person, and feeds the server's live dashboard;
+5. a table and, with ``--json``, the results; every child process is stopped at the end, on
+   Ctrl-C or on SIGTERM (and gets SIGTERM from Linux should the demo itself be killed).
+
+Every process is a real ``activeface`` command; the demo talks to them only through Zenoh and
+HTTP, as a user's own tooling would.
 """
 
 from __future__ import annotations
 
 import json
 import secrets
+import shutil
+import signal
 import tempfile
+import time
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import FrameType
+from typing import Literal
 
+import numpy as np
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
 from rich.console import Console
 from rich.table import Table
 
+from activeface import protocol
 from activeface.client.http import RecognitionClient
-from activeface.process import ServerProcess
-from activeface.samples import load_photo, to_jpeg, variant
+from activeface.paths import default_cache_dir
+from activeface.people import people_dirs
+from activeface.process import ChildProcess, ServerProcess, free_port
+from activeface.protocol import DroneState, SimReset
+from activeface.zenoh_session import ZenohSettings, open_session
+
+DRONE = "demo"
 
 
-def run(detector: str = "mmod", json_path: Path | None = None) -> int:
-    console = Console()
-    api_key = secrets.token_urlsafe(16)
-    queries = {
-        "grace_hopper (another image)": (
-            "grace_hopper",
-            to_jpeg(variant(load_photo("grace_hopper"))),
-        ),
-        "eileen_collins (not enrolled)": (None, to_jpeg(load_photo("eileen_collins"))),
-    }
-    rows: list[dict[str, object]] = []
-    with tempfile.TemporaryDirectory(prefix="activeface-demo-") as data_dir:
-        with console.status("starting the recognition server (loading dlib models)…"):
-            server = ServerProcess(
-                Path(data_dir),
-                extra_args=["--detector", detector],
-                env={"ACTIVEFACE_API_KEY": api_key},
-            ).start()
-        try:
-            with RecognitionClient(server.url, api_key=api_key, timeout_s=120.0) as client:
-                ready = client.ready()
-                with console.status("enrolling grace_hopper from one photo…"):
-                    identity = client.enroll("grace_hopper", [to_jpeg(load_photo("grace_hopper"))])
-                console.print(f"enrolled [bold]{identity.name}[/bold] (id {identity.id})")
-                for label, (expected, image) in queries.items():
-                    with console.status(f"identifying {label}…"):
-                        result = client.identify(image)
-                    face = result.faces[0] if result.faces else None
-                    rows.append(
-                        {
-                            "query": label,
-                            "expected": expected,
-                            "identity": face.identity if face else None,
-                            "distance": face.distance if face else None,
-                            "confidence": face.confidence if face else 0.0,
-                            "total_ms": result.timing_ms.total,
-                            "correct": (face.identity if face else None) == expected,
-                        }
-                    )
-        finally:
-            server.stop()
-    table = Table(
-        title=f"activeface recognition service ({ready.backend} backend, {ready.detector} detector)"
+class DemoSettings(BaseSettings):
+    """Settings of ``activeface demo``; fields are also ``ACTIVEFACE_DEMO_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_DEMO_", extra="ignore")
+
+    episodes: int = Field(default=3, gt=0, description="Missions to fly.")
+    humans: int = Field(default=4, ge=1, le=50, description="People generated and enrolled.")
+    humans_seed: int = Field(default=21, ge=0, description="Not a seed the policies trained on.")
+    people_dir: Path | None = Field(default=None, description="An existing `humans build` root.")
+    setup: Literal[1, 2] = 1
+    controller: Literal["policy", "rule", "static"] = "policy"
+    policy: Path | None = Field(default=None, description="Default: models/policy-setup<N>.onnx.")
+    min_distance_m: float = Field(default=1.5, gt=0)
+    max_distance_m: float = Field(
+        default=5.0, gt=0, description="Within the shipped setup-1 policy's measured range."
     )
-    for column in ("query", "recognised as", "distance", "confidence", "server ms", "correct"):
-        table.add_column(column)
-    for row in rows:
-        distance = row["distance"]
-        table.add_row(
-            str(row["query"]),
-            str(row["identity"]),
-            f"{distance:.3f}" if isinstance(distance, float) else "-",
-            f"{row['confidence']:.3f}",
-            f"{row['total_ms']:.0f}",
-            "yes" if row["correct"] else "NO",
+    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
+    target_confidence: float = Field(default=0.3, ge=0, le=1, description="Ends a mission.")
+    fps: float = Field(default=10.0, gt=0, description="The sim's realtime frame rate.")
+    seed: int = Field(default=0, description="Who, from where, heading and light per mission.")
+    port: int = Field(default=0, ge=0, le=65535, description="Server port; 0: a free one.")
+    json_path: Path | None = None
+    log_dir: Path | None = Field(default=None, description="Child logs; default: a temp dir.")
+
+
+@dataclass
+class Mission:
+    person: str
+    recognized_as: str | None
+    confidence: float
+    steps: int
+    recognizer_calls: int
+    start_distance_m: float
+    start_arc_deg: float
+    correct: bool
+    wall_s: float
+    frame_to_cmd_ms_p50: float | None
+    recognition_ms_p50: float | None
+
+
+class DemoError(RuntimeError):
+    """The demo could not set itself up (a child failed to start, no policy, …)."""
+
+
+def _people(settings: DemoSettings, logs: Path, console: Console) -> list[Path]:
+    """The people folders, each with its ``gallery.png``; built once per seed and count."""
+    root = settings.people_dir
+    if root is None:
+        name = f"people-seed{settings.humans_seed}-n{settings.humans}"
+        root = default_cache_dir() / "demo" / name
+        if not root.is_dir():
+            building = root.with_name(name + ".partial")
+            shutil.rmtree(building, ignore_errors=True)
+            with console.status(f"generating {settings.humans} people ({name})…"):
+                _run_to_end(
+                    ["humans", "build", "--count", str(settings.humans),
+                     "--seed", str(settings.humans_seed), "--out", str(building)],
+                    logs / "humans-build.log", timeout_s=1800,
+                )  # fmt: skip
+            building.rename(root)
+    people = people_dirs(root)[: settings.humans]
+    if not people:
+        raise DemoError(f"no people under {root}")
+    if not all((p / "gallery.png").is_file() for p in people):
+        with console.status("rendering the gallery images…"):
+            _run_to_end(["humans", "gallery", str(root)], logs / "humans-gallery.log", 600)
+    return people
+
+
+def _run_to_end(
+    args: list[str], log_path: Path, timeout_s: float, env: dict[str, str] | None = None
+) -> None:
+    with ChildProcess(args, log_path, env) as child:
+        status = child.wait(timeout_s)
+    if status != 0:
+        raise DemoError(f"`activeface {' '.join(args)}` failed ({status}); see {log_path}")
+
+
+def _reset(session: object, request: SimReset, timeout_s: float = 60.0) -> DroneState:
+    """Ask the sim for a new episode; retried until its queryable answers (it may be starting)."""
+    import zenoh
+
+    assert isinstance(session, zenoh.Session)
+    deadline = time.monotonic() + timeout_s
+    key = protocol.key(DRONE, protocol.SIM_RESET)
+    while time.monotonic() < deadline:
+        for reply in session.get(key, payload=request.to_json_bytes(), timeout=10.0):
+            if reply.ok is not None:
+                return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
+            raise DemoError(f"the sim refused the reset: {reply.err}")
+        time.sleep(0.5)
+    raise DemoError(f"the sim did not answer a reset within {timeout_s} s")
+
+
+def _telemetry_p50(server_url: str, series: str) -> float | None:
+    """The p50 of a dashboard series (all points of this run: the server started with it)."""
+    import httpx
+
+    snapshot = httpx.get(f"{server_url}/v1/telemetry", timeout=10.0).json()
+    values = snapshot["series"].get(series, {}).get("value", [])
+    return round(float(np.percentile(values, 50)), 3) if values else None
+
+
+def run(settings: DemoSettings) -> int:
+    console = Console(width=None if Console().is_terminal else 120)
+    policy = settings.policy or Path(f"models/policy-setup{settings.setup}.onnx")
+    if settings.controller == "policy" and not policy.is_file():
+        raise DemoError(
+            f"no policy at {policy} (setup {settings.setup}): pass --policy, or --controller rule"
         )
+    if settings.min_distance_m > settings.max_distance_m:
+        raise DemoError("--min-distance-m is larger than --max-distance-m")
+    interrupted = False
+
+    def on_sigterm(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt  # unwinds the ExitStack below: every child is stopped
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    missions: list[Mission] = []
+    api_key = secrets.token_urlsafe(24)
+    child_env = {"ACTIVEFACE_API_KEY": api_key}
+    try:
+        with ExitStack() as stack:
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-demo-")))
+            logs = settings.log_dir or tmp / "logs"
+            logs.mkdir(parents=True, exist_ok=True)
+            people = _people(settings, logs, console)
+            with console.status("starting the recognition server (loading the models)…"):
+                server = stack.enter_context(
+                    ServerProcess(
+                        tmp / "data",
+                        port=settings.port or None,
+                        extra_args=["--people", "simulated"],
+                        env=child_env,
+                        log_path=logs / "server.log",
+                    )
+                )
+            client = stack.enter_context(
+                RecognitionClient(server.url, api_key=api_key, timeout_s=120.0)
+            )
+            with console.status(f"enrolling {len(people)} people…"):
+                for person in people:
+                    client.enroll(person.name, [person / "gallery.png"])
+            console.print(f"dashboard: [bold]{server.url}/dashboard[/bold]")
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            people_root = people[0].parent
+            sim_args = [
+                "sim", "--drone", DRONE, "--human", str(people_root), "--mode", "realtime",
+                "--fps", str(settings.fps), "--setup", str(settings.setup),
+                "--zenoh-listen", endpoint,
+            ]  # fmt: skip
+            stack.enter_context(ChildProcess(sim_args, logs / "sim.log", child_env))
+            session = stack.enter_context(open_session(ZenohSettings(zenoh_connect=[endpoint])))
+            rng = np.random.default_rng(settings.seed)
+            for index in range(settings.episodes):
+                person_index = int(rng.integers(len(people)))
+                distance_m = float(rng.uniform(settings.min_distance_m, settings.max_distance_m))
+                arc_deg = 0.0 if settings.setup == 1 else float(rng.uniform(0, 360))
+                with console.status(f"mission {index + 1}/{settings.episodes}: starting the sim…"):
+                    state = _reset(
+                        session,
+                        SimReset(
+                            person=person_index,
+                            distance_m=distance_m,
+                            arc_deg=arc_deg,
+                            seed=int(rng.integers(1 << 31)),
+                        ),
+                    )
+                name = state.person
+                label = (
+                    f"mission {index + 1}/{settings.episodes}: looking for {name} from "
+                    f"{state.pose.radius_m:.1f} m, {state.pose.arc_deg:.0f} deg…"
+                )
+                with console.status(label):
+                    missions.append(
+                        _fly(settings, policy, server.url, endpoint, name, state, logs, child_env)
+                    )
+                mission = missions[-1]
+                mark = "[green]ok[/green]" if mission.correct else "[red]MISSED[/red]"
+                console.print(
+                    f"{mark} mission {index + 1}: {name} -> {mission.recognized_as} "
+                    f"({mission.confidence:.2f}) in {mission.steps} steps, {mission.wall_s:.1f} s"
+                )
+            latency = {
+                "frame_to_cmd_ms_p50": _telemetry_p50(server.url, "frame_to_cmd_ms"),
+                "recognition_ms_p50": _telemetry_p50(server.url, "recognition_ms"),
+            }
+            dashboard_url = f"{server.url}/dashboard"
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if interrupted:
+        console.print("[yellow]interrupted: every child process was stopped[/yellow]")
+        return 130
+    _print_table(console, missions, latency, dashboard_url)
+    if settings.json_path is not None:
+        report = {
+            "missions": [asdict(m) for m in missions],
+            "latency": latency,
+            "dashboard": dashboard_url,
+            "setup": settings.setup,
+            "controller": settings.controller,
+        }
+        settings.json_path.write_text(json.dumps(report, indent=2))
+    return 0 if all(m.correct for m in missions) else 1
+
+
+def _fly(
+    settings: DemoSettings,
+    policy: Path,
+    server_url: str,
+    endpoint: str,
+    person: str,
+    start: DroneState,
+    logs: Path,
+    env: dict[str, str],
+) -> Mission:
+    """One mission: an edge process looking for ``person`` until found or out of steps."""
+    summary_path = logs / f"mission-{start.frame_id}.jsonl"
+    args = [
+        "edge", "--drone", DRONE, "--server", server_url, "--controller", settings.controller,
+        "--setup", str(settings.setup), "--target", person,
+        "--target-confidence", str(settings.target_confidence),
+        "--max-steps", str(settings.max_steps), "--missions", "1",
+        "--summary", str(summary_path), "--dashboard", "--zenoh-connect", endpoint,
+    ]  # fmt: skip
+    if settings.controller == "policy":
+        args += ["--policy", str(policy)]
+    # Generous: a rule-based mission recognises on many frames at ~0.3-2 s each.
+    _run_to_end(args, logs / "edge.log", 60 + settings.max_steps * 3.0, env)
+    summary = json.loads(summary_path.read_text().splitlines()[-1])
+    return Mission(
+        person=person,
+        recognized_as=summary["identity"],
+        confidence=summary["best_confidence"],
+        steps=summary["steps"],
+        recognizer_calls=summary["recognizer_calls"],
+        start_distance_m=start.pose.radius_m,
+        start_arc_deg=start.pose.arc_deg,
+        correct=summary["identity"] == person,
+        wall_s=summary["wall_s"],
+        frame_to_cmd_ms_p50=summary["frame_to_cmd_ms_p50"],
+        recognition_ms_p50=summary["recognition_ms_p50"],
+    )
+
+
+def _print_table(
+    console: Console,
+    missions: list[Mission],
+    latency: dict[str, float | None],
+    dashboard_url: str,
+) -> None:
+    table = Table(title="activeface demo: missions")
+    headers = ("person", "recognised as", "conf.", "steps", "recog. calls", "frame→cmd p50 ms",
+               "recog. p50 ms", "correct")  # fmt: skip
+    for column in headers:
+        table.add_column(column, no_wrap=True)
+
+    def ms(value: float | None) -> str:
+        return "-" if value is None else f"{value:.1f}"
+
+    for m in missions:
+        table.add_row(
+            m.person, str(m.recognized_as), f"{m.confidence:.3f}", str(m.steps),
+            str(m.recognizer_calls), ms(m.frame_to_cmd_ms_p50), ms(m.recognition_ms_p50),
+            "yes" if m.correct else "NO",
+        )  # fmt: skip
     console.print(table)
-    if json_path is not None:
-        json_path.write_text(json.dumps(rows, indent=2))
-    return 0 if all(row["correct"] for row in rows) else 1
+    console.print(
+        f"frame → command p50 {ms(latency['frame_to_cmd_ms_p50'])} ms · recognition round trip "
+        f"p50 {ms(latency['recognition_ms_p50'])} ms · dashboard was at {dashboard_url}"
+    )

@@ -9,7 +9,9 @@ Loop (one thread; Zenoh callbacks only fill the frame slot):
    through the typed client behind a circuit breaker, publish ``recognition``.
    While the service is down the edge keeps commanding (a *stay* is then a hover without
    recognition), reports the outage in the events and retries when the breaker half-opens;
-4. a mission ends when the target identity is recognised at ``target_confidence`` or after
+4. with ``dashboard`` on, commands, recognitions and the latest frame go to the server's live
+   dashboard from a background thread (:mod:`activeface.client.telemetry`);
+5. a mission ends when the target identity is recognised at ``target_confidence`` or after
    ``max_steps`` commands; its JSON summary is logged and appended to ``summary_path``.
 """
 
@@ -20,6 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -27,12 +30,14 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from activeface import protocol
 from activeface.actions import Action
 from activeface.client.controllers import Controller
 from activeface.client.http import RecognitionClient, ServiceError, ServiceUnavailable
+from activeface.client.settings import ApiKeySettings
+from activeface.client.telemetry import TelemetryPoster
 from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
 from activeface.zenoh_session import ZenohSettings
 
@@ -42,7 +47,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-class EdgeSettings(BaseSettings, ZenohSettings):
+class EdgeSettings(ApiKeySettings, ZenohSettings):
     """Settings of ``activeface edge``; every field is also ``ACTIVEFACE_<FIELD>``."""
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
@@ -66,6 +71,9 @@ class EdgeSettings(BaseSettings, ZenohSettings):
     breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
     metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
     summary_path: Path | None = Field(default=None, description="JSON lines, one per mission.")
+    dashboard: bool = Field(
+        default=False, description="Feed the server's /dashboard (needs the gallery key)."
+    )
 
 
 class FrameSlot:
@@ -157,6 +165,7 @@ class MissionSummary:
     frame_to_cmd_ms_p50: float | None = None
     frame_to_cmd_ms_p99: float | None = None
     controller_ms_mean: float | None = None
+    recognition_ms_p50: float | None = None
 
 
 class _Metrics:
@@ -194,11 +203,16 @@ class EdgeNode:
     """One drone's edge loop. :meth:`run` performs ``settings.missions`` missions."""
 
     def __init__(
-        self, settings: EdgeSettings, controller: Controller, client: RecognitionClient
+        self,
+        settings: EdgeSettings,
+        controller: Controller,
+        client: RecognitionClient,
+        telemetry: TelemetryPoster | None = None,
     ) -> None:
         self.settings = settings
         self.controller = controller
         self.client = client
+        self.telemetry = telemetry
         self.metrics = _Metrics()
         self.slot = FrameSlot(lambda outcome: self.metrics.frames.labels(outcome).inc())
         self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
@@ -239,6 +253,7 @@ class EdgeNode:
         dropped0, malformed0 = self.slot.dropped, self.slot.malformed
         latencies: list[float] = []
         controller_ms: list[float] = []
+        recognition_ms: list[float] = []
         started = time.perf_counter()
         while summary.steps < self.settings.max_steps and not self._stopping.is_set():
             taken = self.slot.take(self.settings.frame_timeout_s)
@@ -265,6 +280,10 @@ class EdgeNode:
             self.metrics.policy.observe(decision.policy_ms)
             self.metrics.frame_to_cmd.observe(latency_ms)
             self.metrics.commands.labels(decision.action.label).inc()
+            if self.telemetry is not None:
+                self.telemetry.command(
+                    info.frame_id, decision.action.label, decision.policy_ms, latency_ms, frame
+                )
             summary.steps += 1
             if decision.action is not Action.STAY:
                 continue
@@ -272,6 +291,10 @@ class EdgeNode:
             if event is None:
                 continue
             events.put(event.to_json_bytes())
+            if self.telemetry is not None:
+                self.telemetry.recognition(event)
+            if event.error is None:
+                recognition_ms.append(event.latency_ms)
             self.controller.recognised(event.confidence)
             if event.confidence > summary.best_confidence:
                 summary.best_confidence = event.confidence
@@ -286,6 +309,8 @@ class EdgeNode:
             summary.frame_to_cmd_ms_p50 = round(float(np.percentile(latencies, 50)), 3)
             summary.frame_to_cmd_ms_p99 = round(float(np.percentile(latencies, 99)), 3)
             summary.controller_ms_mean = round(float(np.mean(controller_ms)), 4)
+        if recognition_ms:
+            summary.recognition_ms_p50 = round(float(np.percentile(recognition_ms, 50)), 3)
         return summary
 
     def _mission_done(self, event: RecognitionEvent) -> bool:
@@ -390,16 +415,25 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
     client = RecognitionClient(
         settings.server_url, timeout_s=settings.http_timeout_s, retries=settings.http_retries
     )
-    node = EdgeNode(settings, build_controller(settings, client), client)
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: node.stop())
-    if settings.metrics_port:
-        from prometheus_client import start_http_server
+    with ExitStack() as stack:
+        stack.callback(client.close)
+        telemetry = None
+        if settings.dashboard:
+            api_key = settings.resolve_api_key()
+            if api_key is None:
+                raise ValueError("--dashboard needs the gallery key: ACTIVEFACE_API_KEY or a file")
+            # Its own client, no retries: a slow dashboard must never delay identify calls.
+            feed = stack.enter_context(
+                RecognitionClient(settings.server_url, api_key=api_key, timeout_s=2.0, retries=0)
+            )
+            telemetry = stack.enter_context(TelemetryPoster(feed, settings.drone))
+        node = EdgeNode(settings, build_controller(settings, client), client, telemetry)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: node.stop())
+        if settings.metrics_port:
+            from prometheus_client import start_http_server
 
-        start_http_server(settings.metrics_port, registry=node.metrics.registry)
-    try:
+            start_http_server(settings.metrics_port, registry=node.metrics.registry)
         with open_session(settings) as session:
             summaries = node.run(session)
-    finally:
-        client.close()
     return [asdict(s) for s in summaries]

@@ -25,6 +25,7 @@ from activeface.server.schemas import (
     IdentifyResponse,
     Identity,
     ReadyResponse,
+    TelemetryBatch,
 )
 
 _RETRY_STATUSES = {429, 502, 503, 504}
@@ -201,6 +202,16 @@ class RecognitionClient:
     def ready(self) -> ReadyResponse:
         response = self._request("GET", "/readyz", idempotent=True)
         return ReadyResponse.model_validate_json(response.content)
+
+    def post_telemetry(self, batch: TelemetryBatch) -> None:
+        """Report an edge's latest numbers to the dashboard (needs the gallery key)."""
+        self._request(
+            "POST",
+            "/v1/telemetry",
+            idempotent=True,  # a repeated batch only repeats points on a chart
+            content=batch.model_dump_json(exclude_none=True),
+            headers={"Content-Type": "application/json"},
+        )
 
     def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> ReadyResponse:
         """Poll ``/readyz`` until the models are loaded; raise ServiceUnavailable after timeout."""

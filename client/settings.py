@@ -10,16 +10,16 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from activeface.paths import default_data_dir
 
 
-class ClientSettings(BaseSettings):
+class ApiKeySettings(BaseSettings):
+    """Where a client finds the service's gallery key (also needed to post telemetry)."""
+
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    server_url: str = "http://127.0.0.1:8000"
     api_key: SecretStr | None = None
     api_key_file: Path | None = Field(
         default=None,
         description="File holding the gallery key; default: the local server's data_dir/api_key.",
     )
-    timeout_s: float = Field(default=30.0, gt=0)
 
     def resolve_api_key(self) -> str | None:
         """The key from ACTIVEFACE_API_KEY, else from the key file (a local server's by default)."""
@@ -29,3 +29,10 @@ class ClientSettings(BaseSettings):
         if path.is_file():
             return path.read_text().strip() or None
         return None
+
+
+class ClientSettings(ApiKeySettings):
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
+
+    server_url: str = "http://127.0.0.1:8000"
+    timeout_s: float = Field(default=30.0, gt=0)

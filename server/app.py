@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from activeface import __version__
 from activeface.server import schemas
+from activeface.server.dashboard import TelemetryHub, dashboard_router
 from activeface.server.errors import ApiError, NotReady, UndecodableImage
 from activeface.server.gallery import Gallery
 from activeface.server.imaging import SUPPORTED_TYPES, check_declared_type
@@ -184,6 +185,9 @@ def create_app(
     def require_key(request: Request) -> None:
         check_api_key(request.headers.get("x-api-key"), api_key)
 
+    telemetry = TelemetryHub()
+    app.include_router(dashboard_router(telemetry, require_key))
+
     @app.get("/healthz", response_model=schemas.HealthResponse, tags=["ops"])
     async def healthz() -> schemas.HealthResponse:
         return schemas.HealthResponse(status="ok")
@@ -213,7 +217,9 @@ def create_app(
     async def identify(request: Request) -> schemas.IdentifyResponse:
         svc = service()
         data = await _read_image_body(request)
-        return await run_in_threadpool(svc.identify, data)
+        result = await run_in_threadpool(svc.identify, data)
+        telemetry.add_server_stages(result.timing_ms.model_dump())
+        return result
 
     @app.post(
         "/v1/detect",

@@ -107,3 +107,61 @@ class ReadyResponse(BaseModel):
     detector: str
     backend: str
     identities: int
+
+
+_DRONE_ID = r"^[A-Za-z0-9_.-]{1,64}$"
+
+
+class TelemetryCommand(BaseModel):
+    """One command the edge sent: what the policy chose for a frame and how long it took."""
+
+    stamp_s: float = Field(ge=0, description="When the command left, s since the Unix epoch.")
+    frame_id: int = Field(ge=0)
+    action: str = Field(max_length=32)
+    policy_ms: float = Field(ge=0, le=1e6, description="Controller time for the frame.")
+    frame_to_cmd_ms: float = Field(ge=0, le=1e6, description="Frame arrival to command sent.")
+
+
+class TelemetryRecognition(BaseModel):
+    """One recognition the edge asked for (on a *stay*)."""
+
+    stamp_s: float = Field(ge=0)
+    frame_id: int = Field(ge=0)
+    identity: str | None = Field(default=None, max_length=200)
+    confidence: float = Field(ge=0, le=1)
+    round_trip_ms: float = Field(ge=0, le=1e7, description="Hires query + HTTP identify.")
+    error: str | None = Field(default=None, max_length=500)
+
+
+class TelemetryBatch(BaseModel):
+    """What an edge process posts to ``/v1/telemetry`` every half second or so."""
+
+    drone: str = Field(pattern=_DRONE_ID)
+    commands: list[TelemetryCommand] = Field(default_factory=list, max_length=5000)
+    recognitions: list[TelemetryRecognition] = Field(default_factory=list, max_length=500)
+    frame_jpeg_b64: str | None = Field(
+        default=None,
+        max_length=2_000_000,
+        description="The latest policy-camera frame, base64 JPEG (shown on the dashboard).",
+    )
+    frame_id: int | None = Field(default=None, ge=0, description="The id of that frame.")
+
+
+class TelemetrySeries(BaseModel):
+    """A series of the dashboard: parallel lists of times (s since the epoch) and values."""
+
+    stamp_s: list[float]
+    value: list[float]
+
+
+class TelemetrySnapshot(BaseModel):
+    """Everything the dashboard shows, newer than the ``after`` sequence number asked for."""
+
+    seq: int = Field(description="Pass as `after` to get only what is newer.")
+    series: dict[str, TelemetrySeries] = Field(
+        description="policy_ms, frame_to_cmd_ms, recognition_ms and server_<stage>_ms series."
+    )
+    drones: dict[str, int] = Field(description="Commands received per drone.")
+    last_action: str | None
+    last_recognition: TelemetryRecognition | None
+    frame_seq: int | None = Field(description="Changes when a new camera frame is available.")

@@ -27,8 +27,8 @@ CACHED_STEPS = 200_000
 
 
 def bench_people(humans: Path | None) -> list[Path]:
+    from activeface.people import people_dirs
     from activeface.sim.humans import build_people
-    from activeface.sim.humans_check import people_dirs
 
     if humans is not None:
         return people_dirs(humans)

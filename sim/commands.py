@@ -37,6 +37,13 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
             parser.add_argument("--out", type=Path, required=True, help="PNG to write")
         parser.set_defaults(run=run_check if name == "check" else run_preview)
 
+    gallery = actions.add_parser(
+        "gallery", help="write each person's gallery image (frontal, 1 m) as <person>/gallery.png"
+    )
+    gallery.add_argument("dir", type=Path, help="a `humans build` output root")
+    gallery.add_argument("--size", type=_size, default=(1024, 768), help="WIDTHxHEIGHT")
+    gallery.set_defaults(run=run_gallery_images)
+
     _register_sim(subparsers)
     bench = bench_subparsers.add_parser("sim", help="renderer, live env and cached env speed")
     bench.add_argument("--humans", type=Path, help="people root (default: one built person)")
@@ -118,7 +125,7 @@ def run_drone(args: argparse.Namespace) -> int:
 
 def cache_spec(args: argparse.Namespace) -> Any:
     """The :class:`CacheSpec` of ``sim cache build`` arguments."""
-    from activeface.sim.humans_check import people_dirs
+    from activeface.people import people_dirs
     from activeface.sim.render_cache import CacheSpec, person_digest, plan_scenes
     from activeface.sim.world import WorldConfig
 
@@ -212,9 +219,22 @@ def run_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_gallery_images(args: argparse.Namespace) -> int:
+    from activeface.people import people_dirs
+    from activeface.sim.recognition import write_gallery_images
+    from activeface.sim.world import WorldConfig
+
+    width, height = args.size
+    config = WorldConfig(hires_width_px=width, hires_height_px=height)
+    paths = write_gallery_images(people_dirs(args.dir), config)
+    print(json.dumps({"gallery": [{"name": p.parent.name, "image": str(p)} for p in paths]}))
+    return 0
+
+
 def _report(args: argparse.Namespace) -> Any:
+    from activeface.people import people_dirs
     from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
-    from activeface.sim.humans_check import check_people, people_dirs
+    from activeface.sim.humans_check import check_people
 
     dirs = people_dirs(args.dir)
     cutoff = args.cutoff_distance or SIMULATED_CUTOFF_DISTANCE

@@ -2,7 +2,9 @@
 
 It publishes policy-camera frames on ``camera/rgb``, answers ``camera/hires`` queries with the
 recognition camera's frame at the current pose, applies actions from ``cmd`` and publishes the
-ground-truth pose on ``state`` after every frame (see :mod:`activeface.protocol`).
+ground-truth pose on ``state`` after every frame (see :mod:`activeface.protocol`). A
+``sim/reset`` query starts a new episode (person, start pose, heading and light) without a restart:
+evaluation harnesses and the demo use it.
 
 Modes: ``lockstep`` publishes the next frame only after a command for the current frame arrives
 (commands for other frames are dropped as stale), so runs are deterministic; until the first
@@ -15,10 +17,12 @@ Malformed commands and unknown actions are counted (``actions_rejected``) and ig
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -30,7 +34,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface import protocol
 from activeface.actions import Action, actions_for
-from activeface.protocol import Command, DroneState, MessageError
+from activeface.protocol import Command, DroneState, MessageError, SimReset
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, World, WorldConfig, apply_action
 from activeface.zenoh_session import ZenohSettings, open_session
@@ -69,13 +73,19 @@ class _Counters:
     rejected: int = 0
     stale: int = 0
     hires: int = 0
+    resets: int = 0
+    resets_rejected: int = 0
 
 
 class DroneNode:
     """The simulated drone; :meth:`run` serves until :meth:`stop` (or a signal) is called."""
 
-    def __init__(self, settings: DroneSettings, person_dir: Path) -> None:
+    def __init__(
+        self, settings: DroneSettings, person_dir: Path, people: Sequence[Path] = ()
+    ) -> None:
+        """``people``: the folders a ``sim/reset`` may switch to by index (empty: keep one)."""
         self.settings = settings
+        self.people = list(people)
         self.actions = actions_for(settings.setup)
         config = WorldConfig(
             policy_width_px=settings.policy_width_px,
@@ -89,19 +99,28 @@ class DroneNode:
         self.world = World(config)
         self.world.set_scene(Scene(person_dir, float(rng.uniform(0, 360)), light))
         if settings.arc_deg is not None:
-            arc = round(settings.arc_deg / config.arc_step_deg)
+            arc_deg = settings.arc_deg
         elif settings.setup == 1:
-            arc = 0
+            arc_deg = 0.0
         else:
-            arc = int(rng.integers(config.arc_positions))
-        radius = round(settings.distance_m / RADIUS_STEP_M)
-        radius = min(max(radius, config.min_radius_steps), config.max_radius_steps)
-        self.grid = GridPose(radius, arc % config.arc_positions)
+            arc_deg = float(rng.integers(config.arc_positions)) * config.arc_step_deg
+        self.grid = self._grid_pose(settings.distance_m, arc_deg)
         self.counters = _Counters()
         self._inbox: queue.Queue[tuple[str, object]] = queue.Queue()
         self._stopping = threading.Event()
         self._frame_id = 0
+        self._awaiting_first_command = True
+        self._pending_action: Action | None = None  # realtime: the latest command since a frame
         self._frame = self.world.render_policy(self.grid)
+
+    def _grid_pose(self, distance_m: float, arc_deg: float) -> GridPose:
+        """The grid pose nearest to ``distance_m``/``arc_deg``, within the radius limits; setup 1
+        flies in front of the person only."""
+        config = self.world.config
+        radius = round(distance_m / RADIUS_STEP_M)
+        radius = min(max(radius, config.min_radius_steps), config.max_radius_steps)
+        arc = 0 if self.settings.setup == 1 else round(arc_deg / config.arc_step_deg)
+        return GridPose(radius, arc % config.arc_positions)
 
     # -- Zenoh callbacks (other threads): only queue ----------------------------------------
 
@@ -110,6 +129,9 @@ class DroneNode:
 
     def _on_hires(self, query: zenoh.Query) -> None:
         self._inbox.put(("hires", query))
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        self._inbox.put(("reset", query))
 
     def stop(self) -> None:
         self._stopping.set()
@@ -139,7 +161,7 @@ class DroneNode:
             self.grid = moved
             self._frame = self.world.render_policy(moved)
 
-    def _publish(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> None:
+    def _publish(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> DroneState:
         payload, attachment = protocol.encode_frame(self._frame, self._frame_id, time.time_ns())
         rgb.put(payload, attachment=attachment)
         scene = self.world.scene
@@ -153,6 +175,7 @@ class DroneNode:
         )
         state.put(message.to_json_bytes())
         self.counters.frames += 1
+        return message
 
     def _reply_hires(self, query: zenoh.Query) -> None:
         image = self.world.render_hires(self.grid)
@@ -163,14 +186,58 @@ class DroneNode:
             query.drop()  # type: ignore[no-untyped-call]  # finalise: the asker stops waiting
         self.counters.hires += 1
 
-    def _next_command(self, timeout_s: float) -> tuple[Command, Action] | None:
-        """Serve the inbox for up to ``timeout_s``: hires queries are answered here; returns a
-        valid command, or None (a query, a dropped command, a stop). Raises queue.Empty when
-        nothing arrived."""
+    def _reset(self, query: zenoh.Query, rgb: zenoh.Publisher, state: zenoh.Publisher) -> None:
+        """Start the episode the query asks for, publish its first frame, reply with its state."""
+        try:
+            request = protocol.decode_json(
+                SimReset, query.payload.to_bytes() if query.payload else None
+            )
+            person_dir = self.world.scene.person_dir
+            if request.person is not None:
+                if request.person >= len(self.people):
+                    raise MessageError(
+                        f"person {request.person}: this node has {len(self.people)} people"
+                    )
+                person_dir = self.people[request.person]
+        except MessageError as error:
+            self.counters.resets_rejected += 1
+            log.warning("rejected a reset: %s", error)
+            try:
+                query.reply_err(json.dumps({"error": str(error)}).encode())
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+            return
+        if request.seed is None:
+            yaw_deg, light = 0.0, Light()
+        else:
+            rng = np.random.default_rng(request.seed)
+            yaw_deg, light = float(rng.uniform(0, 360)), random_light(rng)
+        self.world.set_scene(Scene(person_dir, yaw_deg, light))
+        self.grid = self._grid_pose(request.distance_m, request.arc_deg)
+        self._frame = self.world.render_policy(self.grid)
+        self._frame_id += 1
+        self._awaiting_first_command = True
+        self._pending_action = None  # a command for the previous episode
+        self.counters.resets += 1
+        message = self._publish(rgb, state)
+        try:
+            query.reply(query.key_expr, message.to_json_bytes())
+        finally:
+            query.drop()  # type: ignore[no-untyped-call]
+
+    def _next_command(
+        self, timeout_s: float, rgb: zenoh.Publisher, state: zenoh.Publisher
+    ) -> tuple[Command, Action] | None:
+        """Serve the inbox for up to ``timeout_s``: hires and reset queries are answered here;
+        returns a valid command, or None (a query, a dropped command, a stop). Raises
+        queue.Empty when nothing arrived."""
         kind, item = self._inbox.get(timeout=timeout_s)
         if kind == "hires":
             assert isinstance(item, zenoh.Query)
             self._reply_hires(item)
+        elif kind == "reset":
+            assert isinstance(item, zenoh.Query)
+            self._reset(item, rgb, state)
         elif kind == "cmd":
             assert isinstance(item, bytes)
             return self._decode(item)
@@ -185,21 +252,21 @@ class DroneNode:
         queryable = session.declare_queryable(
             protocol.key(drone, protocol.CAMERA_HIRES), self._on_hires
         )
+        reset = session.declare_queryable(protocol.key(drone, protocol.SIM_RESET), self._on_reset)
         log.info("drone %s up (%s, setup %d)", drone, self.settings.mode, self.settings.setup)
         if self.settings.mode == "lockstep":
             self._run_lockstep(rgb, state)
         else:
             self._run_realtime(rgb, state)
-        del subscriber, queryable
+        del subscriber, queryable, reset
 
     def _run_lockstep(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> None:
         self._publish(rgb, state)
-        waited_for_first = True
         while not self._stopping.is_set():
             try:
-                decoded = self._next_command(self.settings.resend_s)
+                decoded = self._next_command(self.settings.resend_s, rgb, state)
             except queue.Empty:
-                if waited_for_first:
+                if self._awaiting_first_command:
                     self._publish(rgb, state)  # nobody has answered yet: late subscribers
                 continue
             if decoded is None:
@@ -208,7 +275,7 @@ class DroneNode:
             if command.frame_id != self._frame_id:
                 self.counters.stale += 1
                 continue
-            waited_for_first = False
+            self._awaiting_first_command = False
             self._apply(action)
             self._frame_id += 1
             self._publish(rgb, state)
@@ -216,19 +283,18 @@ class DroneNode:
     def _run_realtime(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> None:
         period_s = 1.0 / self.settings.fps
         next_frame = time.monotonic()
-        latest: Action | None = None
         while not self._stopping.is_set():
             timeout = max(0.0, next_frame - time.monotonic())
             try:
-                decoded = self._next_command(timeout)
+                decoded = self._next_command(timeout, rgb, state)
             except queue.Empty:
                 decoded = None
             if decoded is not None:
-                latest = decoded[1]
+                self._pending_action = decoded[1]
             if time.monotonic() >= next_frame:
-                if latest is not None:
-                    self._apply(latest)
-                    latest = None
+                if self._pending_action is not None:
+                    self._apply(self._pending_action)
+                    self._pending_action = None
                 self._frame_id += 1
                 self._publish(rgb, state)
                 next_frame += period_s
@@ -241,7 +307,7 @@ class DroneNode:
 
 def resolve_person(settings: DroneSettings) -> Path:
     """The person folder: ``human`` itself, or the ``person``-th one under it."""
-    from activeface.sim.humans_check import people_dirs
+    from activeface.people import people_dirs
 
     if settings.human is None:
         raise ValueError("--human is required: a person folder or a `humans build` output root")
@@ -257,7 +323,11 @@ def serve(settings: DroneSettings) -> None:
     """Run a node until SIGINT/SIGTERM."""
     import signal
 
-    node = DroneNode(settings, resolve_person(settings))
+    from activeface.people import people_dirs
+
+    root = settings.human
+    people = people_dirs(root) if root is not None and not (root / "identity.json").exists() else []
+    node = DroneNode(settings, resolve_person(settings), people)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: node.stop())
     try:

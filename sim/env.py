@@ -182,7 +182,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         cutoff_distance: float = SIMULATED_CUTOFF_DISTANCE,
         render_mode: str | None = None,
     ) -> None:
-        from activeface.sim.humans_check import people_dirs
+        from activeface.people import people_dirs
         from activeface.sim.recognition import (
             SimulatedRecognizer,
             gallery_embeddings,

@@ -61,14 +61,6 @@ class CheckReport:
         return data
 
 
-def people_dirs(root: Path) -> list[Path]:
-    """The exported people under ``root`` (folders holding an identity.json), sorted."""
-    found = sorted(card.parent for card in root.rglob("identity.json"))
-    if not found:
-        raise FileNotFoundError(f"no people (identity.json files) under {root}")
-    return found
-
-
 def _largest_embedding(
     recognizer: Recognizer, image: NDArray[np.uint8]
 ) -> NDArray[np.float32] | None:

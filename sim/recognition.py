@@ -19,7 +19,7 @@ from activeface.server.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light
-from activeface.sim.world import GridPose, Scene, World
+from activeface.sim.world import GridPose, Scene, World, WorldConfig
 
 GALLERY_RADIUS_STEPS = 10  # 1 m
 
@@ -71,14 +71,36 @@ def simulated_recognizer(detector: DetectorName = SIMULATED_DETECTOR) -> Recogni
     )
 
 
+def gallery_view(world: World, person_dir: Path) -> NDArray[np.uint8]:
+    """The gallery image of a person: the recognition camera's frontal 1 m frame, default light
+    (H, W, 3) at the world's hires size."""
+    world.set_scene(Scene(person_dir, 0.0, Light()))
+    return world.render_hires(GridPose(GALLERY_RADIUS_STEPS, 0))
+
+
+def write_gallery_images(people: list[Path], config: WorldConfig) -> list[Path]:
+    """Write each person's gallery image as ``<person>/gallery.png`` (what a service enrolls)."""
+    from PIL import Image
+
+    world = World(config)
+    try:
+        written = []
+        for person_dir in people:
+            path = person_dir / "gallery.png"
+            Image.fromarray(gallery_view(world, person_dir)).save(path, compress_level=1)
+            written.append(path)
+        return written
+    finally:
+        world.close()
+
+
 def gallery_embeddings(
     world: World, people: list[Path], recognizer: Recognizer
 ) -> NDArray[np.float32]:
     """Embeddings (len(people), 128) of each person's frontal 1 m recognition-camera frame."""
     rows = []
     for person_dir in people:
-        world.set_scene(Scene(person_dir, 0.0, Light()))
-        faces = recognizer.run(world.render_hires(GridPose(GALLERY_RADIUS_STEPS, 0))).faces
+        faces = recognizer.run(gallery_view(world, person_dir)).faces
         if not faces or faces[0].embedding is None:
             raise ValueError(f"no face in the frontal 1 m view of {person_dir}: cannot enroll")
         rows.append(faces[0].embedding)

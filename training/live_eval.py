@@ -17,8 +17,8 @@ import numpy as np
 from rich.progress import track
 
 from activeface.client.controllers import OnnxPolicy
+from activeface.people import people_dirs
 from activeface.sim.env import ActiveFaceEnv
-from activeface.sim.humans_check import people_dirs
 from activeface.sim.person_scene import Light
 from activeface.sim.world import Scene, WorldConfig
 from activeface.training.cached_eval import run_episode, summarise_cells

@@ -15,7 +15,7 @@ import zenoh
 
 from activeface import protocol
 from activeface.process import free_port
-from activeface.protocol import Command, DroneState
+from activeface.protocol import Command, DroneState, SimReset
 from activeface.sim.drone import DroneNode, DroneSettings
 from activeface.zenoh_session import ZenohSettings, open_session
 
@@ -85,7 +85,7 @@ def node_and_edge(
         fps=5.0,  # realtime: 200 ms frames, so a burst of commands lands within one
         zenoh_listen=[endpoint],
     )
-    node = DroneNode(settings, people[0])
+    node = DroneNode(settings, people[0], people)
     with open_session(settings) as node_session:
         thread = threading.Thread(target=node.run, args=(node_session,), daemon=True)
         thread.start()
@@ -159,3 +159,40 @@ def test_realtime_publishes_at_its_rate_and_applies_the_latest_command(
             break
         assert state.frame_id < deadline
     assert state.pose.radius_m == pytest.approx(2.1)
+
+
+def test_reset_starts_a_new_episode_with_another_person_and_pose(
+    node_and_edge: tuple[DroneNode, _Edge], people: list[Path]
+) -> None:
+    node, edge = node_and_edge
+    edge.next_frame(0)
+    request = SimReset(person=1, distance_m=3.4, arc_deg=60.0, seed=5)
+    replies = list(
+        edge.session.get(
+            protocol.key(DRONE, protocol.SIM_RESET), payload=request.to_json_bytes(), timeout=20
+        )
+    )
+    assert len(replies) == 1 and replies[0].ok is not None
+    state = protocol.decode_json(DroneState, replies[0].ok.payload.to_bytes())
+    assert state.person == people[1].name
+    assert state.pose.radius_m == pytest.approx(3.4)
+    assert state.pose.arc_deg == pytest.approx(60.0)
+    # The new episode's frame is published, and lockstep waits for a command on it.
+    _, info = edge.next_frame(state.frame_id)
+    assert info.frame_id == state.frame_id
+    edge.send(state.frame_id, 1)
+    assert edge.next_state(state.frame_id + 1).pose.radius_m == pytest.approx(3.3)
+
+    # A bad reset gets an error reply and changes nothing.
+    bad = list(
+        edge.session.get(
+            protocol.key(DRONE, protocol.SIM_RESET), payload=b'{"distance_m": -1}', timeout=20
+        )
+    )
+    assert len(bad) == 1 and bad[0].ok is None and bad[0].err is not None
+    missing = SimReset(person=len(people), distance_m=2.0).to_json_bytes()
+    replies = list(
+        edge.session.get(protocol.key(DRONE, protocol.SIM_RESET), payload=missing, timeout=20)
+    )
+    assert replies[0].err is not None
+    assert node.counters.resets == 1 and node.counters.resets_rejected == 2

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from activeface.people import people_dirs
 from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.humans import build_people
-from activeface.sim.humans_check import check_people, people_dirs
+from activeface.sim.humans_check import check_people
 
 SEED = 7  # the seed of the ``people`` fixture (conftest.py)
 

@@ -1,0 +1,17 @@
+"""The on-disk layout of simulated people (``activeface humans build``), shared by every process.
+
+A people root holds one folder per person with an ``identity.json`` card, the mesh and texture,
+and, once ``humans gallery`` has run, a ``gallery.png``; the folder name is the identity name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def people_dirs(root: Path) -> list[Path]:
+    """The exported people under ``root`` (folders holding an identity.json), sorted."""
+    found = sorted(card.parent for card in root.rglob("identity.json"))
+    if not found:
+        raise FileNotFoundError(f"no people (identity.json files) under {root}")
+    return found

@@ -1,0 +1,199 @@
+"""The live dashboard: ``/dashboard`` (one page, bundled assets) and its data, ``/v1/telemetry``.
+
+Edge processes post what they did (commands with policy and frame -> command latency,
+recognitions with their round trip, the latest camera frame) to ``POST /v1/telemetry``; the
+service adds its own pipeline stage timings. The page reads ``GET /v1/telemetry/stream`` (Server-
+Sent Events of :class:`TelemetrySnapshot` deltas). Everything is kept in memory, bounded, and lost
+on restart: the dashboard shows the last minutes, Prometheus keeps the history.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import io
+import threading
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable
+from importlib import resources
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import HTMLResponse, StreamingResponse
+from PIL import Image, UnidentifiedImageError
+
+from activeface.server import schemas
+from activeface.server.errors import ApiError, UndecodableImage
+
+MAX_POINTS = 20_000
+"""Points kept over all series (about 30 minutes of one edge at 10 frames/s)."""
+
+STREAM_PERIOD_S = 0.5
+KEEPALIVE_S = 15.0
+
+
+class NoFrame(ApiError):
+    status_code = 404
+    code = "no_frame"
+
+
+class TelemetryHub:
+    """Recent live numbers, safe to feed from request handlers and worker threads at once.
+
+    Every point gets a sequence number so a reader asks only for what is newer than it has.
+    """
+
+    def __init__(self, max_points: int = MAX_POINTS) -> None:
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._points: deque[tuple[int, str, float, float]] = deque(maxlen=max_points)
+        self._drones: dict[str, int] = {}
+        self._last_action: str | None = None
+        self._last_recognition: schemas.TelemetryRecognition | None = None
+        self._frame_jpeg: bytes | None = None
+        self._frame_seq: int | None = None
+
+    def _add(self, series: str, stamp_s: float, value: float) -> None:
+        self._seq += 1
+        self._points.append((self._seq, series, stamp_s, value))
+
+    def add_batch(self, batch: schemas.TelemetryBatch, frame_jpeg: bytes | None) -> None:
+        with self._lock:
+            for command in batch.commands:
+                self._add("policy_ms", command.stamp_s, command.policy_ms)
+                self._add("frame_to_cmd_ms", command.stamp_s, command.frame_to_cmd_ms)
+                self._last_action = command.action
+            for recognition in batch.recognitions:
+                self._add("recognition_ms", recognition.stamp_s, recognition.round_trip_ms)
+                self._last_recognition = recognition
+            self._drones[batch.drone] = self._drones.get(batch.drone, 0) + len(batch.commands)
+            if frame_jpeg is not None:
+                self._seq += 1
+                self._frame_jpeg = frame_jpeg
+                self._frame_seq = self._seq
+
+    def add_server_stages(self, timing_ms: dict[str, float]) -> None:
+        """One request's pipeline stage timings (decode, detect, embed, match, total)."""
+        now_s = time.time()
+        with self._lock:
+            for stage, ms in timing_ms.items():
+                self._add(f"server_{stage}_ms", now_s, ms)
+
+    def snapshot(self, after: int = 0) -> schemas.TelemetrySnapshot:
+        with self._lock:
+            series: dict[str, schemas.TelemetrySeries] = {}
+            for seq, name, stamp_s, value in self._points:
+                if seq <= after:
+                    continue
+                entry = series.setdefault(name, schemas.TelemetrySeries(stamp_s=[], value=[]))
+                entry.stamp_s.append(stamp_s)
+                entry.value.append(value)
+            return schemas.TelemetrySnapshot(
+                seq=self._seq,
+                series=series,
+                drones=dict(self._drones),
+                last_action=self._last_action,
+                last_recognition=self._last_recognition,
+                frame_seq=self._frame_seq,
+            )
+
+    @property
+    def seq(self) -> int:
+        with self._lock:
+            return self._seq
+
+    def frame(self) -> bytes | None:
+        with self._lock:
+            return self._frame_jpeg
+
+
+def _decode_frame(frame_jpeg_b64: str) -> bytes:
+    """The JPEG bytes of a posted frame, checked to be a decodable JPEG (422 otherwise)."""
+    try:
+        data = base64.b64decode(frame_jpeg_b64, validate=True)
+        with Image.open(io.BytesIO(data)) as image:
+            if image.format != "JPEG":
+                raise UndecodableImage(f"the frame is {image.format}, not JPEG")
+            image.verify()
+    except (binascii.Error, ValueError, UnidentifiedImageError, OSError) as error:
+        raise UndecodableImage(f"frame_jpeg_b64 is not a base64 JPEG: {error}") from None
+    return data
+
+
+def _asset(name: str) -> str:
+    return resources.files("activeface.server").joinpath("static", name).read_text("utf-8")
+
+
+def dashboard_router(hub: TelemetryHub, require_key: Callable[[Request], None]) -> APIRouter:
+    """The dashboard page, its script and the telemetry endpoints, all served by the service."""
+    router = APIRouter()
+    no_cache = {"Cache-Control": "no-store"}
+
+    @router.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
+    async def page() -> HTMLResponse:
+        return HTMLResponse(_asset("dashboard.html"), headers=no_cache)
+
+    @router.get("/dashboard/dashboard.js", include_in_schema=False)
+    async def script() -> Response:
+        return Response(_asset("dashboard.js"), media_type="text/javascript", headers=no_cache)
+
+    @router.post(
+        "/v1/telemetry",
+        status_code=204,
+        dependencies=[Depends(require_key)],
+        tags=["dashboard"],
+        summary="An edge process reports its latest commands, recognitions and camera frame.",
+    )
+    async def post_telemetry(batch: schemas.TelemetryBatch) -> Response:
+        frame = _decode_frame(batch.frame_jpeg_b64) if batch.frame_jpeg_b64 else None
+        hub.add_batch(batch, frame)
+        return Response(status_code=204)
+
+    @router.get("/v1/telemetry", response_model=schemas.TelemetrySnapshot, tags=["dashboard"])
+    async def get_telemetry(
+        after: Annotated[int, Query(ge=0, description="Only points newer than this seq.")] = 0,
+    ) -> schemas.TelemetrySnapshot:
+        return hub.snapshot(after)
+
+    @router.get(
+        "/v1/telemetry/frame.jpg",
+        response_class=Response,
+        responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": schemas.ErrorResponse}},
+        tags=["dashboard"],
+    )
+    async def latest_frame() -> Response:
+        frame = hub.frame()
+        if frame is None:
+            raise NoFrame("no edge has posted a camera frame yet")
+        return Response(frame, media_type="image/jpeg", headers=no_cache)
+
+    @router.get(
+        "/v1/telemetry/stream",
+        response_class=StreamingResponse,
+        responses={200: {"content": {"text/event-stream": {}}}},
+        tags=["dashboard"],
+        summary="Server-Sent Events: a TelemetrySnapshot of what is new, every half second.",
+    )
+    async def stream(
+        request: Request,
+        after: Annotated[int, Query(ge=0, description="Start after this seq.")] = 0,
+    ) -> StreamingResponse:
+        async def events() -> AsyncIterator[str]:
+            seen, first = after, True
+            quiet_since = time.monotonic()
+            while not await request.is_disconnected():
+                if first or hub.seq > seen:
+                    snapshot = hub.snapshot(seen)
+                    seen, first = snapshot.seq, False
+                    yield f"data: {snapshot.model_dump_json()}\n\n"
+                    quiet_since = time.monotonic()
+                elif time.monotonic() - quiet_since > KEEPALIVE_S:
+                    yield ": keep-alive\n\n"  # proxies drop silent connections
+                    quiet_since = time.monotonic()
+                await asyncio.sleep(STREAM_PERIOD_S)
+
+        return StreamingResponse(events(), media_type="text/event-stream", headers=no_cache)
+
+    return router

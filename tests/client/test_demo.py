@@ -1,0 +1,111 @@
+"""``activeface demo`` end to end, watched in a real headless browser on its dashboard."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from selenium import webdriver
+from selenium.webdriver.chrome.service import Service
+
+from activeface.process import ChildProcess, free_port
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+ARTIFACTS = Path(__file__).resolve().parents[2] / "build" / "test-artifacts"
+CHART_IDS = ("chart-policy", "chart-frame", "chart-recognition", "chart-server")
+
+
+@pytest.fixture()
+def browser() -> Iterator[webdriver.Chrome]:
+    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
+        pytest.fail("Debian chromium + chromium-driver are needed (`make test` installs them)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM)
+    # Without the background-networking flags Chromium keeps dialling Google, which this
+    # closed network refuses.
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking", "--disable-sync",
+                 "--disable-component-update", "--window-size=1400,1000"):  # fmt: skip
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _wait_for_page(url: str, demo: ChildProcess, timeout_s: float = 300.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert demo.returncode is None, f"the demo exited early; see {demo.log_path}"
+        try:
+            if httpx.get(url, timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"no dashboard at {url} within {timeout_s} s")
+
+
+def _chart_points(driver: webdriver.Chrome) -> dict[str, int]:
+    return {
+        chart: int(driver.find_element("id", chart).get_attribute("data-points") or 0)
+        for chart in CHART_IDS
+    }
+
+
+def test_demo_flies_missions_and_the_dashboard_fills_live(
+    people: list[Path], tmp_path: Path, browser: webdriver.Chrome
+) -> None:
+    port = free_port()
+    out = tmp_path / "demo.json"
+    root = tmp_path / "people"  # a copy: the demo writes gallery images into it
+    shutil.copytree(people[0].parent, root)
+    demo = ChildProcess(
+        ["demo", "--people-dir", str(root), "--humans", str(len(people)), "--episodes", "3",
+         "--port", str(port), "--json", str(out), "--log-dir", str(tmp_path / "logs"),
+         "--max-distance-m", "4.0", "--seed", "3"],
+        tmp_path / "demo.log",
+    )  # fmt: skip
+    with demo:
+        url = f"http://127.0.0.1:{port}/dashboard"
+        _wait_for_page(url, demo)
+        browser.get(url)
+        first = _chart_points(browser)  # before the sim is up: no mission has flown yet
+        deadline = time.monotonic() + 300
+        while demo.returncode is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+            points = _chart_points(browser)
+            if min(points.values()) > 0 and browser.find_element("id", "rec-identity").text in {
+                p.name for p in people
+            }:
+                break
+        points = _chart_points(browser)
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        browser.save_screenshot(str(ARTIFACTS / "dashboard.png"))
+        status = demo.wait(timeout_s=600)
+    assert status == 0, f"demo failed ({status}); see {demo.log_path}"
+    assert first["chart-policy"] == 0
+    assert all(count > 0 for count in points.values()), points
+    assert browser.find_element("id", "action").text in {
+        "stay", "forward", "backward", "left", "right"
+    }  # fmt: skip
+    frame_width = browser.execute_script("return document.getElementById('frame').naturalWidth")
+    assert frame_width > 0, "the camera frame did not load"
+    assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
+
+    report = json.loads(out.read_text())
+    assert len(report["missions"]) == 3
+    for mission in report["missions"]:
+        assert set(mission) >= {"person", "recognized_as", "confidence", "steps",
+                                "recognizer_calls"}  # fmt: skip
+        assert mission["recognized_as"] == mission["person"]
+        assert 0 < mission["confidence"] <= 1 and mission["recognizer_calls"] >= 1
+    assert report["latency"]["frame_to_cmd_ms_p50"] > 0
+    assert report["latency"]["recognition_ms_p50"] > 0
