@@ -26,17 +26,24 @@ $(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[server,sim,train,dev]'
 	touch $@
 
-# The browser test drives Debian's Chromium and ChromeDriver, installed once (root or sudo).
+# Debian tools the tests use, installed once (as root or with sudo): Chromium and ChromeDriver
+# for the browser test; docker-compose (v1: validates compose files without an engine) and
+# promtool for the deploy/ tests.
 SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
-/usr/bin/chromium /usr/bin/chromedriver:
-	$(SUDO) apt-get install -y -q chromium chromium-driver >/dev/null || \
-	  ($(SUDO) apt-get update -q >/dev/null && $(SUDO) apt-get install -y -q chromium chromium-driver >/dev/null)
+APT_INSTALL := $(SUDO) apt-get install -y -q
+$(VENV)/.debian-tools: | $(BIN)/python
+	@if [ "$$(command -v chromium chromedriver docker-compose promtool | wc -l)" -ne 4 ]; then \
+	  $(SUDO) apt-get update -q >/dev/null && \
+	  $(APT_INSTALL) chromium chromium-driver docker-compose >/dev/null && \
+	  $(APT_INSTALL) --no-install-recommends prometheus >/dev/null; \
+	fi
+	touch $@
 
 demo: $(VENV)/.deps-demo
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/activeface demo
 
-test: $(VENV)/.deps-dev /usr/bin/chromium /usr/bin/chromedriver
+test: $(VENV)/.deps-dev $(VENV)/.debian-tools
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
