@@ -23,6 +23,9 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 PREFIX = "activeface"
+# Frame ids and stamps are int64 on the wire: what C, Rust and numpy receivers hold, and what
+# the edge can still turn into a float (a bigger number would raise inside its loop).
+INT64_MAX = 2**63 - 1
 
 
 def key(drone_id: str, topic: str) -> str:
@@ -54,17 +57,17 @@ class _Message(BaseModel):
 class FrameInfo(_Message):
     """Attachment of a camera frame."""
 
-    frame_id: int = Field(ge=0)
+    frame_id: int = Field(ge=0, le=INT64_MAX)
     width: int = Field(gt=0, le=16384)
     height: int = Field(gt=0, le=16384)
     encoding: Literal["rgb8", "jpeg"] = "rgb8"
-    stamp_ns: int = Field(ge=0, description="Capture time, ns since the Unix epoch.")
+    stamp_ns: int = Field(ge=0, le=INT64_MAX, description="Capture time, ns since the Unix epoch.")
 
 
 class Command(_Message):
     """An action for the drone, chosen from the frame ``frame_id``."""
 
-    frame_id: int = Field(ge=0)
+    frame_id: int = Field(ge=0, le=INT64_MAX)
     action: int
     action_name: str = ""
     probs: list[float] = Field(default_factory=list)
@@ -154,12 +157,17 @@ def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[NDArray[np.u
         from PIL import Image, UnidentifiedImageError
 
         try:
-            with Image.open(io.BytesIO(payload)) as jpeg:
+            with Image.open(io.BytesIO(payload), formats=["JPEG"]) as jpeg:
+                # The header's size is checked before decoding: a few bytes can claim a
+                # 65535x65535 image, and Pillow refuses only the largest of those.
+                if jpeg.size != (info.width, info.height):
+                    raise MessageError(
+                        f"JPEG is {jpeg.size[0]}x{jpeg.size[1]}, info says "
+                        f"{info.width}x{info.height}"
+                    )
                 image = np.asarray(jpeg.convert("RGB"), dtype=np.uint8)
-        except (UnidentifiedImageError, OSError) as error:
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as error:
             raise MessageError(f"bad JPEG frame: {error}") from None
-        if image.shape[:2] != (info.height, info.width):
-            raise MessageError(f"JPEG is {image.shape[1]}x{image.shape[0]}, info says otherwise")
         return image, info
     expected = info.width * info.height * 3
     if len(payload) != expected:

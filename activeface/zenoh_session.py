@@ -1,8 +1,11 @@
 """Opening Zenoh sessions the same way in every process (DESIGN.md: shared Zenoh flags).
 
-Default: peer mode, multicast scouting off, explicit endpoints. ``--zenoh-config FILE`` loads a
-zenoh JSON5 config instead; ``--zenoh-mode`` / ``--zenoh-listen`` / ``--zenoh-connect`` given on
-top of it still apply.
+Default: peer mode, multicast scouting off, explicit endpoints, and the reconnection settings
+below. ``--zenoh-config FILE`` loads a zenoh JSON5 config instead (it then decides reconnection
+too); ``--zenoh-mode`` / ``--zenoh-listen`` / ``--zenoh-connect`` given on top of it still apply.
+
+Reconnection (docs/protocol.md, "Faults and reconnection"): zenoh re-opens a lost link by itself,
+a peer to its ``connect`` endpoints and a client to its router, retrying with exponential backoff.
 """
 
 from __future__ import annotations
@@ -18,6 +21,14 @@ if TYPE_CHECKING:
     import zenoh
 
 ZenohMode = Literal["peer", "client", "router"]
+
+# zenoh retries a lost link after 1 s, doubling up to 4 s; a shorter backoff resumes the loop
+# within ~2 s of a restarted router or peer coming back, at the cost of one TCP connect attempt
+# every 2 s while it is away.
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
+# zenoh's client gives up at once when its router is not up at start-up; waiting a little lets
+# processes and their router start (or restart) in any order. Peers already retry forever.
+CLIENT_CONNECT_TIMEOUT_MS = 10_000
 
 
 class ZenohSettings(BaseModel):
@@ -60,6 +71,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     else:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        config.insert_json5("connect/timeout_ms", json.dumps({"client": CLIENT_CONNECT_TIMEOUT_MS}))
         mode = mode or "peer"
     if mode is not None:
         config.insert_json5("mode", json.dumps(mode))

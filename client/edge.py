@@ -99,11 +99,15 @@ class FrameSlot:
             return
         with self._condition:
             self.received += 1
-            if self._frame is not None:
-                self.dropped += 1
-                self._count("dropped")
-            self._frame = (image, info, arrived)
-            self._condition.notify()
+            waiting = self._frame
+            # A lockstep drone re-sends an unanswered frame: that copy is no loss, and the
+            # waiting frame keeps its first arrival time.
+            if waiting is None or waiting[1].frame_id != info.frame_id:
+                if waiting is not None:
+                    self.dropped += 1
+                    self._count("dropped")
+                self._frame = (image, info, arrived)
+                self._condition.notify()
         self._count("received")
 
     def wake(self) -> None:

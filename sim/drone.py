@@ -7,8 +7,8 @@ ground-truth pose on ``state`` after every frame (see :mod:`activeface.protocol`
 evaluation harnesses and the demo use it.
 
 Modes: ``lockstep`` publishes the next frame only after a command for the current frame arrives
-(commands for other frames are dropped as stale), so runs are deterministic; until the first
-command the current frame is re-sent every ``resend_s`` for late subscribers. ``realtime``
+(commands for other frames are dropped as stale), so runs are deterministic; while no command
+comes the current frame is re-sent every ``resend_s`` (late subscribers, lost links). ``realtime``
 publishes at ``fps``, applying the latest command received since the previous frame.
 
 All PyBullet work happens on the node's own thread; Zenoh callbacks only queue what arrives.
@@ -109,7 +109,6 @@ class DroneNode:
         self._inbox: queue.Queue[tuple[str, object]] = queue.Queue()
         self._stopping = threading.Event()
         self._frame_id = 0
-        self._awaiting_first_command = True
         self._pending_action: Action | None = None  # realtime: the latest command since a frame
         self._frame = self.world.render_policy(self.grid)
 
@@ -216,7 +215,6 @@ class DroneNode:
         self.grid = self._grid_pose(request.distance_m, request.arc_deg)
         self._frame = self.world.render_policy(self.grid)
         self._frame_id += 1
-        self._awaiting_first_command = True
         self._pending_action = None  # a command for the previous episode
         self.counters.resets += 1
         message = self._publish(rgb, state)
@@ -266,8 +264,10 @@ class DroneNode:
             try:
                 decoded = self._next_command(self.settings.resend_s, rgb, state)
             except queue.Empty:
-                if self._awaiting_first_command:
-                    self._publish(rgb, state)  # nobody has answered yet: late subscribers
+                # Nobody answered the current frame: re-send it, for a late subscriber and for a
+                # frame or command lost on a broken link (a router restart), which would
+                # otherwise stall the loop for good.
+                self._publish(rgb, state)
                 continue
             if decoded is None:
                 continue
@@ -275,7 +275,6 @@ class DroneNode:
             if command.frame_id != self._frame_id:
                 self.counters.stale += 1
                 continue
-            self._awaiting_first_command = False
             self._apply(action)
             self._frame_id += 1
             self._publish(rgb, state)
