@@ -12,11 +12,11 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, File, Form, Request, Response, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Request, Response, Security, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from fastapi.security import APIKeyHeader
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -28,7 +28,7 @@ from activeface.server.errors import ApiError, NotReady, UndecodableImage
 from activeface.server.gallery import Gallery
 from activeface.server.imaging import SUPPORTED_TYPES, check_declared_type
 from activeface.server.metrics import ServerMetrics
-from activeface.server.middleware import BodyLimitMiddleware, MetricsMiddleware
+from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
 from activeface.server.security import check_api_key, load_or_create_api_key
 from activeface.server.service import RecognitionService, UploadedImage, to_identity
@@ -79,6 +79,10 @@ def _error_response(
 
 
 _HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}
+
+# A security scheme, so that the OpenAPI document marks every operation that needs the key;
+# auto_error=False leaves the 401/403 (and their JSON bodies) to check_api_key.
+_KEY_HEADER = APIKeyHeader(name="X-API-Key", auto_error=False, description="The gallery key.")
 
 
 def _install_error_handlers(app: FastAPI) -> None:
@@ -171,8 +175,12 @@ def create_app(
     _install_error_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.cors_origins:
+        # Only the configured origins; a page there may write with the key like any client.
         app.add_middleware(
-            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"]
+            JsonCorsMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["X-API-Key", "Content-Type"],
         )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 
@@ -182,8 +190,11 @@ def create_app(
             raise NotReady(f"the recognition models {reason}")
         return holder["service"]
 
-    def require_key(request: Request) -> None:
-        check_api_key(request.headers.get("x-api-key"), api_key)
+    # ``request`` stays in the signature: the dashboard router takes a Callable[[Request], None].
+    def require_key(
+        request: Request, presented: Annotated[str | None, Security(_KEY_HEADER)] = None
+    ) -> None:
+        check_api_key(presented, api_key)
 
     telemetry = TelemetryHub()
     app.include_router(dashboard_router(telemetry, require_key))

@@ -70,6 +70,27 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     _add_model_flags(bench)
     bench.set_defaults(run=run_bench)
 
+    load = bench_subparsers.add_parser(
+        "load", help="many clients: identify and gallery reads during enrolments (docs/reliability)"
+    )
+    load.add_argument("--json", action="store_true", help="print one JSON object")
+    load.add_argument("--clients", type=int, default=16, help="concurrent clients in all")
+    load.add_argument("--seconds", type=float, default=60.0, help="how long the clients run")
+    load.add_argument(
+        "--writers", type=int, default=None,
+        help="clients that enrol (default: a quarter of the clients, at least one)",
+    )  # fmt: skip
+    load.add_argument(
+        "--url", default=None,
+        help="a running server (its key from ACTIVEFACE_API_KEY or --api-key-file); "
+        "default: start one on loopback with a temporary gallery",
+    )  # fmt: skip
+    load.add_argument(
+        "--api-key-file", dest="api_key_file", default=None, help="gallery key file for --url"
+    )
+    _add_model_flags(load)
+    load.set_defaults(run=run_bench_load)
+
     recognizer = bench_subparsers.add_parser(
         "recognizer", help="ONNX vs dlib-bin: embedding and MMOD detection speed and parity"
     )
@@ -105,24 +126,58 @@ def run_server(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_bench(args: argparse.Namespace) -> int:
-    from activeface.reporting import print_report
-    from activeface.server.bench import BenchOptions, run_server_benchmark
-
+def _server_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The model flags given to a bench command, for the ``activeface server`` it starts."""
     server_args: list[str] = []
     for dest, flag in _SERVER_FLAGS.items():
         value = getattr(args, dest)
         for item in value if isinstance(value, list) else [value]:
             if item is not None:
                 server_args.append(f"{flag}={item}")
+    return tuple(server_args)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from activeface.reporting import print_report
+    from activeface.server.bench import BenchOptions, run_server_benchmark
+
     options = BenchOptions(
         requests=args.requests,
         concurrency=args.concurrency,
         concurrent_requests=args.concurrent_requests,
-        server_args=tuple(server_args),
+        server_args=_server_args(args),
     )
     print_report(run_server_benchmark(options), as_json=args.json)
     return 0
+
+
+def run_bench_load(args: argparse.Namespace) -> int:
+    import os
+    import sys
+    from pathlib import Path
+
+    from activeface.reporting import print_report
+    from activeface.server.bench_load import LoadOptions, run_load_benchmark
+
+    api_key = os.environ.get("ACTIVEFACE_API_KEY") or None
+    if args.api_key_file:
+        api_key = Path(args.api_key_file).read_text().strip()
+    if args.url and not api_key:
+        print("--url needs the server's gallery key: ACTIVEFACE_API_KEY or --api-key-file",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    options = LoadOptions(
+        clients=args.clients,
+        seconds=args.seconds,
+        writers=args.writers,
+        url=args.url,
+        api_key=api_key,
+        server_args=_server_args(args),
+        progress=sys.stderr.isatty(),
+    )
+    report = run_load_benchmark(options)
+    print_report(report, as_json=args.json)
+    return 0 if report["errors"] == 0 and report["lost_enrolments"] == 0 else 1
 
 
 # Flags of ``bench server`` handed on to the ``activeface server`` it starts: dest -> flag.

@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 from activeface.server.errors import ImageTooLarge, UndecodableImage, UnsupportedMediaType
 
@@ -80,12 +80,46 @@ def decode_image(data: bytes, max_pixels: int) -> RgbImage:
             if width == 0 or height == 0:
                 raise UndecodableImage(f"the image has no pixels ({width}x{height})")
             opened.load()
-            rgb = _to_rgb(ImageOps.exif_transpose(opened))
-    except Image.DecompressionBombError as error:
-        raise ImageTooLarge(str(error)) from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as error:
+            rgb = _to_rgb(_upright(opened))
+    except Image.DecompressionBombError:
+        # Pillow refuses far larger images at open; its message names its own limit, not ours.
+        raise ImageTooLarge(f"the image has more pixels than the limit of {max_pixels}") from None
+    except UnidentifiedImageError:
+        # Pillow's message names the in-memory buffer object (an address): say what we know.
+        raise UndecodableImage(f"the data is not a valid {mime} image") from None
+    except (OSError, ValueError, SyntaxError) as error:
         raise UndecodableImage(f"the image could not be decoded: {error}") from None
     return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+
+
+# EXIF orientation (tag 0x0112) -> the transposition that shows the image upright.
+_ORIENTATION_TAG = 0x0112
+_UPRIGHT: dict[int, Image.Transpose] = {
+    2: Image.Transpose.FLIP_LEFT_RIGHT,
+    3: Image.Transpose.ROTATE_180,
+    4: Image.Transpose.FLIP_TOP_BOTTOM,
+    5: Image.Transpose.TRANSPOSE,
+    6: Image.Transpose.ROTATE_270,
+    7: Image.Transpose.TRANSVERSE,
+    8: Image.Transpose.ROTATE_90,
+}
+
+
+def _upright(image: Image.Image) -> Image.Image:
+    """``image`` turned as its EXIF orientation says; unchanged without a usable orientation.
+
+    Only the pixels are transposed: Pillow's ``ImageOps.exif_transpose`` also rewrites the EXIF
+    block, which raises TypeError/struct.error on corrupt tags (found by fuzzing uploads).
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow warns about every corrupt EXIF tag
+            orientation = image.getexif().get(_ORIENTATION_TAG)
+    except Exception:
+        # Metadata is optional: a corrupt EXIF block must not make readable pixels fail.
+        return image
+    method = _UPRIGHT.get(orientation) if isinstance(orientation, int) else None
+    return image.transpose(method) if method is not None else image
 
 
 def _to_rgb(image: Image.Image) -> Image.Image:

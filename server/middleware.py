@@ -1,10 +1,13 @@
-"""ASGI middleware of the recognition service: body size limit and request metrics."""
+"""ASGI middleware of the recognition service: body size limit, request metrics and CORS."""
 
 from __future__ import annotations
 
 import json
 import time
 
+from starlette.datastructures import Headers
+from starlette.middleware.cors import CORSMiddleware
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from activeface.server.errors import PayloadTooLarge
@@ -94,3 +97,27 @@ class MetricsMiddleware:
             template = getattr(route, "path", None) or "unmatched"
             self.metrics.requests.labels(template, scope["method"], str(status)).inc()
             self.metrics.request_seconds.labels(template).observe(time.perf_counter() - start)
+
+
+class JsonCorsMiddleware(CORSMiddleware):
+    """Starlette's CORS middleware, answering refused preflights in the service's error shape.
+
+    Starlette refuses a preflight (foreign origin, method or header) with a plain-text 400; every
+    error of this service is JSON, so the body is replaced, the CORS headers kept.
+    """
+
+    def preflight_response(self, request_headers: Headers) -> Response:
+        response = super().preflight_response(request_headers)
+        if response.status_code != 400:
+            return response
+        headers = {
+            name: value
+            for name, value in response.headers.items()
+            if name.lower() not in ("content-length", "content-type")
+        }
+        return Response(
+            _error_body("cors_refused", bytes(response.body).decode()),
+            status_code=400,
+            headers=headers,
+            media_type="application/json",
+        )

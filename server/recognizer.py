@@ -26,6 +26,12 @@ from activeface.server.settings import DetectorName, ServerSettings
 CHIP_SIZE_PX = 150
 CHIP_PADDING = 0.25
 
+#: Images whose shorter side (after upsampling) is below this skip the MMOD network: it cannot
+#: run on them (ONNX Runtime refuses sides up to 6 px, dlib-bin raises up to ~9 px and once
+#: corrupted its heap), and its 80 px window finds no face there (the smallest image a face was
+#: found in here was 70 px).
+MMOD_MIN_SIDE_PX = 32
+
 #: Id of the embedding space; stored with every gallery embedding. Backends that reproduce
 #: dlib's ResNet numerically share it, so their galleries are interchangeable.
 DLIB_RESNET_MODEL_ID = "dlib_face_recognition_resnet_model_v1"
@@ -102,10 +108,17 @@ class _DlibStages:
     ) -> list[Detection]:
         """Run ``detector`` ("hog", "mmod" or "hog+mmod"): MMOD is the backend's own network."""
         if detector == "mmod":
-            return detect_mmod(image)
+            return self._mmod_if_large_enough(image, detect_mmod)
         found = self.detect_hog(image)
         if found or detector == "hog":
             return found
+        return self._mmod_if_large_enough(image, detect_mmod)
+
+    def _mmod_if_large_enough(
+        self, image: RgbImage, detect_mmod: Callable[[RgbImage], list[Detection]]
+    ) -> list[Detection]:
+        if min(image.shape[:2]) * 2**self._upsample < MMOD_MIN_SIDE_PX:
+            return []
         return detect_mmod(image)
 
     def detect_hog(self, image: RgbImage) -> list[Detection]:

@@ -1,0 +1,314 @@
+"""``activeface bench load``: many clients at once, identify and gallery reads during enrolments.
+
+Each client is a thread with its own HTTP connection. ``writers`` of them enrol new identities
+(one real sample photo each) as fast as the server answers; the others cycle through identify
+(a 640x480 JPEG with one real face), list the gallery and look one identity up. Every request
+counts once, with its latency, as ok or as an error (a transport failure or an unexpected
+status). After the run the gallery listing is checked against every acknowledged enrolment, and
+the identities this run created are deleted again.
+
+By default the server is started here as its own process on loopback (a temporary gallery);
+``url`` points the clients at a running server instead (its gallery key is then needed).
+"""
+
+from __future__ import annotations
+
+import secrets
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from functools import partial
+from pathlib import Path
+
+import httpx
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from activeface.machine import describe_machine
+from activeface.process import ServerProcess
+from activeface.samples import load_photo, to_jpeg, variant
+from activeface.server.bench import benchmark_image
+
+OPERATIONS = ("identify", "list_identities", "get_identity", "enroll")
+READER_CYCLE = ("identify", "list_identities", "get_identity")
+REQUEST_TIMEOUT_S = 300.0
+"""Generous: with 16 clients on 2 cores one identify waits for the 15 others."""
+
+MAX_ERROR_SAMPLES = 5
+
+
+@dataclass(frozen=True)
+class LoadOptions:
+    clients: int = 16
+    seconds: float = 60.0
+    writers: int | None = None
+    """Clients that enrol; None: a quarter of the clients (at least one)."""
+    url: str | None = None
+    """A running server; None starts one here."""
+    api_key: str | None = None
+    """The gallery key of the server at ``url``."""
+    server_args: tuple[str, ...] = ()
+    """Flags for the ``activeface server`` started here (backend, detector...)."""
+    progress: bool = True
+
+    @property
+    def writer_count(self) -> int:
+        if self.writers is not None:
+            return self.writers
+        return max(1, self.clients // 4)
+
+
+@dataclass
+class _Tally:
+    latencies_ms: list[float] = field(default_factory=list)
+    errors: int = 0
+
+
+class _Recorder:
+    """Latencies and errors per operation, and the enrolments the server acknowledged."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.tallies = {name: _Tally() for name in OPERATIONS}
+        self.error_samples: list[str] = []
+        self.acknowledged: list[str] = []
+        """Ids of identities whose enrolment was answered 201."""
+
+    def record(self, operation: str, latency_ms: float, error: str | None) -> None:
+        with self._lock:
+            tally = self.tallies[operation]
+            if error is None:
+                tally.latencies_ms.append(latency_ms)
+                return
+            tally.errors += 1
+            if len(self.error_samples) < MAX_ERROR_SAMPLES:
+                self.error_samples.append(f"{operation}: {error}")
+
+    def acknowledge(self, identity_id: str) -> None:
+        with self._lock:
+            self.acknowledged.append(identity_id)
+
+    def completed(self) -> int:
+        with self._lock:
+            return sum(len(t.latencies_ms) + t.errors for t in self.tallies.values())
+
+
+@dataclass(frozen=True)
+class _Workload:
+    query_jpeg: bytes
+    enrol_jpegs: tuple[bytes, ...]
+    seed_identity_id: str
+    run_tag: str
+
+
+def _unexpected(response: httpx.Response) -> str:
+    return f"HTTP {response.status_code}: {response.text[:200]}"
+
+
+def _timed(
+    recorder: _Recorder, operation: str, call: Callable[[], httpx.Response], expected: int
+) -> httpx.Response | None:
+    """Send one request; record its latency or its error. The response when it was expected."""
+    start = time.perf_counter()
+    try:
+        response = call()
+    except httpx.HTTPError as error:
+        recorder.record(operation, 0.0, f"{type(error).__name__}: {error}")
+        return None
+    latency_ms = (time.perf_counter() - start) * 1000.0
+    if response.status_code != expected:
+        recorder.record(operation, latency_ms, _unexpected(response))
+        return None
+    recorder.record(operation, latency_ms, None)
+    return response
+
+
+def _reader(
+    client: httpx.Client, work: _Workload, recorder: _Recorder, deadline: float, index: int
+) -> None:
+    step = index  # readers start at different points of the cycle
+    while time.monotonic() < deadline:
+        operation = READER_CYCLE[step % len(READER_CYCLE)]
+        step += 1
+        if operation == "identify":
+            identify = partial(
+                client.post,
+                "/v1/identify",
+                content=work.query_jpeg,
+                headers={"Content-Type": "image/jpeg"},
+            )
+            response = _timed(recorder, operation, identify, 200)
+            if response is not None and not response.json()["faces"]:
+                recorder.record(operation, 0.0, "no face found in the benchmark image")
+        elif operation == "list_identities":
+            _timed(recorder, operation, partial(client.get, "/v1/identities"), 200)
+        else:
+            lookup = partial(client.get, f"/v1/identities/{work.seed_identity_id}")
+            _timed(recorder, operation, lookup, 200)
+
+
+def _writer(
+    client: httpx.Client, work: _Workload, recorder: _Recorder, deadline: float, index: int
+) -> None:
+    number = 0
+    while time.monotonic() < deadline:
+        image = work.enrol_jpegs[(index + number) % len(work.enrol_jpegs)]
+        name = f"{work.run_tag}-w{index}-{number}"
+        number += 1
+        enrol = partial(
+            client.post,
+            "/v1/identities",
+            data={"name": name},
+            files=[("images", (f"{name}.jpg", image, "image/jpeg"))],
+        )
+        response = _timed(recorder, "enroll", enrol, 201)
+        if response is not None:
+            recorder.acknowledge(str(response.json()["id"]))
+
+
+def _summary(recorder: _Recorder, elapsed_s: float) -> dict[str, dict[str, float | int]]:
+    report: dict[str, dict[str, float | int]] = {}
+    for operation, tally in recorder.tallies.items():
+        latencies = tally.latencies_ms
+        report[operation] = {
+            "count": len(latencies) + tally.errors,
+            "errors": tally.errors,
+            "p50_ms": round(statistics.median(latencies), 1) if latencies else 0.0,
+            "p99_ms": round(float(np.percentile(latencies, 99)), 1) if latencies else 0.0,
+            "max_ms": round(max(latencies), 1) if latencies else 0.0,
+            "rps": round(len(latencies) / elapsed_s, 2),
+        }
+    return report
+
+
+@contextmanager
+def _server_url(options: LoadOptions) -> Iterator[tuple[str, str]]:
+    """(base URL, gallery key): the server at ``options.url``, or one started here."""
+    if options.url is not None:
+        if not options.api_key:
+            raise ValueError("a server given by --url needs its gallery key (ACTIVEFACE_API_KEY)")
+        yield options.url.rstrip("/"), options.api_key
+        return
+    key = secrets.token_urlsafe(24)
+    with (
+        tempfile.TemporaryDirectory(prefix="activeface-load-") as data_dir,
+        ServerProcess(
+            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": key}
+        ) as server,
+    ):
+        yield server.url, key
+
+
+def _run_clients(
+    url: str, key: str, work: _Workload, options: LoadOptions, recorder: _Recorder
+) -> float:
+    """Run every client until the deadline; the seconds from start until the last one ended."""
+    writers = min(options.writer_count, options.clients)
+    threads: list[threading.Thread] = []
+    with ExitStack() as stack:
+        start = time.monotonic()
+        deadline = start + options.seconds
+        for index in range(options.clients):
+            client = stack.enter_context(
+                httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key})
+            )
+            if index < writers:
+                target, args = _writer, (client, work, recorder, deadline, index)
+            else:
+                target, args = _reader, (client, work, recorder, deadline, index)
+            thread = threading.Thread(target=target, args=args, name=f"load-{index}")
+            thread.start()
+            threads.append(thread)
+        _show_progress(threads, recorder, start, options)
+        for thread in threads:
+            thread.join()
+        return time.monotonic() - start
+
+
+def _show_progress(
+    threads: list[threading.Thread], recorder: _Recorder, start: float, options: LoadOptions
+) -> None:
+    """A progress bar on stderr (stdout keeps only the report) until every client is done."""
+    with Progress(
+        TextColumn("load"),
+        BarColumn(),
+        TextColumn("{task.fields[done]} requests"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+        disable=not options.progress,
+    ) as progress:
+        task = progress.add_task("load", total=options.seconds, done=0)
+        while any(thread.is_alive() for thread in threads):
+            elapsed = min(time.monotonic() - start, options.seconds)
+            progress.update(task, completed=elapsed, done=recorder.completed())
+            time.sleep(0.25)
+
+
+def _check_and_clean_gallery(
+    client: httpx.Client, recorder: _Recorder, work: _Workload
+) -> dict[str, int]:
+    """Acknowledged enrolments missing from the listing, then delete what this run created."""
+    listed = {item["id"]: item for item in client.get("/v1/identities").json()}
+    lost = sum(
+        1
+        for identity_id in recorder.acknowledged
+        if identity_id not in listed or listed[identity_id]["num_images"] != 1
+    )
+    created = [item["id"] for item in listed.values() if str(item["name"]).startswith(work.run_tag)]
+    for identity_id in created:
+        client.delete(f"/v1/identities/{identity_id}")
+    return {
+        "acknowledged_enrolments": len(recorder.acknowledged),
+        "lost_enrolments": lost,
+        "deleted_after_run": len(created),
+    }
+
+
+def run_load_benchmark(options: LoadOptions) -> dict[str, object]:
+    if options.clients < 2:
+        raise ValueError("the load benchmark needs at least 2 clients (a writer and a reader)")
+    hopper, collins = load_photo("grace_hopper"), load_photo("eileen_collins")
+    enrol_jpegs = tuple(to_jpeg(image) for image in (hopper, collins, variant(hopper)))
+    run_tag = f"load-{secrets.token_hex(4)}"
+    recorder = _Recorder()
+    started_at = datetime.now(UTC)
+    with (
+        _server_url(options) as (url, key),
+        httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key}) as client,
+    ):
+        ready = client.get("/readyz").raise_for_status().json()
+        seed = client.post(
+            "/v1/identities",
+            data={"name": f"{run_tag}-seed"},
+            files=[("images", ("seed.jpg", enrol_jpegs[0], "image/jpeg"))],
+        ).raise_for_status()
+        work = _Workload(benchmark_image(), enrol_jpegs, str(seed.json()["id"]), run_tag)
+        # Warm-up outside the measurement: the first identify builds the detector's graph.
+        client.post(
+            "/v1/identify", content=work.query_jpeg, headers={"Content-Type": "image/jpeg"}
+        ).raise_for_status()
+        elapsed_s = _run_clients(url, key, work, options, recorder)
+        gallery = _check_and_clean_gallery(client, recorder, work)
+    operations = _summary(recorder, elapsed_s)
+    return {
+        "operations": operations,
+        "errors": sum(int(op["errors"]) for op in operations.values()),
+        **gallery,
+        "error_samples": recorder.error_samples,
+        "clients": options.clients,
+        "writers": min(options.writer_count, options.clients),
+        "seconds": round(elapsed_s, 1),
+        "server": "external" if options.url else "started here",
+        "backend": ready["backend"],
+        "detector": ready["detector"],
+        "server_args": list(options.server_args),
+        "date": started_at.isoformat(timespec="seconds"),
+        "machine": describe_machine(),
+    }
