@@ -64,3 +64,21 @@ bench-server: $(VENV)/.deps-server
 
 clean:
 	rm -rf $(VENV) build *.egg-info .mypy_cache .pytest_cache .ruff_cache
+
+# Reliability (docs/reliability.md): the 16-client load run, the long kill -9 soak, the audit.
+.PHONY: load soak audit
+
+load: $(VENV)/.deps-server
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/activeface bench load --clients 16 --seconds 60 --json
+
+# The kill -9 test of `make test` (2 rounds), many more times.
+SOAK_ROUNDS ?= 25
+soak: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	ACTIVEFACE_SOAK_ROUNDS=$(SOAK_ROUNDS) $(BIN)/pytest tests/server/test_faults.py -q -s
+
+# --strict: a dependency the vulnerability service could not look up fails the audit instead of
+# passing as clean; the project itself is not on PyPI (--skip-editable).
+audit: $(VENV)/.deps-dev
+	$(BIN)/pip-audit --strict --skip-editable --progress-spinner off
