@@ -15,3 +15,10 @@ def people_dirs(root: Path) -> list[Path]:
     if not found:
         raise FileNotFoundError(f"no people (identity.json files) under {root}")
     return found
+
+
+def cached_people_root(seed: int, count: int) -> Path:
+    """Where the demo and the evaluation keep the ``count`` people of ``seed`` they build."""
+    from activeface.paths import default_cache_dir
+
+    return default_cache_dir() / "people" / f"seed{seed}-n{count}"

@@ -37,8 +37,7 @@ from rich.table import Table
 
 from activeface import protocol
 from activeface.client.http import RecognitionClient
-from activeface.paths import default_cache_dir
-from activeface.people import people_dirs
+from activeface.people import cached_people_root, people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.protocol import DroneState, SimReset
 from activeface.zenoh_session import ZenohSettings, open_session
@@ -94,8 +93,8 @@ def _people(settings: DemoSettings, logs: Path, console: Console) -> list[Path]:
     """The people folders, each with its ``gallery.png``; built once per seed and count."""
     root = settings.people_dir
     if root is None:
-        name = f"people-seed{settings.humans_seed}-n{settings.humans}"
-        root = default_cache_dir() / "demo" / name
+        root = cached_people_root(settings.humans_seed, settings.humans)
+        name = root.name
         if not root.is_dir():
             building = root.with_name(name + ".partial")
             shutil.rmtree(building, ignore_errors=True)

@@ -34,19 +34,75 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
 
     evaluate = subparsers.add_parser("eval", help="evaluate policies")
     eval_actions = evaluate.add_subparsers(dest="eval_action", required=True, metavar="ACTION")
-    live = eval_actions.add_parser("live", help="an exported policy in the live simulator")
-    live.add_argument("--policy", type=Path, required=True)
-    live.add_argument("--humans", type=Path, required=True, help="people never trained on")
-    live.add_argument("--people", type=int, default=4, help="people evaluated (all in gallery)")
-    live.add_argument(
-        "--distances-m", dest="distances_m", type=float, nargs="+",
-        default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 10.0, 15.0, 20.0],
-    )  # fmt: skip
-    live.add_argument("--angles-deg", dest="angles_deg", type=float, nargs="+", default=[0.0])
-    live.add_argument("--max-steps", dest="max_steps", type=int, default=400)
-    live.add_argument("--stop-confidence", dest="stop_confidence", type=float, default=0.3)
-    live.add_argument("--json", dest="json_path", type=Path, help="write the full result here")
-    live.set_defaults(run=run_eval_live)
+    for table, help_text in (
+        ("table1", "the paper's Table I: setup 1, starts 1-20 m in front"),
+        ("table2", "the paper's Table II: setup 2, starts 3/5/7 m x 0-300 degrees"),
+    ):
+        parser = eval_actions.add_parser(table, help=help_text)
+        parser.add_argument(
+            "--policy", type=Path, help="the proposed agent (omitted: baselines only)"
+        )
+        parser.add_argument(
+            "--humans-seed",
+            dest="humans_seed",
+            type=int,
+            default=2,
+            help="people seed (never one the policies trained on)",
+        )
+        parser.add_argument("--humans", type=int, default=4, help="people evaluated")
+        parser.add_argument(
+            "--gallery", type=int, default=6, help="identities enrolled (>= humans)"
+        )
+        parser.add_argument(
+            "--people-dir",
+            dest="people_dir",
+            type=Path,
+            help="an existing `humans build` root instead of --humans-seed",
+        )
+        parser.add_argument(
+            "--episodes-per-cell",
+            dest="episodes_per_cell",
+            type=int,
+            default=1,
+            help="episodes per person and cell (seeded headings and lights)",
+        )
+        parser.add_argument("--max-steps", dest="max_steps", type=int, default=400)
+        parser.add_argument(
+            "--stop-confidence",
+            dest="stop_confidence",
+            type=float,
+            help="end an episode at a correct recognition this confident",
+        )
+        parser.add_argument("--transport", choices=["local", "zenoh"], default="local")
+        parser.add_argument("--workers", type=int, default=2, help="processes (local transport)")
+        parser.add_argument(
+            "--quick", action="store_true", help="fewer cells (2 people: --humans 2)"
+        )
+        parser.add_argument(
+            "--methods",
+            nargs="+",
+            choices=["static", "rule_based", "proposed"],
+            default=["static", "rule_based", "proposed"],
+        )
+        parser.add_argument("--seed", type=int, default=0, help="headings and lights")
+        parser.add_argument(
+            "--distances-m",
+            dest="distances_m",
+            type=float,
+            nargs="+",
+            help="start distances instead of the table's",
+        )
+        parser.add_argument(
+            "--angles-deg",
+            dest="angles_deg",
+            type=float,
+            nargs="+",
+            help="table2: start angles instead of the table's",
+        )
+        parser.add_argument("--json", dest="json_path", type=Path, help="every cell and episode")
+        parser.add_argument("--md", dest="md_path", type=Path, help="markdown table")
+        parser.add_argument("--plot", dest="plot_path", type=Path, help="PNG plot")
+        parser.set_defaults(run=run_eval_table, table=table)  # fmt: skip
 
     pipeline = bench_subparsers.add_parser(
         "pipeline", help="sim (lockstep) + edge + server over Zenoh and HTTP, per controller"
@@ -114,16 +170,35 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_eval_live(args: argparse.Namespace) -> int:
-    from activeface.training.live_eval import evaluate_live
+def run_eval_table(args: argparse.Namespace) -> int:
+    from activeface.training.tables import (
+        EvalOptions,
+        evaluate_table,
+        write_json,
+        write_markdown,
+        write_plot,
+    )
 
-    result = evaluate_live(
-        args.policy, args.humans, people=args.people, distances_m=args.distances_m,
-        angles_deg=args.angles_deg, max_steps=args.max_steps,
-        stop_confidence=args.stop_confidence,
+    options = EvalOptions(
+        table=args.table, policy=args.policy, humans_seed=args.humans_seed, humans=args.humans,
+        gallery=max(args.gallery, args.humans), episodes_per_cell=args.episodes_per_cell,
+        max_steps=args.max_steps, stop_confidence=args.stop_confidence, transport=args.transport,
+        workers=args.workers, quick=args.quick, people_dir=args.people_dir, seed=args.seed,
+        methods=tuple(args.methods),
+        distances_m=tuple(args.distances_m) if args.distances_m else None,
+        angles_deg=tuple(args.angles_deg) if args.angles_deg else None,
     )  # fmt: skip
+    report = evaluate_table(options)
     if args.json_path is not None:
-        args.json_path.write_text(json.dumps(result, indent=1))
-    summary = {k: v for k, v in result.items() if k != "episodes"}
-    print(json.dumps(summary))
+        write_json(report, args.json_path)
+    if args.md_path is not None:
+        write_markdown(report, args.md_path)
+    if args.plot_path is not None:
+        write_plot(report, args.plot_path)
+    summary = {
+        method: {k: v for k, v in result.items() if k not in ("cells", "episodes")}
+        for method, result in report.items()
+        if method != "meta"
+    }
+    print(json.dumps({"table": args.table, "wall_s": report["meta"]["wall_s"], **summary}))
     return 0

@@ -28,7 +28,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from activeface.machine import describe_machine
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.render_cache import RenderCache
-from activeface.training.cached_eval import evaluate_on_cache
+from activeface.training.episodes import evaluate_on_cache
 from activeface.training.policy import PaperPolicy
 
 

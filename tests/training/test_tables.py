@@ -1,0 +1,86 @@
+"""The evaluation harness on real renders and the real recognizer, both transports."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from activeface.training.tables import (
+    METHODS,
+    EvalOptions,
+    evaluate_table,
+    write_json,
+    write_markdown,
+    write_plot,
+)
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"
+CELL_KEYS = {"distance_m", "angle_deg", "confidence", "success_rate", "steps", "recognizer_calls"}
+
+
+def _options(people: list[Path], **changes: object) -> EvalOptions:
+    base: dict[str, object] = {
+        "table": "table1", "policy": SHIPPED, "people_dir": people[0].parent, "humans": 2,
+        "gallery": 3, "max_steps": 30, "distances_m": (1.0, 15.0), "workers": 2,
+    }  # fmt: skip
+    return EvalOptions(**{**base, **changes})  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def local_report(people: list[Path]) -> dict[str, object]:
+    return evaluate_table(_options(people))
+
+
+def test_every_method_has_its_cells_and_the_baselines_behave_as_the_paper_says(
+    local_report: dict[str, dict],  # type: ignore[type-arg]
+) -> None:
+    assert set(METHODS) <= set(local_report)
+    for method in METHODS:
+        cells = local_report[method]["cells"]
+        assert [c["distance_m"] for c in cells] == [1.0, 15.0]
+        assert all(set(c) >= CELL_KEYS for c in cells)
+        assert 0.0 <= local_report[method]["mean_confidence"] <= 1.0
+    static = {c["distance_m"]: c for c in local_report["static"]["cells"]}
+    assert static[1.0]["confidence"] > 0.3 and static[1.0]["success_rate"] == 1.0
+    assert static[15.0]["confidence"] == 0.0  # a face too small to find from where it starts
+    proposed = {c["distance_m"]: c for c in local_report["proposed"]["cells"]}
+    assert proposed[1.0]["success_rate"] == 1.0
+    # A stay repeated at one pose ends the episode: static stops after two calls.
+    assert local_report["static"]["recognizer_calls_per_episode"] == 2.0
+
+
+def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) -> None:
+    write_json(local_report, tmp_path / "t.json")
+    write_markdown(local_report, tmp_path / "t.md")
+    write_plot(local_report, tmp_path / "t.png")
+    assert json.loads((tmp_path / "t.json").read_text())["meta"]["table"] == "table1"
+    markdown = (tmp_path / "t.md").read_text()
+    assert "| 15 m |" in markdown and "paper (summary)" in markdown
+    assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_rerun_with_the_same_seed_gives_the_same_numbers(
+    people: list[Path],
+    local_report: dict[str, dict],  # type: ignore[type-arg]
+) -> None:
+    again = evaluate_table(_options(people, methods=("static",), workers=1))
+    assert [c["confidence"] for c in again["static"]["cells"]] == [
+        c["confidence"] for c in local_report["static"]["cells"]
+    ]
+
+
+def test_the_deployed_path_over_zenoh_matches_the_local_env(
+    people: list[Path],
+    local_report: dict[str, dict],  # type: ignore[type-arg]
+) -> None:
+    report = evaluate_table(
+        _options(people, transport="zenoh", methods=("static", "proposed"), distances_m=(1.0,))
+    )
+    for method in ("static", "proposed"):
+        (cell,) = report[method]["cells"]
+        local = local_report[method]["cells"][0]
+        # Same renders, same pipeline (in-process vs the server behind HTTP): same confidence.
+        assert cell["confidence"] == pytest.approx(local["confidence"], abs=1e-4), method
+        assert cell["recognizer_calls"] >= 1

@@ -1,0 +1,533 @@
+"""``activeface eval table1|table2``: the paper's Tables I and II with the real recognizer.
+
+Methods (the paper's three): ``static`` (stays where it starts and recognises), ``rule_based``
+(:class:`~activeface.client.controllers.RuleController`: a face detector on every frame),
+``proposed`` (an exported policy, greedy). Grids: Table I, setup 1, starts 1-20 m in front of the
+person; Table II, setup 2, starts at 3/5/7 m and 0-300 degrees around them. People: built from a
+seed (never one a shipped policy trained on); the gallery holds ``gallery`` of them (frontal 1 m
+views), the first ``humans`` are evaluated. Each (person, episode k) gets a seeded heading and
+light, the same for every method and cell.
+
+Episodes and metrics: :mod:`activeface.training.episodes` (confidence reached = that of the last
+recognition within the budget, 0 when wrong). Transports:
+
+- ``local``: the gymnasium env in worker processes (both cores), the service's pipeline in-process;
+- ``zenoh``: the deployed path: ``activeface server`` (HTTP), ``activeface sim`` (lockstep) and one
+  ``activeface edge`` process per episode, over Zenoh. The harness reads the ``cmd`` and
+  ``recognition`` topics like any observer and ends an episode by stopping the edge.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import queue
+import secrets
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from activeface.client.controllers import (
+    Controller,
+    OnnxPolicy,
+    PolicyController,
+    RuleController,
+    StaticController,
+)
+from activeface.people import cached_people_root, people_dirs
+from activeface.process import ChildProcess, ServerProcess, free_port
+from activeface.training.episodes import Outcome, run_episode, summarise_cells
+
+METHODS = ("static", "rule_based", "proposed")
+EDGE_CONTROLLER = {"static": "static", "rule_based": "rule", "proposed": "policy"}
+Transport = Literal["local", "zenoh"]
+
+
+@dataclass(frozen=True)
+class Grid:
+    setup: Literal[1, 2]
+    distances_m: tuple[float, ...]
+    angles_deg: tuple[float, ...]
+
+
+GRIDS: dict[str, Grid] = {
+    "table1": Grid(1, (1, 2, 3, 4, 5, 6, 7, 10, 15, 20), (0,)),
+    "table2": Grid(2, (3, 5, 7), (0, 60, 120, 180, 240, 300)),
+}
+QUICK_GRIDS: dict[str, Grid] = {
+    "table1": Grid(1, (1, 4, 7, 15), (0,)),
+    "table2": Grid(2, (3, 7), (0, 120, 240)),
+}
+
+# What the paper reports, as summarised in the project's design notes (per-cell values were not
+# transcribed): the markdown table shows these beside the measured numbers.
+PAPER_SUMMARY = {
+    "table1": {
+        "static": "recognised up to 4 m, 0 beyond",
+        "rule_based": "recognised up to 6 m, 0 beyond",
+        "proposed": "~0.76 up to 7 m, 0.48 at 20 m",
+    },
+    "table2": {
+        "static": "0 from most angles",
+        "rule_based": "0 from most angles",
+        "proposed": "~0.76-0.79 from every start",
+    },
+}
+
+
+@dataclass
+class EvalOptions:
+    table: Literal["table1", "table2"]
+    policy: Path | None = None
+    humans_seed: int = 2
+    humans: int = 4
+    gallery: int = 6
+    episodes_per_cell: int = 1
+    max_steps: int = 400
+    stop_confidence: float | None = None
+    transport: Transport = "local"
+    workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
+    quick: bool = False
+    people_dir: Path | None = None
+    seed: int = 0
+    methods: tuple[str, ...] = METHODS
+    distances_m: tuple[float, ...] | None = None
+    """Start distances instead of the table's (or the quick mode's)."""
+    angles_deg: tuple[float, ...] | None = None
+    log_dir: Path | None = None
+    """zenoh transport: keep the child processes' logs here (default: a temporary dir)."""
+
+    @property
+    def grid(self) -> Grid:
+        table = (QUICK_GRIDS if self.quick else GRIDS)[self.table]
+        return Grid(
+            table.setup,
+            self.distances_m or table.distances_m,
+            self.angles_deg
+            if self.angles_deg is not None and table.setup == 2
+            else table.angles_deg,
+        )
+
+
+@dataclass(frozen=True)
+class Job:
+    method: str
+    person: int
+    distance_m: float
+    angle_deg: float
+    episode: int
+
+
+def _scene_seed(seed: int, person: int, episode: int) -> int:
+    """One heading and light per (person, episode): every method and cell sees the same. Drawn
+    as the sim node's ``sim/reset`` draws them, so both transports show the same scenes."""
+    return int(np.random.SeedSequence([seed, person, episode]).generate_state(1)[0] >> 1)
+
+
+def resolve_people(options: EvalOptions) -> list[Path]:
+    """The gallery's people folders (built once per seed and count into the cache dir)."""
+    if options.people_dir is not None:
+        dirs = people_dirs(options.people_dir)
+    else:
+        root = cached_people_root(options.humans_seed, options.gallery)
+        if not root.is_dir():
+            from activeface.sim.humans import build_people
+
+            partial = root.with_name(root.name + ".partial")
+            build_people(seed=options.humans_seed, count=options.gallery, out_root=partial)
+            partial.rename(root)
+        dirs = people_dirs(root)
+    if len(dirs) < max(options.humans, 2):
+        raise ValueError(f"{len(dirs)} people: need at least {max(options.humans, 2)}")
+    return dirs[: max(options.gallery, options.humans)]
+
+
+# -- local transport: the env in worker processes ------------------------------------------------
+
+
+class _LocalRunner:
+    """One worker's env and controllers (built once per process)."""
+
+    def __init__(self, people: list[Path], options: EvalOptions) -> None:
+        from activeface.sim.env import ActiveFaceEnv
+        from activeface.sim.recognition import simulated_recognizer
+        from activeface.sim.world import WorldConfig
+
+        self.options = options
+        self.env = ActiveFaceEnv(
+            people, setup=options.grid.setup, config=WorldConfig(), episode_steps=options.max_steps
+        )
+        detector = simulated_recognizer()
+
+        def detect(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
+            faces = detector.run(frame, embed=False).faces
+            return [(f.detection.x1, f.detection.y1, f.detection.x2, f.detection.y2) for f in faces]
+
+        self.controllers: dict[str, Controller] = {
+            "static": StaticController(options.grid.setup),
+            "rule_based": RuleController(detect, options.grid.setup),
+        }
+        if options.policy is not None:
+            self.controllers["proposed"] = PolicyController(OnnxPolicy(options.policy))
+
+    def run(self, job: Job) -> Outcome:
+        from activeface.sim.person_scene import random_light
+        from activeface.sim.world import Scene
+
+        rng = np.random.default_rng(_scene_seed(self.options.seed, job.person, job.episode))
+        scene = Scene(self.env.people[job.person], float(rng.uniform(0, 360)), random_light(rng))
+        return run_episode(
+            self.env, self.controllers[job.method], self.options.max_steps,
+            self.options.stop_confidence, scene=scene, person=job.person,
+            distance_m=job.distance_m, arc_deg=job.angle_deg,
+        )  # fmt: skip
+
+
+_WORKER: _LocalRunner | None = None
+
+
+def _init_worker(people: list[Path], options: EvalOptions) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = _LocalRunner(people, options)
+
+
+def _run_job(job: Job) -> tuple[Job, Outcome, float]:
+    assert _WORKER is not None
+    start = time.perf_counter()
+    outcome = _WORKER.run(job)
+    return job, outcome, time.perf_counter() - start
+
+
+def _run_local(
+    people: list[Path], options: EvalOptions, jobs: list[Job]
+) -> Iterator[tuple[Job, Outcome, float]]:
+    if options.workers <= 1:
+        _init_worker(people, options)
+        yield from map(_run_job, jobs)
+        return
+    # spawn: PyBullet and ONNX Runtime must not be inherited through fork.
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(options.workers, _init_worker, (people, options)) as pool:
+        yield from pool.imap_unordered(_run_job, jobs)
+
+
+# -- zenoh transport: the deployed processes -----------------------------------------------------
+
+
+class _ZenohRunner:
+    """Server + sim node (lockstep) for the whole run; an edge process per episode."""
+
+    DRONE = "eval"
+
+    def __init__(self, people: list[Path], options: EvalOptions, stack: ExitStack) -> None:
+        import zenoh
+
+        from activeface import protocol
+        from activeface.client.http import RecognitionClient
+        from activeface.zenoh_session import ZenohSettings, open_session
+
+        self.options = options
+        self.people = people
+        self.tmp = options.log_dir or Path(
+            stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-eval-"))
+        )
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        api_key = secrets.token_urlsafe(24)
+        self.server = stack.enter_context(
+            ServerProcess(
+                self.tmp / "data",
+                extra_args=["--people", "simulated"],
+                env={"ACTIVEFACE_API_KEY": api_key},
+            )
+        )
+        gallery = [p for p in people if not (p / "gallery.png").is_file()]
+        if gallery:
+            from activeface.sim.recognition import write_gallery_images
+            from activeface.sim.world import WorldConfig
+
+            write_gallery_images(gallery, WorldConfig())
+        with RecognitionClient(self.server.url, api_key=api_key, timeout_s=120.0) as client:
+            for person in people:
+                client.enroll(person.name, [person / "gallery.png"])
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        root = Path(os.path.commonpath([str(p) for p in people]))
+        sim_args = [
+            "sim", "--drone", self.DRONE, "--human", str(root), "--mode", "lockstep",
+            "--setup", str(options.grid.setup), "--zenoh-listen", self.endpoint,
+        ]  # fmt: skip
+        stack.enter_context(ChildProcess(sim_args, self.tmp / "sim.log"))
+        self._root_people = people_dirs(root)
+        self.session: zenoh.Session = stack.enter_context(
+            open_session(ZenohSettings(zenoh_connect=[self.endpoint]))
+        )
+        self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        for topic in (protocol.CMD, protocol.RECOGNITION, protocol.STATE):
+            subscriber = self.session.declare_subscriber(
+                protocol.key(self.DRONE, topic), self._observer(topic)
+            )
+            stack.callback(subscriber.undeclare)
+
+    def _observer(self, topic: str) -> Callable[[Any], None]:
+        def observe(sample: Any) -> None:
+            self.events.put((topic, sample.payload.to_bytes()))
+
+        return observe
+
+    def _reset(self, job: Job) -> Any:
+        from activeface import protocol
+        from activeface.protocol import DroneState, SimReset
+
+        request = SimReset(
+            person=self._root_people.index(self.people[job.person]),
+            distance_m=job.distance_m,
+            arc_deg=job.angle_deg,
+            seed=_scene_seed(self.options.seed, job.person, job.episode),
+        )
+        key = protocol.key(self.DRONE, protocol.SIM_RESET)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            for reply in self.session.get(key, payload=request.to_json_bytes(), timeout=30.0):
+                if reply.ok is None:
+                    raise RuntimeError(f"the sim refused a reset: {reply.err}")
+                return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
+            time.sleep(0.5)  # the sim node is still starting
+        raise TimeoutError("the sim node did not answer a reset")
+
+    def run(self, job: Job) -> Outcome:
+        from activeface.protocol import Command, DroneState, RecognitionEvent, decode_json
+
+        options = self.options
+        state = self._reset(job)
+        while not self.events.empty():
+            self.events.get_nowait()  # the previous episode's stragglers
+        person = self.people[job.person].name
+        args = [
+            "edge", "--drone", self.DRONE, "--server", self.server.url,
+            "--controller", EDGE_CONTROLLER[job.method], "--setup", str(options.grid.setup),
+            "--target", person, "--target-confidence", str(options.stop_confidence or 1.0),
+            "--max-steps", str(options.max_steps), "--missions", "1",
+            "--zenoh-connect", self.endpoint,
+        ]  # fmt: skip
+        if job.method == "proposed":
+            assert options.policy is not None
+            args += ["--policy", str(options.policy)]
+        steps = calls = 0
+        last_confidence = 0.0
+        first_correct: int | None = None
+        stayed_before = False  # the previous command was a stay too
+        controller_ms: list[float] = []
+        pose = state.pose
+        deadline = time.monotonic() + 60 + options.max_steps * 5.0
+        # A loaded machine's recognizer can take seconds: an edge timeout would read as a miss.
+        env = {"ACTIVEFACE_HTTP_TIMEOUT_S": "120"}
+        with ChildProcess(args, self.tmp / "edge.log", env) as edge:
+            while edge.returncode is None and time.monotonic() < deadline:
+                try:
+                    topic, payload = self.events.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                if topic == "state":
+                    observed = decode_json(DroneState, payload)
+                    if observed.frame_id >= state.frame_id:
+                        pose = observed.pose
+                    continue
+                if topic == "cmd":
+                    command = decode_json(Command, payload)
+                    if command.frame_id < state.frame_id:
+                        continue
+                    steps += 1
+                    controller_ms.append(command.policy_ms)
+                    if command.action_name != "stay":
+                        stayed_before = False
+                    continue
+                event = decode_json(RecognitionEvent, payload)
+                if event.frame_id < state.frame_id:
+                    continue
+                calls += 1
+                last_confidence = event.confidence if event.identity == person else 0.0
+                if last_confidence > 0 and first_correct is None:
+                    first_correct = steps
+                if stayed_before:
+                    break  # two stays at one pose: the rest of the budget would repeat it
+                stayed_before = True
+            edge.stop()
+        if edge.returncode not in (0, -15):  # -15: SIGTERM before its handler was installed
+            raise RuntimeError(f"the edge failed ({edge.returncode}); see {edge.log_path}")
+        return Outcome(
+            confidence=last_confidence,
+            success=last_confidence > 0,
+            steps_to_first_correct=first_correct,
+            recognizer_calls=calls,
+            steps=steps,
+            final_distance_m=pose.radius_m,
+            final_arc_deg=pose.arc_deg,
+            controller_ms_mean=float(np.mean(controller_ms)) if controller_ms else 0.0,
+        )
+
+    def timed(self, job: Job) -> tuple[Job, Outcome, float]:
+        start = time.perf_counter()
+        outcome = self.run(job)
+        return job, outcome, time.perf_counter() - start
+
+
+# -- the whole evaluation ------------------------------------------------------------------------
+
+
+def evaluate_table(options: EvalOptions) -> dict[str, Any]:
+    """Run every method over the table's grid; the JSON report (one key per method)."""
+    from rich.progress import Progress
+
+    methods = [m for m in options.methods if m != "proposed" or options.policy is not None]
+    if options.policy is not None:
+        setup = OnnxPolicy(options.policy).setup
+        if setup != options.grid.setup:
+            raise ValueError(f"{options.policy} is a setup-{setup} policy; {options.table} is "
+                             f"setup {options.grid.setup}")  # fmt: skip
+    people = resolve_people(options)
+    grid = options.grid
+    jobs = [
+        Job(method, person, float(d), float(a), k)
+        for k in range(options.episodes_per_cell)
+        for person in range(options.humans)
+        for d in grid.distances_m
+        for a in grid.angles_deg
+        for method in methods
+    ]
+    runs: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
+    wall_s: dict[str, list[float]] = {m: [] for m in methods}
+    started = time.perf_counter()
+    with ExitStack() as stack, Progress() as progress:
+        task = progress.add_task(f"{options.table} ({options.transport})", total=len(jobs))
+        if options.transport == "local":
+            results = _run_local(people, options, jobs)
+        else:
+            runner = _ZenohRunner(people, options, stack)
+            results = map(runner.timed, jobs)
+        for job, outcome, episode_s in results:
+            runs[job.method].append(
+                {"person": job.person, "distance_m": job.distance_m, "angle_deg": job.angle_deg,
+                 "episode": job.episode, "wall_s": round(episode_s, 3), **outcome.as_dict()}
+            )  # fmt: skip
+            wall_s[job.method].append(episode_s)
+            progress.advance(task)
+    report: dict[str, Any] = {}
+    for method in methods:
+        cells = summarise_cells(
+            runs[method], [float(d) for d in grid.distances_m],
+            [float(a) for a in grid.angles_deg], options.max_steps,
+        )  # fmt: skip
+        report[method] = {
+            "cells": cells,
+            "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
+            "success_rate": float(np.mean([c["success_rate"] for c in cells])),
+            "recognizer_calls_per_episode": float(
+                np.mean([r["recognizer_calls"] for r in runs[method]])
+            ),
+            "wall_s_per_episode": float(np.mean(wall_s[method])),
+            "controller_ms_mean": float(np.mean([r["controller_ms_mean"] for r in runs[method]])),
+            "episodes": runs[method],
+        }
+    report["meta"] = {
+        **{k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
+        "grid": asdict(grid),
+        "people": [p.name for p in people[: options.humans]],
+        "gallery_people": [p.name for p in people],
+        "people_root": str(people[0].parent),
+        "wall_s": round(time.perf_counter() - started, 1),
+        "paper": PAPER_SUMMARY[options.table],
+        "metric": "confidence of the last recognition within the budget, 0 when wrong",
+    }
+    return report
+
+
+def write_markdown(report: dict[str, Any], path: Path) -> None:
+    meta = report["meta"]
+    methods = [m for m in METHODS if m in report]
+    setup = meta["grid"]["setup"]
+    lines = [
+        f"{meta['table'].replace('table', 'Table ')} (setup {setup}, {meta['transport']}): "
+        f"confidence reached (success rate) per start, {len(meta['people'])} people never "
+        f"trained on (seed {meta['humans_seed']}), gallery of {len(meta['gallery_people'])}, "
+        f"{meta['episodes_per_cell']} episode(s) per person and cell, {meta['max_steps']} steps.",
+        "",
+        "| start | " + " | ".join(methods) + " |",
+        "| --- | " + " | ".join("---" for _ in methods) + " |",
+    ]
+    for index, cell in enumerate(report[methods[0]]["cells"]):
+        start = f"{cell['distance_m']:g} m" + (f", {cell['angle_deg']:g}°" if setup == 2 else "")
+        values = [
+            f"{report[m]['cells'][index]['confidence']:.2f} "
+            f"({report[m]['cells'][index]['success_rate']:.0%})"
+            for m in methods
+        ]
+        lines.append(f"| {start} | " + " | ".join(values) + " |")
+    lines.append(
+        "| **mean** | "
+        + " | ".join(f"**{report[m]['mean_confidence']:.2f}**" for m in methods)
+        + " |"
+    )
+    lines.append(
+        "| recognizer calls / episode | "
+        + " | ".join(f"{report[m]['recognizer_calls_per_episode']:.1f}" for m in methods)
+        + " |"
+    )
+    lines.append(
+        "| controller ms / frame | "
+        + " | ".join(f"{report[m]['controller_ms_mean']:.2f}" for m in methods)
+        + " |"
+    )
+    lines.append("| paper (summary) | " + " | ".join(meta["paper"][m] for m in methods) + " |")
+    lines += ["", f"Wall time: {meta['wall_s']:.0f} s."]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meta = report["meta"]
+    methods = [m for m in METHODS if m in report]
+    if meta["grid"]["setup"] == 1:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for method in methods:
+            cells = report[method]["cells"]
+            ax.plot([c["distance_m"] for c in cells], [c["confidence"] for c in cells],
+                    marker="o", label=method)  # fmt: skip
+        ax.set_xlabel("start distance (m)")
+        ax.set_ylabel("confidence reached")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        ax.set_title("Table I (setup 1): confidence vs start distance")
+    else:
+        distances = meta["grid"]["distances_m"]
+        fig, axes = plt.subplots(
+            1, len(distances), figsize=(4 * len(distances), 4), subplot_kw={"projection": "polar"}
+        )
+        for ax, distance_m in zip(np.atleast_1d(axes), distances, strict=True):
+            for method in methods:
+                cells = [c for c in report[method]["cells"] if c["distance_m"] == distance_m]
+                angles = np.radians([c["angle_deg"] for c in cells] + [cells[0]["angle_deg"]])
+                values = [c["confidence"] for c in cells] + [cells[0]["confidence"]]
+                ax.plot(angles, values, marker="o", label=method)
+            ax.set_ylim(0, 1)
+            ax.set_title(f"start {distance_m:g} m")
+        np.atleast_1d(axes)[-1].legend(loc="lower right", bbox_to_anchor=(1.3, -0.1))
+        fig.suptitle("Table II (setup 2): confidence vs start angle (0° = in front of the face)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_json(report: dict[str, Any], path: Path) -> None:
+    path.write_text(json.dumps(report, indent=1, allow_nan=False))
