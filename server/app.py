@@ -260,8 +260,10 @@ def create_app(
         uploads = await _read_uploads(images)
         return await run_in_threadpool(svc.enroll, name, uploads)
 
+    # Plain def: FastAPI runs these in its thread pool, so that waiting for the gallery lock
+    # (held while an enrolment commits and fsyncs) never blocks the event loop.
     @app.get("/v1/identities", response_model=list[schemas.Identity], tags=["gallery"])
-    async def list_identities() -> list[schemas.Identity]:
+    def list_identities() -> list[schemas.Identity]:
         return [to_identity(record) for record in gallery.list()]
 
     @app.get(
@@ -270,7 +272,7 @@ def create_app(
         responses=_ERRORS,
         tags=["gallery"],
     )
-    async def get_identity(identity_id: str) -> schemas.Identity:
+    def get_identity(identity_id: str) -> schemas.Identity:
         return to_identity(gallery.get(identity_id))
 
     @app.post(
