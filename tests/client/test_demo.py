@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -109,3 +112,52 @@ def test_demo_flies_missions_and_the_dashboard_fills_live(
         assert 0 < mission["confidence"] <= 1 and mission["recognizer_calls"] >= 1
     assert report["latency"]["frame_to_cmd_ms_p50"] > 0
     assert report["latency"]["recognition_ms_p50"] > 0
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    """Pids whose command line contains ``text`` (from /proc: Linux)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue  # it ended meanwhile
+        if text in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+def test_ctrl_c_stops_every_child_and_frees_the_ports(people: list[Path], tmp_path: Path) -> None:
+    port = free_port()
+    root = tmp_path / "people"
+    shutil.copytree(people[0].parent, root)
+    logs = tmp_path / "logs"
+    demo = ChildProcess(
+        ["demo", "--people-dir", str(root), "--humans", str(len(people)), "--episodes", "20",
+         "--port", str(port), "--log-dir", str(logs)],
+        tmp_path / "demo.log",
+    )  # fmt: skip
+    with demo:
+        deadline = time.monotonic() + 300
+        while not (logs / "edge.log").exists():  # the first mission's edge is up
+            assert demo.returncode is None, f"the demo exited early; see {demo.log_path}"
+            assert time.monotonic() < deadline, "no mission started within 300 s"
+            time.sleep(0.2)
+        children = _processes_mentioning(str(root)) + _processes_mentioning(f"--port {port}")
+        assert len(children) >= 2  # the sim (people root) and the server (its port)
+        os.kill(demo.pid, signal.SIGINT)
+        assert demo.wait(timeout_s=60) == 130
+    leftovers = [
+        pid
+        for pid in _processes_mentioning(str(root)) + _processes_mentioning(str(logs))
+        + _processes_mentioning(f"--port {port}")
+        if pid != os.getpid()
+    ]  # fmt: skip
+    assert leftovers == [], f"child processes outlived the demo: {leftovers}"
+    with socket.socket() as sock:
+        # SO_REUSEADDR: closed connections may linger in TIME_WAIT; a listener would still block.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", port))
+        sock.listen()  # nobody listens on the server's port any more
