@@ -9,8 +9,6 @@ import httpx
 import pytest
 from PIL import Image
 
-from activeface.process import ServerProcess
-
 
 def _png(width: int, height: int, color: tuple[int, int, int] = (120, 120, 120)) -> bytes:
     buffer = io.BytesIO()
@@ -26,30 +24,6 @@ def _assert_error(response: httpx.Response, status: int, code: str) -> dict[str,
     assert isinstance(body["error"]["message"], str) and body["error"]["message"]
     assert "Traceback" not in response.text
     return dict(body["error"])
-
-
-@pytest.fixture(scope="module")
-def auth(api_key: str) -> dict[str, str]:
-    return {"X-API-Key": api_key}
-
-
-@pytest.fixture(scope="module")
-def http(server: ServerProcess) -> httpx.Client:
-    return httpx.Client(base_url=server.url, timeout=60.0)
-
-
-@pytest.fixture(scope="module")
-def hopper_id(auth: dict[str, str], http: httpx.Client, hopper_jpeg: bytes) -> str:
-    response = http.post(
-        "/v1/identities",
-        data={"name": "grace_hopper"},
-        files=[("images", ("hopper.jpg", hopper_jpeg, "image/jpeg"))],
-        headers=auth,
-    )
-    assert response.status_code == 201, response.text
-    body = response.json()
-    assert body["name"] == "grace_hopper" and body["num_images"] == 1
-    return str(body["id"])
 
 
 def test_health_and_readiness(http: httpx.Client) -> None:

@@ -8,9 +8,7 @@ identified as the person enrolled from the upright colour photo.
 
 from __future__ import annotations
 
-import io
 import struct
-import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ import httpx
 import numpy as np
 import pytest
 import schemathesis
+from crafted_images import encode, png_declaring
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
@@ -68,28 +67,6 @@ def assert_image_answer(response: httpx.Response) -> None:
         assert_json_error(response)
 
 
-def _encode(image: Image.Image, fmt: str, **params: Any) -> bytes:
-    buffer = io.BytesIO()
-    image.save(buffer, format=fmt, **params)
-    return buffer.getvalue()
-
-
-def _chunk(kind: bytes, payload: bytes) -> bytes:
-    body = kind + payload
-    return struct.pack(">I", len(payload)) + body + struct.pack(">I", zlib.crc32(body))
-
-
-def _png_declaring(width: int, height: int) -> bytes:
-    """A PNG header declaring ``width`` x ``height`` RGB pixels, with almost no pixel data."""
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _chunk(b"IHDR", ihdr)
-        + _chunk(b"IDAT", zlib.compress(b"\x00" * 16))
-        + _chunk(b"IEND", b"")
-    )
-
-
 def _jpeg_declaring(width: int, height: int) -> bytes:
     """SOI, a baseline SOF0 segment declaring ``width`` x ``height`` (one channel), EOI."""
     sof = b"\xff\xc0" + struct.pack(">HBHHB", 11, 8, height, width, 1) + b"\x01\x11\x00"
@@ -111,29 +88,6 @@ def server(tmp_path_factory: pytest.TempPathFactory, api_key: str) -> Iterator[S
 
 
 @pytest.fixture(scope="module")
-def http(server: ServerProcess) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url, timeout=120.0) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
-def auth(api_key: str) -> dict[str, str]:
-    return {"X-API-Key": api_key}
-
-
-@pytest.fixture(scope="module")
-def hopper_id(http: httpx.Client, auth: dict[str, str], hopper_jpeg: bytes) -> str:
-    response = http.post(
-        "/v1/identities",
-        data={"name": "grace_hopper"},
-        files=[("images", ("hopper.jpg", hopper_jpeg, "image/jpeg"))],
-        headers=auth,
-    )
-    assert response.status_code == 201, response.text
-    return str(response.json()["id"])
-
-
-@pytest.fixture(scope="module")
 def small_seeds() -> list[bytes]:
     """Small real images (a 48x56 face) in every accepted format and several modes."""
     photo = load_photo("grace_hopper").resize((48, 56))
@@ -141,12 +95,12 @@ def small_seeds() -> list[bytes]:
     exif[0x0112] = 6
     exif[0x010F] = "camera"
     seeds = [
-        _encode(photo, "JPEG"),
-        _encode(photo, "JPEG", exif=exif.tobytes(), progressive=True),
-        _encode(photo.convert("L"), "PNG"),
-        _encode(photo.convert("RGBA"), "PNG", exif=exif.tobytes()),
-        _encode(photo.convert("P"), "PNG"),
-        _encode(photo, "WEBP", exif=exif.tobytes()),
+        encode(photo, "JPEG"),
+        encode(photo, "JPEG", exif=exif.tobytes(), progressive=True),
+        encode(photo.convert("L"), "PNG"),
+        encode(photo.convert("RGBA"), "PNG", exif=exif.tobytes()),
+        encode(photo.convert("P"), "PNG"),
+        encode(photo, "WEBP", exif=exif.tobytes()),
     ]
     return seeds
 
@@ -206,7 +160,7 @@ def test_tiny_and_extreme_images_have_no_faces(http: httpx.Client, width: int, h
     """1x1 up to 3000x1: MMOD refused such shapes with a 500 before (ONNX Runtime raised)."""
     image = Image.new("RGB", (width, height), (120, 110, 100))
     response = http.post(
-        "/v1/identify", content=_encode(image, "PNG"), headers={"Content-Type": "image/png"}
+        "/v1/identify", content=encode(image, "PNG"), headers={"Content-Type": "image/png"}
     )
     assert response.status_code == 200, response.text[:300]
     assert response.json()["faces"] == []
@@ -216,15 +170,15 @@ def test_tiny_and_extreme_images_have_no_faces(http: httpx.Client, width: int, h
 @pytest.mark.parametrize(
     ("body", "status", "code"),
     [
-        (_png_declaring(0, 0), 422, "undecodable_image"),
-        (_png_declaring(0, 480), 422, "undecodable_image"),
+        (png_declaring(0, 0), 422, "undecodable_image"),
+        (png_declaring(0, 480), 422, "undecodable_image"),
         (_jpeg_declaring(0, 0), 422, "undecodable_image"),
-        (_png_declaring(100_000, 100_000), 413, "image_too_large"),
-        (_png_declaring(2**31 - 1, 2**31 - 1), 413, "image_too_large"),
-        (_png_declaring(40_001, 1000), 413, "image_too_large"),
+        (png_declaring(100_000, 100_000), 413, "image_too_large"),
+        (png_declaring(2**31 - 1, 2**31 - 1), 413, "image_too_large"),
+        (png_declaring(40_001, 1000), 413, "image_too_large"),
         (_jpeg_declaring(65_000, 65_000), 413, "image_too_large"),
         (_webp_declaring(16_384, 16_384), 413, "image_too_large"),
-        (_png_declaring(7000, 5000), 422, "undecodable_image"),  # 35 MP declared, no pixels
+        (png_declaring(7000, 5000), 422, "undecodable_image"),  # 35 MP declared, no pixels
         (_jpeg_declaring(6000, 6000), 422, "undecodable_image"),
         (b"\x89PNG\r\n\x1a\n", 422, "undecodable_image"),
         (b"\xff\xd8\xff", 422, "undecodable_image"),
@@ -258,8 +212,8 @@ def test_declared_dimensions_are_checked(
 def test_truncated_real_photos_are_undecodable(
     http: httpx.Client, hopper_jpeg: bytes, hopper_id: str
 ) -> None:
-    png = _encode(load_photo("grace_hopper"), "PNG")
-    webp = _encode(load_photo("grace_hopper"), "WEBP")
+    png = encode(load_photo("grace_hopper"), "PNG")
+    webp = encode(load_photo("grace_hopper"), "WEBP")
     for data, mime in [(hopper_jpeg, "image/jpeg"), (png, "image/png"), (webp, "image/webp")]:
         for fraction in (0.01, 0.3, 0.9):
             cut = data[: int(len(data) * fraction)]
@@ -280,7 +234,7 @@ def _exif_rotated(photo: Image.Image, orientation: int) -> bytes:
     }[orientation]
     exif = Image.Exif()
     exif[0x0112] = orientation
-    return _encode(stored, "JPEG", quality=92, exif=exif.tobytes())
+    return encode(stored, "JPEG", quality=92, exif=exif.tobytes())
 
 
 def _variants() -> dict[str, tuple[bytes, str]]:
@@ -292,16 +246,16 @@ def _variants() -> dict[str, tuple[bytes, str]]:
     framed = Image.new("RGBA", (photo.width + 80, photo.height + 80), (0, 0, 0, 0))
     framed.paste(rgba, (40, 40))
     return {
-        "grayscale-jpeg": (_encode(photo.convert("L"), "JPEG"), "image/jpeg"),
-        "grayscale-png": (_encode(photo.convert("L"), "PNG"), "image/png"),
-        "16-bit-png": (_encode(Image.fromarray(gray16), "PNG"), "image/png"),
-        "rgba-png-transparent-frame": (_encode(framed, "PNG"), "image/png"),
+        "grayscale-jpeg": (encode(photo.convert("L"), "JPEG"), "image/jpeg"),
+        "grayscale-png": (encode(photo.convert("L"), "PNG"), "image/png"),
+        "16-bit-png": (encode(Image.fromarray(gray16), "PNG"), "image/png"),
+        "rgba-png-transparent-frame": (encode(framed, "PNG"), "image/png"),
         "palette-png": (
-            _encode(photo.convert("P", palette=Image.Palette.ADAPTIVE), "PNG"),
+            encode(photo.convert("P", palette=Image.Palette.ADAPTIVE), "PNG"),
             "image/png",
         ),
-        "webp": (_encode(photo, "WEBP", quality=90), "image/webp"),
-        "cmyk-jpeg": (_encode(photo.convert("CMYK"), "JPEG"), "image/jpeg"),
+        "webp": (encode(photo, "WEBP", quality=90), "image/webp"),
+        "cmyk-jpeg": (encode(photo.convert("CMYK"), "JPEG"), "image/jpeg"),
         "exif-rotate-90": (_exif_rotated(photo, 6), "image/jpeg"),
         "exif-rotate-180": (_exif_rotated(photo, 3), "image/jpeg"),
         "exif-rotate-270": (_exif_rotated(photo, 8), "image/jpeg"),
@@ -371,7 +325,7 @@ def test_corrupt_exif_still_decodes_and_turns_upright(http: httpx.Client, hopper
         ]
     )
     stored = load_photo("grace_hopper").transpose(Image.Transpose.ROTATE_90)
-    data = _encode(stored, "JPEG", quality=92, exif=b"Exif\x00\x00" + exif)
+    data = encode(stored, "JPEG", quality=92, exif=b"Exif\x00\x00" + exif)
     response = http.post("/v1/identify", content=data, headers={"Content-Type": "image/jpeg"})
     assert response.status_code == 200, response.text[:300]
     body = response.json()
