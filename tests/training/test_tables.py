@@ -23,7 +23,7 @@ CELL_KEYS = {"distance_m", "angle_deg", "confidence", "success_rate", "steps", "
 def _options(people: list[Path], **changes: object) -> EvalOptions:
     base: dict[str, object] = {
         "table": "table1", "policy": SHIPPED, "people_dir": people[0].parent, "humans": 2,
-        "gallery": 3, "max_steps": 30, "distances_m": (1.0, 15.0), "workers": 2,
+        "gallery": 3, "max_steps": 20, "distances_m": (1.0, 15.0), "workers": 2,
     }  # fmt: skip
     return EvalOptions(**{**base, **changes})  # type: ignore[arg-type]
 
