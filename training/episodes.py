@@ -6,9 +6,11 @@ was none. Also reported: success (that confidence > 0), steps to the first corre
 recognizer calls (stays) and the controller's time per frame.
 
 An episode ends at the step budget, at the first correct recognition reaching ``stop_confidence``
-(when given, as an edge mission does), or when the controller stays twice in a row at one pose:
-the simulator and the controllers are deterministic, so the rest of the budget would only repeat
-that recognition (the reported confidence is the same; the recognizer's time is saved).
+(when given, as an edge mission does), when the controller stays twice in a row at one pose, or
+when the pose has not changed for :data:`STUCK_STEPS` steps (e.g. *forward* against the minimum
+distance between stays): the simulator and the controllers are deterministic, so the rest of the
+budget would only repeat the same frames and recognitions (the reported confidence is the same; the
+recognizer's time is saved).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ from activeface.client.controllers import Controller, Decision
 from activeface.recognition import confidence
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.render_cache import RenderCache
+
+STUCK_STEPS = 20
+"""Steps at one pose after which an episode is over (see the module docstring)."""
 
 
 @dataclass
@@ -82,14 +87,18 @@ def run_episode(
     calls = 0
     step = 0
     previous_stay_grid: tuple[int, int] | None = None
+    steps_at_pose = 0
     controller_ms: list[float] = []
     for step in range(1, max_steps + 1):
         decision = controller.decide(frame)
         controller_ms.append(decision.policy_ms)
         grid = info["grid"]
         frame, reward, _, _, info = env.step(env.actions.index(decision.action))
+        steps_at_pose = steps_at_pose + 1 if info["grid"] == grid else 0
         if decision.action is not Action.STAY:
             previous_stay_grid = None
+            if steps_at_pose >= STUCK_STEPS:
+                break
             continue
         calls += 1
         last_confidence = float(reward)
@@ -106,7 +115,7 @@ def run_episode(
             first_correct = step
         if stop_confidence is not None and last_confidence >= stop_confidence > 0:
             break
-        if previous_stay_grid == grid:
+        if previous_stay_grid == grid or steps_at_pose >= STUCK_STEPS:
             break
         previous_stay_grid = grid
     return Outcome(

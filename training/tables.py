@@ -43,7 +43,7 @@ from activeface.client.controllers import (
 )
 from activeface.people import cached_people_root, people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
-from activeface.training.episodes import Outcome, run_episode, summarise_cells
+from activeface.training.episodes import STUCK_STEPS, Outcome, run_episode, summarise_cells
 
 METHODS = ("static", "rule_based", "proposed")
 EDGE_CONTROLLER = {"static": "static", "rule_based": "rule", "proposed": "policy"}
@@ -325,6 +325,8 @@ class _ZenohRunner:
         stayed_before = False  # the previous command was a stay too
         controller_ms: list[float] = []
         pose = state.pose
+        steps_at_pose = 0
+        last_frame_id = state.frame_id  # the lockstep sim re-sends a frame while it waits
         deadline = time.monotonic() + 60 + options.max_steps * 5.0
         # A loaded machine's recognizer can take seconds: an edge timeout would read as a miss.
         env = {"ACTIVEFACE_HTTP_TIMEOUT_S": "120"}
@@ -336,8 +338,11 @@ class _ZenohRunner:
                     continue
                 if topic == "state":
                     observed = decode_json(DroneState, payload)
-                    if observed.frame_id >= state.frame_id:
-                        pose = observed.pose
+                    if observed.frame_id > last_frame_id:  # a new frame: after a command
+                        steps_at_pose = steps_at_pose + 1 if observed.pose == pose else 0
+                        pose, last_frame_id = observed.pose, observed.frame_id
+                    if steps_at_pose >= STUCK_STEPS:
+                        break  # not moved for a while: the rest would repeat (episodes.py)
                     continue
                 if topic == "cmd":
                     command = decode_json(Command, payload)
