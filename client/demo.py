@@ -62,7 +62,9 @@ class DemoSettings(BaseSettings):
         default=5.0, gt=0, description="Within the shipped setup-1 policy's measured range."
     )
     max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
-    target_confidence: float = Field(default=0.3, ge=0, le=1, description="Ends a mission.")
+    target_confidence: float = Field(
+        default=0.2, ge=0, le=1, description="A correct recognition this confident ends a mission."
+    )
     fps: float = Field(default=10.0, gt=0, description="The sim's realtime frame rate.")
     seed: int = Field(default=0, description="Who, from where, heading and light per mission.")
     port: int = Field(default=0, ge=0, le=65535, description="Server port; 0: a free one.")

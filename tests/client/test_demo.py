@@ -73,7 +73,7 @@ def test_demo_flies_missions_and_the_dashboard_fills_live(
     demo = ChildProcess(
         ["demo", "--people-dir", str(root), "--humans", str(len(people)), "--episodes", "3",
          "--port", str(port), "--json", str(out), "--log-dir", str(tmp_path / "logs"),
-         "--max-distance-m", "4.0", "--seed", "3"],
+         "--max-distance-m", "4.0", "--seed", "3", "--max-steps", "150"],
         tmp_path / "demo.log",
     )  # fmt: skip
     with demo:
