@@ -10,8 +10,17 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from activeface import __version__
+from activeface.errors import USAGE_EXIT_CODE, CommandError
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad flags fail like every other bad input: one line on stderr, exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(USAGE_EXIT_CODE, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     from activeface.sim import commands as sim_commands
     from activeface.training import commands as training_commands
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="activeface",
         description="Active vision for face recognition: recognition service, edge, simulator.",
     )
@@ -42,7 +51,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is noise here
-    result: int = args.run(args)
+    try:
+        result: int = args.run(args)
+    except CommandError as error:
+        print(f"activeface: error: {error}", file=sys.stderr)
+        return USAGE_EXIT_CODE
     return result
 
 

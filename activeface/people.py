@@ -22,3 +22,17 @@ def cached_people_root(seed: int, count: int) -> Path:
     from activeface.paths import default_cache_dir
 
     return default_cache_dir() / "people" / f"seed{seed}-n{count}"
+
+
+def ensure_people(seed: int, count: int) -> list[Path]:
+    """The ``count`` people of ``seed`` under :func:`cached_people_root`, built there first when
+    missing (into a ``.partial`` folder renamed when complete, so a crash leaves no half root).
+    Needs the simulator's dependencies."""
+    from activeface.sim.humans import build_people
+
+    root = cached_people_root(seed, count)
+    if not root.is_dir():
+        partial = root.with_name(root.name + ".partial")
+        build_people(seed=seed, count=count, out_root=partial)
+        partial.rename(root)
+    return people_dirs(root)

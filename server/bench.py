@@ -19,6 +19,7 @@ from rich.progress import track
 
 from activeface.machine import describe_machine
 from activeface.process import ServerProcess
+from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_jpeg
 
 IMAGE_SIZE = (640, 480)
@@ -61,7 +62,12 @@ def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
         _identify(client, image)  # warm-up: first-call allocations
         latencies = [
             _identify(client, image)
-            for _ in track(range(options.requests), description="sequential", transient=True)
+            for _ in track(
+                range(options.requests),
+                description="sequential",
+                transient=True,
+                console=progress_console(),
+            )
         ]
         clients = [
             httpx.Client(base_url=server.url, timeout=120.0) for _ in range(options.concurrency)

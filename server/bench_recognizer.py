@@ -16,6 +16,7 @@ from rich.progress import Progress
 
 from activeface.machine import describe_machine
 from activeface.paths import default_cache_dir
+from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_array
 from activeface.server.bench import IMAGE_SIZE
 from activeface.server.model_cache import ensure_models
@@ -46,7 +47,7 @@ def run_recognizer_benchmark(
         chips.append(align_chip(image, face.detection, face.landmarks))
     diff = float(np.abs(onnx_backend.embed(chips) - dlib_backend.embed(chips)).max())
     report: dict[str, object] = {}
-    with Progress(transient=True) as progress:
+    with Progress(transient=True, console=progress_console()) as progress:
         report["embed_ms"] = {
             "onnx": _median_ms(lambda: onnx_backend.embed(chips[:1]), runs, progress, "embed onnx"),
             "dlib": _median_ms(lambda: dlib_backend.embed(chips[:1]), runs, progress, "embed dlib"),

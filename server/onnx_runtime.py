@@ -496,14 +496,16 @@ class MmodDetector:
         self._cache: OrderedDict[tuple[int, int, int, int], _MergedPyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
 
-    def level_range(self, n_levels: int) -> tuple[int, int]:
-        """Pyramid levels [first, last] kept by the min/max face size options."""
+    def level_range(self, n_levels: int, min_face_size: float | None = None) -> tuple[int, int]:
+        """Pyramid levels [first, last] kept by the min/max face size options
+        (``min_face_size``, when given, instead of the detector's own)."""
         n = self.meta.pyramid_down
         ratio = n / (n - 1.0)
         win = max(max(w, h) for w, h, _ in self.meta.windows)
         first, last = 0, n_levels - 1
-        if self.min_face_size:
-            while first < last and win * ratio ** (first + 1) < self.min_face_size:
+        min_face_size = min_face_size or self.min_face_size
+        if min_face_size:
+            while first < last and win * ratio ** (first + 1) < min_face_size:
                 first += 1
         if self.max_face_size:
             while last > first and win * ratio ** (last - 1) > self.max_face_size:
@@ -546,11 +548,14 @@ class MmodDetector:
                 self._cache.popitem(last=False)
         return hit
 
-    def raw_detections(self, img: NDArray[np.uint8]) -> list[MmodDetection]:
-        """Detections for a uint8 [H,W,3] RGB image at its own scale (no upsampling)."""
+    def raw_detections(
+        self, img: NDArray[np.uint8], min_face_size: float | None = None
+    ) -> list[MmodDetection]:
+        """Detections for a uint8 [H,W,3] RGB image at its own scale (no upsampling);
+        ``min_face_size`` as in :meth:`level_range`."""
         n = self.meta.pyramid_down
         sizes = pyramid_level_sizes(img.shape[0], img.shape[1], n)
-        first, last = self.level_range(len(sizes))
+        first, last = self.level_range(len(sizes), min_face_size)
         if self.pyramid == "numpy":
             m = self.meta
             pyr = tiled_pyramid(
@@ -607,7 +612,7 @@ class MmodDetector:
         ]
 
     def detect(
-        self, image_rgb: NDArray[Any], upsample: int = 0
+        self, image_rgb: NDArray[Any], upsample: int = 0, min_face_px: float = 0
     ) -> list[tuple[int, int, int, int, float]]:
         """Detect faces.
 
@@ -616,6 +621,8 @@ class MmodDetector:
                 0..255).
             upsample: like dlib's ``upsample_num_times``; the image is enlarged 2x per step
                 (bilinear; *not* bit-identical to dlib's pyramid_up) and boxes scaled back.
+            min_face_px: this call's ``min_face_size``, in ``image_rgb``'s pixels (0: the
+                detector's own).
         Returns:
             list of (left, top, right, bottom, score): dlib's inclusive integer corners in
             image pixels, sorted by descending score (dlib's order).
@@ -629,7 +636,7 @@ class MmodDetector:
         if upsample:
             size = (img.shape[1] * factor, img.shape[0] * factor)
             img = np.asarray(Image.fromarray(img).resize(size, Image.Resampling.BILINEAR))
-        dets = self.raw_detections(img)
+        dets = self.raw_detections(img, min_face_px * factor or None)
         if factor == 1:
             return [d.as_tuple() for d in dets]
         return [

@@ -17,6 +17,7 @@ from typing import Protocol
 import dlib
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image
 
 from activeface.server import model_files
 from activeface.server.imaging import RgbImage
@@ -66,8 +67,9 @@ class FaceBackend(Protocol):
     model_id: str
     detector: str
 
-    def detect(self, image: RgbImage) -> list[Detection]:
-        """Face boxes in ``image``, any order."""
+    def detect(self, image: RgbImage, min_face_px: int = 0) -> list[Detection]:
+        """Face boxes in ``image``, any order. ``min_face_px`` (0: none) is a speed hint: a
+        backend may skip the work that only finds faces smaller than that (px)."""
         ...
 
     def landmarks(self, image: RgbImage, detection: Detection) -> Landmarks:
@@ -88,6 +90,22 @@ def _from_dlib_corners(left: int, top: int, right: int, bottom: int, score: floa
     return Detection(left, top, right + 1, bottom + 1, score)
 
 
+#: dlib's frontal (HOG) face detector: its detection window (px) and pyramid step (each level
+#: is 5/6 of the one above: ``pyramid_down<6>``).
+HOG_WINDOW_PX = 80
+HOG_PYRAMID_RATIO = 6 / 5
+
+
+def hog_levels_skipped(min_face_px: int, upsample: int) -> int:
+    """Top pyramid levels (of the image upsampled ``upsample`` times) that only find faces
+    smaller than ``min_face_px``, less one level of slack."""
+    target_px = min_face_px * 2**upsample
+    skipped = 0
+    while HOG_WINDOW_PX * HOG_PYRAMID_RATIO ** (skipped + 1) < target_px:
+        skipped += 1
+    return skipped
+
+
 class _DlibStages:
     """The dlib parts every backend shares: the 5-point landmarks and dlib's HOG detector.
 
@@ -105,11 +123,13 @@ class _DlibStages:
         image: RgbImage,
         detector: str,
         detect_mmod: Callable[[RgbImage], list[Detection]],
+        min_face_px: int = 0,
     ) -> list[Detection]:
-        """Run ``detector`` ("hog", "mmod" or "hog+mmod"): MMOD is the backend's own network."""
+        """Run ``detector`` ("hog", "mmod" or "hog+mmod"): MMOD is the backend's own network
+        (which takes its own ``min_face_px``); HOG skips levels by ``min_face_px``."""
         if detector == "mmod":
             return self._mmod_if_large_enough(image, detect_mmod)
-        found = self.detect_hog(image)
+        found = self.detect_hog(image, min_face_px)
         if found or detector == "hog":
             return found
         return self._mmod_if_large_enough(image, detect_mmod)
@@ -121,11 +141,33 @@ class _DlibStages:
             return []
         return detect_mmod(image)
 
-    def detect_hog(self, image: RgbImage) -> list[Detection]:
-        with self._lock:
-            rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
+    def detect_hog(self, image: RgbImage, min_face_px: int = 0) -> list[Detection]:
+        """dlib's HOG detector, upsampled ``upsample`` times. With ``min_face_px``, the image
+        goes straight to the first pyramid level that can find a face of that size (one level
+        of slack below it, as MMOD prunes): the same level scales, resampled directly, so
+        boxes agree statistically, not bit for bit, with the unpruned search."""
+        skipped = hog_levels_skipped(min_face_px, self._upsample)
+        if skipped == 0:
+            with self._lock:
+                rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
+            scale = 1.0
+        else:
+            scale = 2**self._upsample / HOG_PYRAMID_RATIO**skipped
+            height, width = image.shape[:2]
+            size = (round(width * scale), round(height * scale))
+            if min(size) < HOG_WINDOW_PX:  # no window fits: nothing to find at these scales
+                return []
+            level = np.asarray(Image.fromarray(image).resize(size, Image.Resampling.BILINEAR))
+            with self._lock:
+                rects, scores, _ = self._hog.run(level, 0, 0.0)
         return [
-            _from_dlib_corners(r.left(), r.top(), r.right(), r.bottom(), float(score))
+            _from_dlib_corners(
+                round(r.left() / scale),
+                round(r.top() / scale),
+                round((r.right() + 1) / scale) - 1,
+                round((r.bottom() + 1) / scale) - 1,
+                float(score),
+            )
             for r, score in zip(rects, scores, strict=True)
         ]
 
@@ -153,8 +195,9 @@ class DlibBackend:
         )
         self._resnet = dlib.face_recognition_model_v1(str(model_files.resnet_dat()))
 
-    def detect(self, image: RgbImage) -> list[Detection]:
-        return self._shared.detect(image, self.detector, self._detect_mmod)
+    def detect(self, image: RgbImage, min_face_px: int = 0) -> list[Detection]:
+        # dlib's own MMOD cannot skip pyramid levels: only HOG uses the hint here.
+        return self._shared.detect(image, self.detector, self._detect_mmod, min_face_px)
 
     def _detect_mmod(self, image: RgbImage) -> list[Detection]:
         assert self._mmod is not None
@@ -220,15 +263,15 @@ class OnnxBackend:
             else None
         )
 
-    def detect(self, image: RgbImage) -> list[Detection]:
-        return self._shared.detect(image, self.detector, self._detect_mmod)
+    def detect(self, image: RgbImage, min_face_px: int = 0) -> list[Detection]:
+        def detect_mmod(image: RgbImage) -> list[Detection]:
+            assert self._mmod is not None
+            return [
+                _from_dlib_corners(*corners_and_score)
+                for corners_and_score in self._mmod.detect(image, self._upsample, min_face_px)
+            ]
 
-    def _detect_mmod(self, image: RgbImage) -> list[Detection]:
-        assert self._mmod is not None
-        return [
-            _from_dlib_corners(*corners_and_score)
-            for corners_and_score in self._mmod.detect(image, self._upsample)
-        ]
+        return self._shared.detect(image, self.detector, detect_mmod, min_face_px)
 
     def landmarks(self, image: RgbImage, detection: Detection) -> Landmarks:
         return self._shared.landmarks(image, detection)
@@ -293,10 +336,14 @@ class Recognizer:
     def __init__(self, backend: FaceBackend) -> None:
         self.backend = backend
 
-    def run(self, image: RgbImage, *, embed: bool = True) -> PipelineResult:
+    def run(self, image: RgbImage, *, embed: bool = True, min_face_px: int = 0) -> PipelineResult:
+        """Detect, align and embed the faces of ``image``; ``min_face_px``: the backend's speed
+        hint (see :meth:`FaceBackend.detect`)."""
         height, width = image.shape[:2]
         start = time.perf_counter()
-        detections = sorted(self.backend.detect(image), key=lambda d: d.area_px, reverse=True)
+        detections = sorted(
+            self.backend.detect(image, min_face_px), key=lambda d: d.area_px, reverse=True
+        )
         landmarks = [self.backend.landmarks(image, d) for d in detections]
         detect_done = time.perf_counter()
         embeddings: list[NDArray[np.float32] | None] = [None] * len(detections)

@@ -50,6 +50,27 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     bench.add_argument("--steps", type=int, default=200, help="live env steps to time")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.set_defaults(run=run_bench_sim)
+    bench_cache = bench_subparsers.add_parser(
+        "cache", help="face-window vs full-frame recognition parity, and cache build speed"
+    )
+    bench_cache.add_argument(
+        "--humans-seed", dest="humans_seed", type=int, required=True,
+        help="people seed (built once into the cache dir; use one you did not develop on)",
+    )  # fmt: skip
+    bench_cache.add_argument("--humans", type=int, default=4, help="people (at least 4)")
+    bench_cache.add_argument("--poses", type=int, default=400, help="random parity poses")
+    bench_cache.add_argument("--seed", type=int, default=0, help="seed of the parity poses")
+    bench_cache.add_argument("--workers", type=int, default=2, help="processes")
+    bench_cache.add_argument(
+        "--obs-size", dest="obs_size", type=_size, default=(160, 120),
+        help="observation size of the timed scenes (the training one)",
+    )  # fmt: skip
+    bench_cache.add_argument(
+        "--max-arc-deg", dest="max_arc_deg", type=float, default=180.0,
+        help="parity poses within this angle of the face (180: any arc)",
+    )  # fmt: skip
+    bench_cache.add_argument("--json", action="store_true", help="print one JSON object")
+    bench_cache.set_defaults(run=run_bench_cache)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -80,6 +101,10 @@ def _register_sim(subparsers: Any) -> None:
     sim.add_argument(
         "--renderer", choices=["tiny", "egl"], help="TinyRenderer (default) or PyBullet's EGL"
     )
+    sim.add_argument(
+        "--recognition", choices=["full", "window"],
+        help="camera/hires: the full frame (default) or only the centred face window",
+    )  # fmt: skip
     add_zenoh_flags(sim)
     sim.set_defaults(run=run_drone)
     actions = sim.add_subparsers(dest="sim_action", metavar="ACTION")
@@ -102,12 +127,38 @@ def _register_sim(subparsers: Any) -> None:
         help="store observations resized to WxH (default: the policy camera's size)",
     )  # fmt: skip
     build.add_argument("--min-distance-m", dest="min_distance_m", type=float, default=0.5)
-    build.add_argument("--max-distance-m", dest="max_distance_m", type=float, default=20.0)
+    build.add_argument(
+        "--max-distance-m", dest="max_distance_m", type=float,
+        help="farthest cached pose (default: 20 for setup 1, 8 for setup 2: its starts reach 8 m)",
+    )  # fmt: skip
     build.add_argument("--arc-step-deg", dest="arc_step_deg", type=float, default=5.0)
+    build.add_argument(
+        "--recognition", choices=["window", "full"], default="window",
+        help="what the recognizer sees: the face window (default) or the full frame",
+    )  # fmt: skip
     build.set_defaults(run=run_cache_build)
     info = cache_actions.add_parser("info", help="size and completeness of a cache")
     info.add_argument("dir", type=Path)
     info.set_defaults(run=run_cache_info)
+    oracle = cache_actions.add_parser(
+        "oracle", help="the best confidence any policy reaches from each start (BFS over the grid)"
+    )
+    oracle.add_argument("dir", type=Path, metavar="CACHE", help="a built render cache")
+    oracle.add_argument("--budget", type=int, default=400, help="steps, the final stay included")
+    oracle.add_argument(
+        "--cutoff-distance", dest="cutoff_distance", type=float, default=None,
+        help="cut-off (default: the simulator's, activeface.recognition)",
+    )  # fmt: skip
+    oracle.add_argument(
+        "--json", dest="json_path", nargs="?", const="-", metavar="PATH",
+        help="every start pose and the cells as JSON (to PATH, or stdout)",
+    )  # fmt: skip
+    oracle.add_argument(
+        "--md", dest="md_path", nargs="?", const="-", metavar="PATH",
+        help="the cells as a markdown table (to PATH, or stdout; the default output)",
+    )  # fmt: skip
+    oracle.add_argument("--plot", dest="plot_path", type=Path, help="PNG plot")
+    oracle.set_defaults(run=run_cache_oracle)
 
 
 def run_drone(args: argparse.Namespace) -> int:
@@ -126,7 +177,7 @@ def run_drone(args: argparse.Namespace) -> int:
 def cache_spec(args: argparse.Namespace) -> Any:
     """The :class:`CacheSpec` of ``sim cache build`` arguments."""
     from activeface.people import people_dirs
-    from activeface.sim.render_cache import CacheSpec, person_digest, plan_scenes
+    from activeface.sim.render_cache import plan_cache
     from activeface.sim.world import WorldConfig
 
     people = [p.resolve() for p in people_dirs(args.humans)][: args.people]
@@ -138,17 +189,16 @@ def cache_spec(args: argparse.Namespace) -> Any:
         observation_width_px=args.obs_size[0],
         observation_height_px=args.obs_size[1],
         min_distance_m=args.min_distance_m,
-        max_distance_m=args.max_distance_m,
+        max_distance_m=args.max_distance_m or (20.0 if args.setup == 1 else 8.0),
         arc_step_deg=args.arc_step_deg,
     )
-    scenes, owners = plan_scenes(people, args.scenes_per_person, args.seed)
-    return CacheSpec(
-        config=config,
-        people=people,
-        people_sha256=[person_digest(p) for p in people],
-        scenes=scenes,
-        scene_person=owners,
-        arcs=[0] if args.setup == 1 else list(range(config.arc_positions)),
+    return plan_cache(
+        config,
+        people,
+        setup=args.setup,
+        scenes_per_person=args.scenes_per_person,
+        seed=args.seed,
+        recognition=args.recognition,
     )
 
 
@@ -157,49 +207,122 @@ def run_cache_build(args: argparse.Namespace) -> int:
 
     from rich.progress import Progress
 
-    from activeface.sim.render_cache import build, cache_size_bytes, missing_rows
+    from activeface.errors import CommandError
+    from activeface.people import people_dirs
+    from activeface.reporting import progress_console
+    from activeface.sim.render_cache import (
+        CacheMismatch,
+        build,
+        cache_size_bytes,
+        check_manifest,
+        missing_rows,
+    )
 
-    spec = cache_spec(args)
-    poses = len(spec.scenes) * len(spec.radius_steps) * len(spec.arcs)
+    if args.workers < 1 or args.scenes_per_person < 1:
+        raise CommandError("--workers and --scenes-per-person must be at least 1")
+    try:
+        people_dirs(args.humans)
+    except FileNotFoundError:
+        raise CommandError(
+            f"no people under {args.humans} (run `activeface humans build`)"
+        ) from None
+    try:
+        spec = cache_spec(args)
+        check_manifest(args.out, spec)
+    except ValueError as error:  # the world config's own checks, or another cache there
+        raise CommandError(str(error)) from None
+    poses = len(spec.scenes) * spec.poses_per_scene
     start = time.perf_counter()
-    with Progress() as progress:
-        task = progress.add_task("rendering and recognising poses", total=poses)
-        progress.update(task, completed=poses - len(missing_rows(args.out, spec)) * len(spec.arcs))
-        for count in build(args.out, spec, workers=args.workers):
-            progress.advance(task, count)
+    try:
+        with Progress(console=progress_console()) as progress:
+            task = progress.add_task("rendering and recognising poses", total=poses)
+            done = poses - len(missing_rows(args.out, spec)) * len(spec.arcs)
+            progress.update(task, completed=done)
+            for count in build(args.out, spec, workers=args.workers):
+                progress.advance(task, count)
+    except CacheMismatch as error:
+        raise CommandError(str(error)) from None
     summary = {
         "dir": str(args.out),
         "scenes": len(spec.scenes),
         "poses": poses,
+        "recognition": spec.recognition,
         "seconds": round(time.perf_counter() - start, 1),
         "bytes_on_disk": cache_size_bytes(args.out),
+        "bytes_in_memory_per_scene": spec.scene_bytes_in_memory,
     }
     print(json.dumps(summary))
     return 0
 
 
-def run_cache_info(args: argparse.Namespace) -> int:
-    from activeface.sim.render_cache import MANIFEST, CacheSpec, cache_size_bytes, missing_rows
+def _read_spec(root: Path) -> Any:
+    """The manifest of the cache at ``root``; a missing or foreign one is a CommandError."""
+    from activeface.errors import CommandError
+    from activeface.sim.render_cache import MANIFEST, CacheMismatch, CacheSpec
 
-    spec = CacheSpec.from_json((args.dir / MANIFEST).read_text())
-    rows = len(spec.scenes) * len(spec.radius_steps)
-    config = spec.config
-    frame_bytes = config.observation_size[0] * config.observation_size[1] * 3
+    manifest = root / MANIFEST
+    if not manifest.is_file():
+        raise CommandError(f"no render cache at {root} (no {MANIFEST}; see `sim cache build`)")
+    try:
+        return CacheSpec.from_json(manifest.read_text())
+    except (CacheMismatch, KeyError, TypeError) as error:
+        raise CommandError(f"{manifest} is not a render cache manifest ({error})") from None
+
+
+def run_cache_info(args: argparse.Namespace) -> int:
+    from activeface.sim.render_cache import cache_size_bytes, missing_rows
+
+    spec = _read_spec(args.dir)
     print(
         json.dumps(
             {
                 "dir": str(args.dir),
                 "people": len(spec.people),
                 "scenes": len(spec.scenes),
+                "recognition": spec.recognition,
                 "radius_steps": [spec.radius_steps.start, spec.radius_steps.stop - 1],
                 "arcs": len(spec.arcs),
-                "poses": rows * len(spec.arcs),
+                "poses": len(spec.scenes) * spec.poses_per_scene,
                 "rows_missing": len(missing_rows(args.dir, spec)),
                 "bytes_on_disk": cache_size_bytes(args.dir),
-                "bytes_in_memory": rows * len(spec.arcs) * frame_bytes,
+                "bytes_in_memory": len(spec.scenes) * spec.scene_bytes_in_memory,
+                "bytes_in_memory_per_scene": spec.scene_bytes_in_memory,
             }
         )
     )
+    return 0
+
+
+def run_cache_oracle(args: argparse.Namespace) -> int:
+    import sys
+
+    from activeface.errors import CommandError
+    from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
+    from activeface.sim.oracle import oracle_markdown, oracle_report, write_oracle_plot
+    from activeface.sim.render_cache import RenderCache
+
+    if args.budget < 1:
+        raise CommandError(f"--budget must be at least 1 step (the stay), got {args.budget}")
+    cutoff = args.cutoff_distance or SIMULATED_CUTOFF_DISTANCE
+    if cutoff <= 0:
+        raise CommandError(f"--cutoff-distance must be positive, got {cutoff}")
+    _read_spec(args.dir)
+    try:
+        cache = RenderCache.load(args.dir)
+    except (ValueError, OSError) as error:
+        raise CommandError(str(error)) from None
+    report = oracle_report(cache, args.budget, cutoff)
+    outputs = [
+        (args.json_path, json.dumps(report) + "\n"),
+        (args.md_path or (None if args.json_path else "-"), oracle_markdown(report)),
+    ]
+    for target, text in outputs:
+        if target == "-":
+            sys.stdout.write(text)
+        elif target is not None:
+            Path(target).write_text(text)
+    if args.plot_path is not None:
+        write_oracle_plot(report, args.plot_path)
     return 0
 
 
@@ -208,6 +331,28 @@ def run_bench_sim(args: argparse.Namespace) -> int:
     from activeface.sim.bench import run_sim_benchmark
 
     print_report(run_sim_benchmark(args.humans, live_steps=args.steps), as_json=args.json)
+    return 0
+
+
+def run_bench_cache(args: argparse.Namespace) -> int:
+    from activeface.errors import CommandError
+    from activeface.reporting import print_report
+    from activeface.sim.bench_cache import run_cache_benchmark
+
+    if args.humans < 4 or args.poses < 1 or args.workers < 1:
+        raise CommandError("need --humans >= 4, --poses >= 1 and --workers >= 1")
+    if not 0 <= args.max_arc_deg <= 180:
+        raise CommandError(f"--max-arc-deg must be in [0, 180], got {args.max_arc_deg}")
+    report = run_cache_benchmark(
+        args.humans_seed,
+        people_count=args.humans,
+        poses=args.poses,
+        seed=args.seed,
+        workers=args.workers,
+        obs_size=args.obs_size,
+        max_arc_deg=args.max_arc_deg,
+    )
+    print_report(report, as_json=args.json)
     return 0
 
 

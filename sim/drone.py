@@ -36,7 +36,15 @@ from activeface import protocol
 from activeface.actions import Action, actions_for
 from activeface.protocol import Command, DroneState, MessageError, SimReset
 from activeface.sim.person_scene import Light, random_light
-from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, World, WorldConfig, apply_action
+from activeface.sim.world import (
+    RADIUS_STEP_M,
+    GridPose,
+    RecognitionMode,
+    Scene,
+    World,
+    WorldConfig,
+    apply_action,
+)
 from activeface.zenoh_session import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
@@ -63,6 +71,11 @@ class DroneSettings(BaseSettings, ZenohSettings):
     hires_width_px: int = Field(default=1024, gt=0)
     hires_height_px: int = Field(default=768, gt=0)
     renderer: Literal["tiny", "egl"] = "tiny"
+    recognition: RecognitionMode = Field(
+        default="full",
+        description="camera/hires answers: the full recognition frame (the deployed truth) or "
+        "only the centred face window (cheap, for training-like runs).",
+    )
     resend_s: float = Field(default=1.0, gt=0)
 
 
@@ -177,7 +190,7 @@ class DroneNode:
         return message
 
     def _reply_hires(self, query: zenoh.Query) -> None:
-        image = self.world.render_hires(self.grid)
+        image = self.world.render_recognition(self.grid, self.settings.recognition)
         payload, attachment = protocol.encode_frame(image, self._frame_id, time.time_ns())
         try:
             query.reply(query.key_expr, payload, attachment=attachment)

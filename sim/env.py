@@ -31,7 +31,14 @@ from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.person_scene import random_light
 from activeface.sim.recognition import Recognition
 from activeface.sim.render_cache import RenderCache
-from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, WorldConfig, apply_action
+from activeface.sim.world import (
+    RADIUS_STEP_M,
+    GridPose,
+    RecognitionMode,
+    Scene,
+    WorldConfig,
+    apply_action,
+)
 
 EPISODE_STEPS = 1000
 #: Start distances (m) drawn uniformly on the 0.1 m grid, per setup.
@@ -168,6 +175,8 @@ class ActiveFaceEnv(_ActiveFaceBase):
     ``reset(options={"scene": Scene, "person": index})`` shows a given scene instead (the cache
     equality tests and the evaluation use it); ``person`` defaults to the index of
     ``scene.person_dir`` in ``people``. The gallery holds every person in ``people``.
+    ``recognition``: the recognizer sees the full recognition frame (default, as deployed) or
+    its centred face window (as render caches are built by default).
     """
 
     def __init__(
@@ -180,6 +189,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         start_distance_m: tuple[float, float] | None = None,
         episode_steps: int = EPISODE_STEPS,
         cutoff_distance: float = SIMULATED_CUTOFF_DISTANCE,
+        recognition: RecognitionMode = "full",
         render_mode: str | None = None,
     ) -> None:
         from activeface.people import people_dirs
@@ -201,6 +211,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
             render_mode=render_mode,
         )
         self.person_indices = person_indices or list(range(len(dirs)))
+        self.recognition = recognition
         self.world = World(self.config)
         recognizer = simulated_recognizer()
         self.recognizer = SimulatedRecognizer(
@@ -222,7 +233,9 @@ class ActiveFaceEnv(_ActiveFaceBase):
         return self.world.render_observation(grid)
 
     def _recognize(self, grid: GridPose) -> Recognition:
-        return self.recognizer.recognize(self.world.render_hires(grid))
+        from activeface.sim.recognition import recognize_at
+
+        return recognize_at(self.world, self.recognizer, grid, self.recognition)
 
     def _pose_info(self, grid: GridPose) -> dict[str, Any]:
         return {"pose": self.world.pose(grid).model_dump()}

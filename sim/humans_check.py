@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from rich.progress import track
 
 from activeface.recognition import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE
+from activeface.reporting import progress_console
 from activeface.server.recognizer import Recognizer
 from activeface.sim.person_scene import Light, PersonScene, random_light
 from activeface.sim.recognition import simulated_recognizer
@@ -79,7 +80,9 @@ def check_people(
     queries: list[tuple[int, NDArray[np.float32] | None]] = []
     backs_with_face = 0
     with PersonScene() as scene:
-        for person, directory in enumerate(track(dirs, description="rendering and recognising")):
+        for person, directory in enumerate(
+            track(dirs, description="rendering and recognising", console=progress_console())
+        ):
             scene.load_person(directory)
             gallery.append(_largest_embedding(recognizer, scene.render(GALLERY_DISTANCE_M, 0.0)))
             for _ in range(queries_per_person):

@@ -7,6 +7,7 @@ frontal recognition-camera frame per person at 1 m in the default light, as in `
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,9 +20,24 @@ from activeface.server.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light
-from activeface.sim.world import GridPose, Scene, World, WorldConfig
+from activeface.sim.world import (
+    GridPose,
+    RecognitionMode,
+    Scene,
+    World,
+    WorldConfig,
+    face_height_px,
+)
 
 GALLERY_RADIUS_STEPS = 10  # 1 m
+
+#: In the face window, the detectors (HOG and MMOD) skip the pyramid levels that only find faces
+#: below this fraction of :func:`face_height_px` (the simulated people's face boxes measured
+#: 0.49-0.97 of it; one level of slack is kept below the bound, so faces down to ~0.33 of it are
+#: still searched). The face sits at the window's centre at a size the pose decides, so those
+#: levels could only find smaller faces that are not there; near the person they are most of
+#: the detectors' cost (the upsampled levels of an 800 px window).
+WINDOW_MIN_FACE_FRACTION = 0.4
 
 
 @dataclass(frozen=True)
@@ -50,8 +66,10 @@ class SimulatedRecognizer:
         self._recognizer = recognizer
         self.gallery = gallery
 
-    def recognize(self, image: NDArray[np.uint8]) -> Recognition:
-        faces = self._recognizer.run(image).faces
+    def recognize(self, image: NDArray[np.uint8], min_face_px: int = 0) -> Recognition:
+        """The largest face of ``image`` matched against the gallery (``min_face_px``: the
+        pipeline's speed hint, see :meth:`Recognizer.run`)."""
+        faces = self._recognizer.run(image, min_face_px=min_face_px).faces
         if not faces or faces[0].embedding is None:
             return Recognition(len(faces), None, None)
         distances = np.linalg.norm(self.gallery - faces[0].embedding, axis=1)
@@ -59,16 +77,37 @@ class SimulatedRecognizer:
         return Recognition(len(faces), nearest, float(distances[nearest]))
 
 
-def simulated_recognizer(detector: DetectorName = SIMULATED_DETECTOR) -> Recognizer:
-    """The service's pipeline with the simulated-people detector settings, in-process."""
+def recognize_at(
+    world: World, recognizer: SimulatedRecognizer, grid: GridPose, mode: RecognitionMode
+) -> Recognition:
+    """The recognizer on what it sees at ``grid``: the full recognition frame, or the face
+    window (with the detectors' levels below :data:`WINDOW_MIN_FACE_FRACTION` skipped)."""
+    image = world.render_recognition(grid, mode)
+    if mode == "full":
+        return recognizer.recognize(image)
+    floor_px = WINDOW_MIN_FACE_FRACTION * face_height_px(world.config, grid.distance_m)
+    return recognizer.recognize(image, min_face_px=int(floor_px))
+
+
+def simulated_recognizer(
+    detector: DetectorName = SIMULATED_DETECTOR, threads: int = 0
+) -> Recognizer:
+    """The service's pipeline with the simulated-people detector settings, in-process;
+    ``threads``: ONNX Runtime threads per network (0: its default, every core; worker pools
+    give each process its share instead)."""
     return Recognizer(
         OnnxBackend(
             ensure_models(default_cache_dir()),
             detector=detector,
             upsample=SIMULATED_UPSAMPLE,
-            threads=0,
+            threads=threads,
         )
     )
+
+
+def threads_per_worker(workers: int) -> int:
+    """ONNX Runtime threads for each of ``workers`` processes sharing this machine's cores."""
+    return max(1, (os.cpu_count() or 1) // workers)
 
 
 def gallery_view(world: World, person_dir: Path) -> NDArray[np.uint8]:

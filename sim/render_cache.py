@@ -2,16 +2,19 @@
 
 For a fixed world config, people and a list of scenes (person, heading, light), the real renderer
 and the real recognizer are run at every pose on the action grid (radius steps between the
-config's limits x the arc positions: all of them, or arc 0 only for setup 1). Layout of
-``DIR``::
+config's limits x the arc positions: all of them, or arc 0 only for setup 1). The recognizer
+sees the recognition camera's face window (``recognition="window"``, the default) or its full
+frame (``"full"``), see :mod:`activeface.sim.world`. Layout of ``DIR``::
 
-    manifest.json            config, people (+ sha256 of their files), scenes, arcs
+    manifest.json            config, recognition mode, people (+ sha256), scenes, arcs
     gallery.npy              (n_people, 128) float32 gallery embeddings
     scene_SSS/rRRRR.npz      one radius row: obs uint8 (n_arcs, H, W, 3), faces uint8,
                              nearest int16 (-1: no face), distance float32 (n_arcs,)
     scene_SSS/rRRRR.sha256   written after the row; rows without a matching one are rebuilt
 
-Rows are written atomically, so an interrupted build resumes where it stopped.
+Rows are written atomically, so an interrupted build resumes where it stopped. A build into a
+directory holding another cache, or a load whose people files no longer match the manifest's
+sha256, fails with a :class:`CacheMismatch` naming what differs.
 """
 
 from __future__ import annotations
@@ -32,10 +35,22 @@ from activeface.digests import sha256_file
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.recognition import Recognition
-from activeface.sim.world import GridPose, Scene, WorldConfig, eye_position_m, world_pose
+from activeface.sim.world import (
+    GridPose,
+    RecognitionMode,
+    Scene,
+    WorldConfig,
+    eye_position_m,
+    world_pose,
+)
 
 MANIFEST = "manifest.json"
-VERSION = 1
+VERSION = 2
+"""2: the recognition mode is part of the manifest (version 1 caches were all full-frame)."""
+
+
+class CacheMismatch(ValueError):
+    """A cache directory that is not the cache asked for, or whose inputs changed."""
 
 
 def person_digest(person_dir: Path) -> str:
@@ -57,6 +72,7 @@ class CacheSpec:
     scene_person: list[int]
     arcs: list[int]
     """Arc steps cached: every position, or [0] (setup 1)."""
+    recognition: RecognitionMode = "window"
 
     @property
     def radius_steps(self) -> range:
@@ -78,15 +94,23 @@ class CacheSpec:
                     for person, scene in zip(self.scene_person, self.scenes, strict=True)
                 ],
                 "arcs": self.arcs,
+                "recognition": self.recognition,
             },
             indent=1,
         )
 
     @classmethod
     def from_json(cls, text: str) -> CacheSpec:
-        data = json.loads(text)
-        if data.get("version") != VERSION:
-            raise ValueError(f"render cache version {data.get('version')}, expected {VERSION}")
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise CacheMismatch(f"the cache manifest is not JSON ({error})") from None
+        if not isinstance(data, dict) or data.get("version") != VERSION:
+            version = data.get("version") if isinstance(data, dict) else None
+            raise CacheMismatch(
+                f"render cache version {version}, expected {VERSION}: rebuild it "
+                "with `activeface sim cache build` into a new directory"
+            )
         people = [Path(p) for p in data["people"]]
         scenes, scene_person = [], []
         for item in data["scenes"]:
@@ -101,7 +125,30 @@ class CacheSpec:
             scenes=scenes,
             scene_person=scene_person,
             arcs=[int(a) for a in data["arcs"]],
+            recognition=data["recognition"],
         )
+
+    def differences(self, other: CacheSpec) -> list[str]:
+        """Names of the fields (and world-config fields) in which ``other`` differs."""
+        fields = [
+            f"config.{name}"
+            for name, value in asdict(self.config).items()
+            if asdict(other.config)[name] != value
+        ]
+        for name in ("recognition", "people", "people_sha256", "scenes", "scene_person", "arcs"):
+            if getattr(self, name) != getattr(other, name):
+                fields.append(name)
+        return fields
+
+    @property
+    def poses_per_scene(self) -> int:
+        return len(self.radius_steps) * len(self.arcs)
+
+    @property
+    def scene_bytes_in_memory(self) -> int:
+        """Bytes one scene's observations take in memory (the rest of a row is ~7 B a pose)."""
+        width_px, height_px = self.config.observation_size
+        return self.poses_per_scene * width_px * height_px * 3
 
 
 def plan_scenes(
@@ -118,9 +165,49 @@ def plan_scenes(
     return scenes, owners
 
 
+def plan_cache(
+    config: WorldConfig,
+    people: list[Path],
+    *,
+    setup: int,
+    scenes_per_person: int = 1,
+    seed: int = 0,
+    recognition: RecognitionMode = "window",
+) -> CacheSpec:
+    """The spec of a cache of ``people`` (:func:`plan_scenes`' scenes; every arc position, or
+    arc 0 only for setup 1)."""
+    scenes, owners = plan_scenes(people, scenes_per_person, seed)
+    return CacheSpec(
+        config=config,
+        people=people,
+        people_sha256=[person_digest(p) for p in people],
+        scenes=scenes,
+        scene_person=owners,
+        arcs=[0] if setup == 1 else list(range(config.arc_positions)),
+        recognition=recognition,
+    )
+
+
 def cache_size_bytes(root: Path) -> int:
     """Bytes of every file under ``root``."""
     return sum(path.stat().st_size for path in root.rglob("*") if path.is_file())
+
+
+def check_people(spec: CacheSpec) -> None:
+    """Raise :class:`CacheMismatch` unless every person's files match the manifest's sha256."""
+    for person_dir, expected in zip(spec.people, spec.people_sha256, strict=True):
+        try:
+            actual = person_digest(person_dir)
+        except FileNotFoundError:
+            raise CacheMismatch(
+                f"the cache's person {person_dir} is gone: rebuild the people "
+                "(`activeface humans build` with the same seed) or the cache"
+            ) from None
+        if actual != expected:
+            raise CacheMismatch(
+                f"the files of {person_dir} changed since the cache was built "
+                "(sha256 differs): rebuild the cache"
+            )
 
 
 def _row_path(root: Path, scene: int, radius_steps: int) -> Path:
@@ -147,17 +234,25 @@ def missing_rows(root: Path, spec: CacheSpec) -> list[tuple[int, int]]:
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(spec_json: str, gallery: NDArray[np.float32]) -> None:
-    from activeface.sim.recognition import SimulatedRecognizer, simulated_recognizer
+def _init_worker(spec_json: str, gallery: NDArray[np.float32], workers: int) -> None:
+    from activeface.sim.recognition import (
+        SimulatedRecognizer,
+        simulated_recognizer,
+        threads_per_worker,
+    )
     from activeface.sim.world import World
 
     spec = CacheSpec.from_json(spec_json)
     _worker["spec"] = spec
     _worker["world"] = World(spec.config)
-    _worker["recognizer"] = SimulatedRecognizer(simulated_recognizer(), gallery)
+    _worker["recognizer"] = SimulatedRecognizer(
+        simulated_recognizer(threads=threads_per_worker(workers)), gallery
+    )
 
 
 def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
+    from activeface.sim.recognition import recognize_at
+
     spec: CacheSpec = _worker["spec"]
     world = _worker["world"]
     recognizer = _worker["recognizer"]
@@ -172,7 +267,7 @@ def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
     for k, arc in enumerate(spec.arcs):
         grid = GridPose(radius_steps, arc)
         obs[k] = world.render_observation(grid)
-        result = recognizer.recognize(world.render_hires(grid))
+        result = recognize_at(world, recognizer, grid, spec.recognition)
         faces[k] = min(result.faces, 255)
         if result.nearest is not None and result.distance is not None:
             nearest[k] = result.nearest
@@ -188,14 +283,24 @@ def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
     return count
 
 
-def prepare(root: Path, spec: CacheSpec) -> NDArray[np.float32]:
-    """Write (or check) the manifest and the gallery; returns the gallery embeddings."""
-    root.mkdir(parents=True, exist_ok=True)
+def check_manifest(root: Path, spec: CacheSpec) -> None:
+    """Raise :class:`CacheMismatch` if ``root`` holds a cache of another spec."""
     manifest = root / MANIFEST
     if manifest.exists():
-        if CacheSpec.from_json(manifest.read_text()) != spec:
-            raise ValueError(f"{root} holds a cache with other settings; use another directory")
-    else:
+        differences = CacheSpec.from_json(manifest.read_text()).differences(spec)
+        if differences:
+            raise CacheMismatch(
+                f"{root} holds a cache with other settings ({', '.join(differences)}); "
+                "use another directory"
+            )
+
+
+def prepare(root: Path, spec: CacheSpec) -> NDArray[np.float32]:
+    """Write (or check) the manifest and the gallery; returns the gallery embeddings."""
+    check_manifest(root, spec)
+    root.mkdir(parents=True, exist_ok=True)
+    manifest = root / MANIFEST
+    if not manifest.exists():
         manifest.write_text(spec.to_json())
     gallery_path = root / "gallery.npy"
     if gallery_path.exists():
@@ -216,7 +321,7 @@ def build(root: Path, spec: CacheSpec, workers: int = 1) -> Iterator[int]:
     if not todo:
         return
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, _init_worker, (spec.to_json(), gallery)) as pool:
+    with context.Pool(workers, _init_worker, (spec.to_json(), gallery, workers)) as pool:
         jobs = [(root, scene, radius) for scene, radius in todo]
         for count in pool.imap_unordered(_star_build_row, jobs):
             yield int(count)
@@ -268,6 +373,7 @@ class RenderCache:
         if not manifest.exists():
             raise FileNotFoundError(f"no render cache at {root} (run `activeface sim cache build`)")
         spec = CacheSpec.from_json(manifest.read_text())
+        check_people(spec)
         missing = missing_rows(root, spec)
         if missing:
             raise ValueError(
@@ -302,6 +408,14 @@ class RenderCache:
             return Recognition(int(self._faces[scene][row, slot]), None, None)
         distance = float(self._distance[scene][row, slot])
         return Recognition(int(self._faces[scene][row, slot]), nearest, distance)
+
+    def rewards(self, scene: int, cutoff_distance: float) -> NDArray[np.float64]:
+        """Eq. 3's reward for staying at each cached pose of ``scene``, shape (n_radius_steps,
+        n_arcs) (rows from ``config.min_radius_steps`` up, columns in ``spec.arcs`` order): the
+        confidence when the nearest identity is the scene's person and d < a, else 0."""
+        distance = self._distance[scene].astype(np.float64)
+        correct = (self._nearest[scene] == self.scene_person[scene]) & (distance < cutoff_distance)
+        return np.where(correct, 1.0 - distance / cutoff_distance, 0.0)
 
     def pose(self, scene: int, grid: GridPose) -> Pose:
         """The world pose, as :meth:`World.pose` gives it, without a PyBullet client."""

@@ -10,7 +10,11 @@ exactly on the grid, so a render cache can serve them.
 
 Cameras: the *policy* camera (default 400 x 300, the paper's input) renders every frame; the
 *recognition* camera (default 1024 x 768) renders only on demand. Both share the vertical field
-of view and the pose.
+of view and the pose. The recognition camera can also render just a centred *window* of its
+frame (:func:`recognition_window_px`): the same focal length and pixel pitch with a narrower
+frustum, so the window equals the matching crop of the full frame at a fraction of the cost of
+rendering and searching the whole frame. The face is always at the centre, because the camera
+looks at the eyes.
 """
 
 from __future__ import annotations
@@ -37,6 +41,19 @@ from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render
 log = logging.getLogger(__name__)
 
 RADIUS_STEP_M = 0.1
+
+RecognitionMode = Literal["window", "full"]
+"""What the recognizer sees: the recognition camera's centred face window, or its full frame
+(the deployed truth: the drone sends full frames to the service)."""
+
+#: The face window: ``WINDOW_MARGIN`` x the height a face of ``WINDOW_FACE_HEIGHT_M`` (brows to
+#: chin, with room for the forehead) has in the recognition camera's pixels at the pose's
+#: distance, and never below ``WINDOW_MIN_PX`` (HOG upsampled once needs an 80 px window). Face
+#: boxes measured 0.49-0.97 of that height, so a box fills at most half the window (a 2.5 margin
+#: recognised no closer to the full frame and cost 1.6x the pixels, see docs/simulator.md).
+WINDOW_FACE_HEIGHT_M = 0.25
+WINDOW_MARGIN = 2.0
+WINDOW_MIN_PX = 96
 
 
 @dataclass(frozen=True)
@@ -87,6 +104,42 @@ class WorldConfig:
     def arc_positions(self) -> int:
         """Distinct arc poses around the person (360 / arc_step_deg)."""
         return round(360 / self.arc_step_deg)
+
+
+def focal_length_px(config: WorldConfig) -> float:
+    """The recognition camera's focal length in pixels (from its height and vertical fov)."""
+    return (config.hires_height_px / 2) / math.tan(math.radians(config.fov_deg / 2))
+
+
+def face_height_px(config: WorldConfig, distance_m: float) -> float:
+    """The height in recognition-camera pixels of :data:`WINDOW_FACE_HEIGHT_M` at
+    ``distance_m`` (measured dlib face boxes of the simulated people: 0.5-0.97 of it)."""
+    return WINDOW_FACE_HEIGHT_M * focal_length_px(config) / distance_m
+
+
+def recognition_window_px(config: WorldConfig, distance_m: float) -> tuple[int, int]:
+    """(width, height) in pixels of the face window at ``distance_m`` from the eyes.
+
+    A square of :data:`WINDOW_MARGIN` x the face's height in pixels, at least
+    :data:`WINDOW_MIN_PX`, clipped to the full frame. Each side has the parity of the frame's,
+    so the window is exactly the centred crop ``[(H - h) / 2, (H + h) / 2)`` of the frame.
+    """
+    side_px = max(WINDOW_MIN_PX, math.ceil(WINDOW_MARGIN * face_height_px(config, distance_m)))
+
+    def fit(full_px: int) -> int:
+        if side_px >= full_px:
+            return full_px
+        return side_px + (full_px - side_px) % 2
+
+    return fit(config.hires_width_px), fit(config.hires_height_px)
+
+
+def centred_crop(frame: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
+    """The centred ``width_px`` x ``height_px`` crop of ``frame`` (H, W, 3): what the recognition
+    window shows of the full frame."""
+    top = (frame.shape[0] - height_px) // 2
+    left = (frame.shape[1] - width_px) // 2
+    return frame[top : top + height_px, left : left + width_px]
 
 
 @dataclass(frozen=True)
@@ -220,7 +273,29 @@ class World:
         """Recognition camera frame, uint8 (hires_height_px, hires_width_px, 3)."""
         return self._render(grid, self.config.hires_width_px, self.config.hires_height_px)
 
-    def _render(self, grid: GridPose, width_px: int, height_px: int) -> NDArray[np.uint8]:
+    def render_hires_window(self, grid: GridPose) -> NDArray[np.uint8]:
+        """The recognition camera's centred face window at ``grid``, uint8 (h, w, 3) with
+        (w, h) = :func:`recognition_window_px` (same pixels as that crop of the full frame)."""
+        width_px, height_px = recognition_window_px(self.config, grid.distance_m)
+        # The same focal length over fewer rows: tan(fov_window / 2) = h / H * tan(fov / 2).
+        half_tan = (
+            height_px
+            / self.config.hires_height_px
+            * math.tan(math.radians(self.config.fov_deg / 2))
+        )
+        return self._render(grid, width_px, height_px, math.degrees(2 * math.atan(half_tan)))
+
+    def render_recognition(self, grid: GridPose, mode: RecognitionMode) -> NDArray[np.uint8]:
+        """What the recognizer sees at ``grid``: the face window or the full hires frame."""
+        if mode == "window":
+            return self.render_hires_window(grid)
+        if mode == "full":
+            return self.render_hires(grid)
+        raise ValueError(f"recognition mode must be 'window' or 'full', got {mode!r}")
+
+    def _render(
+        self, grid: GridPose, width_px: int, height_px: int, fov_deg: float | None = None
+    ) -> NDArray[np.uint8]:
         scene = self.scene
         pose = self.pose(grid)
         return render_camera(
@@ -231,7 +306,7 @@ class World:
             scene.person_yaw_deg + scene.light.azimuth_deg,
             width_px,
             height_px,
-            self.config.fov_deg,
+            fov_deg or self.config.fov_deg,
             far_m=self.config.room_side_m * 1.5,
             renderer=self._renderer,
         )

@@ -25,6 +25,7 @@ from activeface.client.edge import EdgeNode, EdgeSettings, build_controller
 from activeface.client.http import RecognitionClient
 from activeface.machine import describe_machine
 from activeface.process import ServerProcess, free_port
+from activeface.reporting import progress_console
 from activeface.sim.drone import DroneNode, DroneSettings
 from activeface.sim.person_scene import Light
 from activeface.sim.world import GridPose, Scene, World, WorldConfig
@@ -89,7 +90,9 @@ def run_pipeline_benchmark(
     ) as server:  # fmt: skip
         _enroll(server, people)
         jobs = [(c, p, d) for c in episodes for p in people for d in distances_m]
-        for controller_name, person_dir, distance_m in track(jobs, description="episodes"):
+        for controller_name, person_dir, distance_m in track(
+            jobs, description="episodes", console=progress_console()
+        ):
             episodes[controller_name].append(
                 _episode(
                     controller_name, policy, setup, person_dir, distance_m, server.url, max_steps

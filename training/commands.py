@@ -147,6 +147,7 @@ def run_train(args: argparse.Namespace) -> int:
                 "wall_s": summary["wall_s"],
                 "held_out_mean_confidence": evaluation["mean_confidence"],
                 "held_out_success_rate": evaluation["success_rate"],
+                "held_out_oracle_fraction": evaluation["oracle_fraction"],
             }
         )
     )

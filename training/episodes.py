@@ -27,6 +27,7 @@ from activeface.actions import Action
 from activeface.client.controllers import Controller, Decision
 from activeface.recognition import confidence
 from activeface.sim.env import CachedActiveFaceEnv
+from activeface.sim.oracle import PAPER_GRID, oracle_report
 from activeface.sim.render_cache import RenderCache
 
 STUCK_STEPS = 20
@@ -168,11 +169,14 @@ def evaluate_on_cache(
     max_steps: int = 400,
 ) -> dict[str, Any]:
     """A quick check during training: every scene x start distance (x start angle for setup 2)
-    on a render cache; per-start means and overall."""
+    on a render cache; per-start means and overall, each beside the oracle's (the best any
+    policy reaches within ``max_steps`` from the same starts, :mod:`activeface.sim.oracle`):
+    ``oracle_confidence`` per cell, ``oracle_mean_confidence`` and ``oracle_fraction`` (the
+    policy's mean confidence over the oracle's)."""
     env = CachedActiveFaceEnv(cache, setup=setup, episode_steps=max_steps)
     controller = ArgmaxController(choose, env.actions, setup)
     if angles_deg is None:
-        angles_deg = [0.0] if setup == 1 else [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
+        angles_deg = list(PAPER_GRID[setup][1])
     runs = [
         {
             "distance_m": distance_m,
@@ -191,10 +195,20 @@ def evaluate_on_cache(
         for scene in scenes
     ]
     cells = summarise_cells(runs, starts_m, angles_deg, max_steps)
+    oracle = oracle_report(
+        cache, max_steps, env.cutoff_distance, scenes, (tuple(starts_m), tuple(angles_deg))
+    )
+    oracle_cells = {(c["distance_m"], c["angle_deg"]): c["confidence"] for c in oracle["cells"]}
+    for cell in cells:
+        cell["oracle_confidence"] = oracle_cells[(cell["distance_m"], cell["angle_deg"])]
+    mean_confidence = float(np.mean([c["confidence"] for c in cells]))
+    oracle_mean = float(np.mean([c["oracle_confidence"] for c in cells]))
     return {
         "episodes": len(runs),
         "max_steps": max_steps,
-        "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
+        "mean_confidence": mean_confidence,
         "success_rate": float(np.mean([c["success_rate"] for c in cells])),
+        "oracle_mean_confidence": oracle_mean,
+        "oracle_fraction": mean_confidence / oracle_mean if oracle_mean > 0 else None,
         "cells": cells,
     }

@@ -138,6 +138,7 @@ def export_policy(run: Path, out: Path, frames_from: RenderCache | None = None) 
             "machine": summary["machine"],
             "cache": summary["cache"],
             "hires_px": summary["hires_px"],
+            "recognition": summary.get("recognition", "full"),
             "people": summary["people"],
             "train_people": summary["train_people"],
             "held_out_people": summary["held_out_people"],

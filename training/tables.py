@@ -41,8 +41,10 @@ from activeface.client.controllers import (
     RuleController,
     StaticController,
 )
-from activeface.people import cached_people_root, people_dirs
+from activeface.people import ensure_people, people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
+from activeface.reporting import progress_console
+from activeface.sim.oracle import PAPER_GRID
 from activeface.training.episodes import STUCK_STEPS, Outcome, run_episode, summarise_cells
 
 METHODS = ("static", "rule_based", "proposed")
@@ -57,10 +59,7 @@ class Grid:
     angles_deg: tuple[float, ...]
 
 
-GRIDS: dict[str, Grid] = {
-    "table1": Grid(1, (1, 2, 3, 4, 5, 6, 7, 10, 15, 20), (0,)),
-    "table2": Grid(2, (3, 5, 7), (0, 60, 120, 180, 240, 300)),
-}
+GRIDS: dict[str, Grid] = {"table1": Grid(1, *PAPER_GRID[1]), "table2": Grid(2, *PAPER_GRID[2])}
 QUICK_GRIDS: dict[str, Grid] = {
     "table1": Grid(1, (1, 4, 7, 15), (0,)),
     "table2": Grid(2, (3, 7), (0, 120, 240)),
@@ -136,14 +135,7 @@ def resolve_people(options: EvalOptions) -> list[Path]:
     if options.people_dir is not None:
         dirs = people_dirs(options.people_dir)
     else:
-        root = cached_people_root(options.humans_seed, options.gallery)
-        if not root.is_dir():
-            from activeface.sim.humans import build_people
-
-            partial = root.with_name(root.name + ".partial")
-            build_people(seed=options.humans_seed, count=options.gallery, out_root=partial)
-            partial.rename(root)
-        dirs = people_dirs(root)
+        dirs = ensure_people(options.humans_seed, options.gallery)
     if len(dirs) < max(options.humans, 2):
         raise ValueError(f"{len(dirs)} people: need at least {max(options.humans, 2)}")
     return dirs[: max(options.gallery, options.humans)]
@@ -409,7 +401,7 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
     wall_s: dict[str, list[float]] = {m: [] for m in methods}
     started = time.perf_counter()
-    with ExitStack() as stack, Progress() as progress:
+    with ExitStack() as stack, Progress(console=progress_console()) as progress:
         task = progress.add_task(f"{options.table} ({options.transport})", total=len(jobs))
         if options.transport == "local":
             results = _run_local(people, options, jobs)

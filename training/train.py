@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from activeface.machine import describe_machine
 from activeface.sim.env import CachedActiveFaceEnv
+from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.render_cache import RenderCache
 from activeface.training.episodes import evaluate_on_cache
 from activeface.training.policy import PaperPolicy
@@ -137,9 +138,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
     env.save(str(out / "vecnormalize.pkl"))
     wall_s = time.perf_counter() - started
 
-    starts = options.eval_starts_m or (
-        [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 10.0, 15.0, 20.0] if options.setup == 1 else [3, 5, 7]
-    )
+    starts = options.eval_starts_m or list(PAPER_GRID[options.setup][0])
     evaluation = evaluate_on_cache(
         lambda frame: int(model.predict(frame, deterministic=True)[0]),
         cache,
@@ -156,6 +155,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "cache": str(options.cache),
         "observation_px": list(cache.config.observation_size),
         "hires_px": [cache.config.hires_width_px, cache.config.hires_height_px],
+        "recognition": cache.spec.recognition,
         "arc_step_deg": cache.config.arc_step_deg,
         "people": [str(p) for p in cache.people],
         "train_people": sorted({cache.scene_person[i] for i in train_scenes}),

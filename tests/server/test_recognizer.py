@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from activeface.samples import framed, load_photo, to_array, variant
-from activeface.server.recognizer import DlibBackend, Recognizer
+from activeface.server.recognizer import Detection, DlibBackend, Recognizer, hog_levels_skipped
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +84,59 @@ def test_hog_mmod_runs_mmod_only_where_hog_finds_nothing() -> None:
     assert stages.detect(blank, "hog", fake_mmod) == []
     assert stages.detect(photo, "mmod", fake_mmod) == [fake_box]
     assert len(fake_mmod_calls) == 2
+
+
+def _iou(a: Detection, b: Detection) -> float:
+    inter = max(0, min(a.x2, b.x2) - max(a.x1, b.x1)) * max(0, min(a.y2, b.y2) - max(a.y1, b.y1))
+    return inter / (a.area_px + b.area_px - inter)
+
+
+def test_hog_skips_only_levels_below_the_minimum_face_size() -> None:
+    assert hog_levels_skipped(0, 1) == 0
+    assert hog_levels_skipped(40, 1) == 0  # 80 px at 2x: the first level is the one needed
+    # Each skipped level's boxes (80 px x 1.2**k, at 2x) are smaller than the bound, and the
+    # first kept one is the slack level just below it.
+    for min_face_px in (60, 100, 250):
+        skipped = hog_levels_skipped(min_face_px, 1)
+        assert skipped > 0
+        assert 80 * 1.2**skipped < 2 * min_face_px <= 80 * 1.2 ** (skipped + 1)
+
+
+@pytest.mark.parametrize("backend", ["dlib-hog", "onnx-hog+mmod"])
+def test_a_minimum_face_size_finds_the_same_large_face_for_less(backend: str) -> None:
+    """The speed hint: levels that only find smaller faces are skipped, the face stays."""
+    from activeface.paths import default_cache_dir
+    from activeface.server.model_cache import ensure_models
+    from activeface.server.recognizer import OnnxBackend
+
+    upsampled: DlibBackend | OnnxBackend = (
+        DlibBackend(detector="hog", upsample=1)
+        if backend == "dlib-hog"
+        else OnnxBackend(ensure_models(default_cache_dir()), detector="hog+mmod", upsample=1)
+    )
+    recognizer = Recognizer(upsampled)
+    image = to_array(load_photo("grace_hopper").resize((384, 450)))
+    full = recognizer.run(image).faces
+    hinted = recognizer.run(image, min_face_px=120).faces
+    assert len(full) == len(hinted) == 1
+    assert _iou(full[0].detection, hinted[0].detection) > 0.6  # same face, other level
+    assert full[0].embedding is not None and hinted[0].embedding is not None
+    assert float(np.linalg.norm(full[0].embedding - hinted[0].embedding)) < 0.1
+    # A bound far above the face's size: no level searched can hold it.
+    assert recognizer.run(image, min_face_px=2000).faces == []
+
+
+def test_mmod_on_onnx_skips_levels_below_a_per_call_minimum() -> None:
+    from activeface.paths import default_cache_dir
+    from activeface.server.model_cache import ensure_models
+    from activeface.server.onnx_runtime import MmodDetector
+
+    detector = MmodDetector(ensure_models(default_cache_dir())["mmod"], 1)
+    assert detector.level_range(10) == (0, 9)
+    first, _ = detector.level_range(10, min_face_size=200)
+    assert first > 0 and 80 * 1.2**first < 200 <= 80 * 1.2 ** (first + 1)
+    image = to_array(load_photo("grace_hopper").resize((384, 450)))
+    (face,) = detector.detect(image)
+    (pruned,) = detector.detect(image, min_face_px=120)
+    box, pruned_box = Detection(*face[:4], 1.0), Detection(*pruned[:4], 1.0)
+    assert _iou(box, pruned_box) > 0.6  # the same face, found at a neighbouring level

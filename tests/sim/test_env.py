@@ -15,14 +15,7 @@ from activeface.actions import Action
 from activeface.recognition import SIMULATED_CUTOFF_DISTANCE, confidence
 from activeface.sim.env import ActiveFaceEnv, CachedActiveFaceEnv
 from activeface.sim.person_scene import Light
-from activeface.sim.render_cache import (
-    CacheSpec,
-    RenderCache,
-    build,
-    missing_rows,
-    person_digest,
-    plan_scenes,
-)
+from activeface.sim.render_cache import CacheSpec, RenderCache, build, missing_rows, plan_cache
 from activeface.sim.world import Scene, WorldConfig
 
 STAY, FORWARD, BACKWARD, LEFT, RIGHT = (int(a) for a in Action)
@@ -30,7 +23,9 @@ STAY, FORWARD, BACKWARD, LEFT, RIGHT = (int(a) for a in Action)
 
 @pytest.fixture(scope="module")
 def live(people: list[Path], small_world: WorldConfig) -> Iterator[ActiveFaceEnv]:
-    env = ActiveFaceEnv(people[:2], setup=2, config=small_world, episode_steps=40)
+    env = ActiveFaceEnv(
+        people[:2], setup=2, config=small_world, episode_steps=40, recognition="window"
+    )
     yield env
     env.close()
 
@@ -39,18 +34,10 @@ def live(people: list[Path], small_world: WorldConfig) -> Iterator[ActiveFaceEnv
 def cache_dir(
     people: list[Path], small_world: WorldConfig, tmp_path_factory: pytest.TempPathFactory
 ) -> Path:
-    scenes, owners = plan_scenes(people[:2], scenes_per_person=1, seed=3)
-    spec = CacheSpec(
-        config=small_world,
-        people=people[:2],
-        people_sha256=[person_digest(p) for p in people[:2]],
-        scenes=scenes,
-        scene_person=owners,
-        arcs=list(range(small_world.arc_positions)),
-    )
+    spec = plan_cache(small_world, people[:2], setup=2, seed=3)
     root = tmp_path_factory.mktemp("cache")
     done = sum(build(root, spec, workers=2))
-    assert done == len(scenes) * len(spec.radius_steps) * len(spec.arcs)
+    assert done == len(spec.scenes) * len(spec.radius_steps) * len(spec.arcs)
     return root
 
 

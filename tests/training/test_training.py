@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 
-from activeface.sim.render_cache import CacheSpec, RenderCache, build, person_digest, plan_scenes
+from activeface.sim.render_cache import RenderCache, build, plan_cache
 from activeface.sim.world import WorldConfig
 from activeface.training.export import export_policy, onnx_probs, sample_frames, sb3_probs
 from activeface.training.policy import PaperCnn
@@ -22,15 +22,7 @@ from activeface.training.train import TrainOptions, train
 def setup1_cache(
     people: list[Path], small_world: WorldConfig, tmp_path_factory: pytest.TempPathFactory
 ) -> Path:
-    scenes, owners = plan_scenes(people, scenes_per_person=1, seed=0)
-    spec = CacheSpec(
-        config=small_world,
-        people=people,
-        people_sha256=[person_digest(p) for p in people],
-        scenes=scenes,
-        scene_person=owners,
-        arcs=[0],
-    )
+    spec = plan_cache(small_world, people, setup=1)
     root = tmp_path_factory.mktemp("cache_s1")
     for _ in build(root, spec, workers=2):
         pass

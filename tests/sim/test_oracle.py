@@ -1,0 +1,217 @@
+"""The oracle: the best confidence reachable within a step budget, checked three ways on a real
+cache (replaying its path in the cached env, and against every reachable pose), and on random
+reward grids against a brute-force search."""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from activeface.actions import Action, actions_for
+from activeface.cli import main
+from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
+from activeface.sim.env import CachedActiveFaceEnv
+from activeface.sim.oracle import oracle_grid, oracle_path, oracle_report
+from activeface.sim.render_cache import CacheSpec, RenderCache, build, plan_cache
+from activeface.sim.world import GridPose, WorldConfig, apply_action
+
+
+@pytest.fixture(scope="module")
+def cache_dir(people: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Setup 2 over 0.5-2.5 m x 12 arcs of 30 degrees (small frames, window recognition)."""
+    config = WorldConfig(
+        policy_width_px=80, policy_height_px=60, hires_width_px=480, hires_height_px=360,
+        min_distance_m=0.5, max_distance_m=2.5, arc_step_deg=30.0,
+    )  # fmt: skip
+    spec = plan_cache(config, people[:2], setup=2, seed=11)
+    root = tmp_path_factory.mktemp("oracle_cache")
+    assert sum(build(root, spec, workers=2)) == 2 * 21 * 12
+    return root
+
+
+def reachable(start: GridPose, moves: int, config: WorldConfig, setup: int) -> dict[GridPose, int]:
+    """Every pose within ``moves`` moves of ``start`` and its fewest moves (plain BFS)."""
+    seen = {start: 0}
+    frontier = deque([start])
+    while frontier:
+        pose = frontier.popleft()
+        if seen[pose] == moves:
+            continue
+        for action in actions_for(setup)[1:]:
+            moved = apply_action(pose, action, config)
+            if moved not in seen:
+                seen[moved] = seen[pose] + 1
+                frontier.append(moved)
+    return seen
+
+
+@pytest.mark.parametrize("budget", [1, 2, 6, 400])
+def test_the_oracle_path_replays_in_the_cached_env_and_nothing_reachable_beats_it(
+    cache_dir: Path, budget: int
+) -> None:
+    cache = RenderCache.load(cache_dir)
+    env = CachedActiveFaceEnv(cache, setup=2, episode_steps=budget)
+    config = cache.config
+    rng = np.random.default_rng(budget)
+    rewards_seen = 0.0
+    for scene in range(len(cache.scenes)):
+        rewards = cache.rewards(scene, SIMULATED_CUTOFF_DISTANCE)
+        grid = oracle_grid(rewards, budget, setup=2)
+        for _ in range(6):
+            start = GridPose(
+                int(rng.integers(config.min_radius_steps, config.max_radius_steps + 1)),
+                int(rng.integers(config.arc_positions)),
+            )
+            row, col = start.radius_steps - config.min_radius_steps, start.arc_steps
+            best, steps = float(grid.confidence[row, col]), int(grid.steps[row, col])
+            assert best >= rewards[row, col]  # at least staying where it starts
+            confidence, path = oracle_path(cache, scene, start, budget, SIMULATED_CUTOFF_DISTANCE)
+            assert confidence == pytest.approx(best)
+            assert path[-1] is Action.STAY and len(path) <= budget
+            if best > 0:
+                assert len(path) == steps
+            # Replayed in the env, the path's last stay earns the reported confidence.
+            env.reset(options={"scene_index": scene, "distance_m": start.distance_m,
+                               "arc_deg": start.arc_steps * config.arc_step_deg})  # fmt: skip
+            for action in path:
+                _, reward, _, _, _ = env.step(env.actions.index(action))
+            assert float(reward) == pytest.approx(best)
+            # No pose within budget - 1 moves scores higher, none as high in fewer moves.
+            within = reachable(start, budget - 1, config, setup=2)
+            for pose, moves in within.items():
+                value = rewards[pose.radius_steps - config.min_radius_steps, pose.arc_steps]
+                assert value <= best + 1e-12
+                if best > 0 and value == best:
+                    assert moves + 1 >= steps
+            rewards_seen = max(rewards_seen, best)
+    assert rewards_seen > 0  # the cache holds recognitions, so the checks above had teeth
+
+
+def test_the_layered_search_equals_brute_force_on_random_grids() -> None:
+    config = WorldConfig(min_distance_m=0.5, max_distance_m=1.4, arc_step_deg=45.0)
+    rng = np.random.default_rng(0)
+    for setup, arcs in ((1, 1), (2, config.arc_positions)):
+        for budget in (1, 2, 4, 9):
+            rewards = np.where(rng.random((10, arcs)) < 0.2, rng.random((10, arcs)), 0.0)
+            grid = oracle_grid(rewards, budget, setup)
+            for row in range(10):
+                for col in range(arcs):
+                    start = GridPose(config.min_radius_steps + row, col)
+                    within = reachable(start, budget - 1, config, setup)
+                    values = {
+                        p: rewards[p.radius_steps - config.min_radius_steps, p.arc_steps]
+                        for p in within
+                    }
+                    best = max(values.values())
+                    assert grid.confidence[row, col] == best
+                    if best > 0:
+                        fewest = min(within[p] for p, v in values.items() if v == best)
+                        assert grid.steps[row, col] == fewest + 1
+                    else:
+                        assert grid.steps[row, col] == 0
+
+
+def test_oracle_command_reports_every_start_and_the_papers_cells(
+    cache_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    plot = tmp_path / "oracle.png"
+    md = tmp_path / "oracle.md"
+    code = main(["sim", "cache", "oracle", str(cache_dir), "--budget", "50", "--json",
+                 "--md", str(md), "--plot", str(plot)])  # fmt: skip
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["setup"] == 2 and report["budget"] == 50
+    assert [len(s["confidence"]) for s in report["scenes"]] == [21, 21]
+    assert all(len(row) == 12 for s in report["scenes"] for row in s["confidence"])
+    # The paper's Table II grid, as far as the cache reaches (3/5/7 m are beyond 2.5 m).
+    assert report["cells"] == []
+    assert plot.stat().st_size > 1000 and plot.read_bytes()[:4] == b"\x89PNG"
+    assert "| start (m) |" in md.read_text()
+    cache = RenderCache.load(cache_dir)
+    expected = oracle_report(cache, 50, SIMULATED_CUTOFF_DISTANCE, grid=((1.0, 2.0), (0.0, 90.0)))
+    assert [c["distance_m"] for c in expected["cells"]] == [1.0, 1.0, 2.0, 2.0]
+    assert all(0 <= c["confidence"] <= 1 for c in expected["cells"])
+    assert expected["scenes"] == report["scenes"]
+
+
+def test_bad_oracle_invocations_fail_in_one_line_and_change_nothing(
+    cache_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def refused(*args: str) -> str:
+        with pytest.raises(SystemExit) as exit_info:
+            code = main(["sim", "cache", "oracle", *args])
+            raise SystemExit(code)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err and "\n" not in err and "Traceback" not in err
+        return err
+
+    assert "--budget" in refused(str(cache_dir), "--budget", "0")
+    assert "--budget" in refused(str(cache_dir), "--budget", "many")
+    assert "no render cache" in refused(str(tmp_path / "missing"))
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "manifest.json").write_text('{"hello": "world"}')
+    assert "version" in refused(str(foreign))
+    # A corrupt row: refused, and neither the row nor anything else is rewritten.
+    row = next(cache_dir.glob("scene_000/r*.npz"))
+    original = row.read_bytes()
+    before = {p: p.stat().st_mtime_ns for p in cache_dir.rglob("*")}
+    row.write_bytes(original[:-7])
+    try:
+        before[row] = row.stat().st_mtime_ns
+        assert "incomplete" in refused(str(cache_dir))
+        assert {p: p.stat().st_mtime_ns for p in cache_dir.rglob("*")} == before
+    finally:
+        row.write_bytes(original)
+
+
+def test_a_cache_refuses_another_recognition_mode_and_changed_people(
+    cache_dir: Path, people: list[Path], tmp_path: Path
+) -> None:
+    spec = RenderCache.load(cache_dir).spec
+    full = CacheSpec(**{**spec.__dict__, "recognition": "full"})
+    with pytest.raises(ValueError, match="recognition"):
+        list(build(cache_dir, full))
+    # A copy of the cache whose person files are not those it was built from.
+    import shutil
+
+    moved_people = tmp_path / "people"
+    for person in spec.people:
+        shutil.copytree(person, moved_people / person.name)
+    card = moved_people / spec.people[0].name / "identity.json"
+    card.write_text(card.read_text() + " ")
+    copy = tmp_path / "cache"
+    shutil.copytree(cache_dir, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["people"] = [str(moved_people / p.name) for p in spec.people]
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="changed since the cache was built"):
+        RenderCache.load(copy)
+    shutil.rmtree(moved_people)
+    with pytest.raises(ValueError, match="is gone"):
+        RenderCache.load(copy)
+
+
+def test_cache_commands_refuse_a_foreign_directory_in_one_line(
+    cache_dir: Path, people: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    manifest = (cache_dir / "manifest.json").read_bytes()
+    # Other settings than the cache in the directory (the default 0.5-8 m, 1024x768, ...).
+    code = main(["sim", "cache", "build", "--humans", str(people[0].parent), "--people", "2",
+                 "--out", str(cache_dir), "--setup", "2"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and "other settings" in err and "config." in err
+    assert (cache_dir / "manifest.json").read_bytes() == manifest
+    assert main(["sim", "cache", "info", str(tmp_path)]) == 2
+    assert "no render cache" in capsys.readouterr().err
+    assert (
+        main(["sim", "cache", "build", "--humans", str(tmp_path), "--out", str(tmp_path / "c")])
+        == 2
+    )
+    assert "no people" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
