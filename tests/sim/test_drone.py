@@ -17,6 +17,7 @@ from activeface import protocol
 from activeface.process import free_port
 from activeface.protocol import Command, DroneState, SimReset
 from activeface.sim.drone import DroneNode, DroneSettings
+from activeface.sim.world import centred_crop, recognition_window_px
 from activeface.zenoh_session import ZenohSettings, open_session
 
 DRONE = "t1"
@@ -128,17 +129,28 @@ def test_lockstep_frame_command_next_frame_carries_the_new_pose(
 def test_hires_queryable_returns_the_recognition_camera_frame(
     node_and_edge: tuple[DroneNode, _Edge],
 ) -> None:
-    _, edge = node_and_edge
+    node, edge = node_and_edge
     edge.next_frame(0)
-    replies = list(edge.session.get(protocol.key(DRONE, protocol.CAMERA_HIRES), timeout=20))
-    assert len(replies) == 1
-    sample = replies[0].ok
-    assert sample is not None
-    attachment = sample.attachment.to_bytes() if sample.attachment else None
-    image, info = protocol.decode_frame(sample.payload.to_bytes(), attachment)
+
+    def hires() -> tuple[np.ndarray, protocol.FrameInfo]:
+        replies = list(edge.session.get(protocol.key(DRONE, protocol.CAMERA_HIRES), timeout=20))
+        assert len(replies) == 1
+        sample = replies[0].ok
+        assert sample is not None
+        attachment = sample.attachment.to_bytes() if sample.attachment else None
+        return protocol.decode_frame(sample.payload.to_bytes(), attachment)
+
+    image, info = hires()
     assert (info.width, info.height) == (320, 240)
     assert image.shape == (240, 320, 3)
     assert image.std() > 10  # a rendered scene, not a blank frame
+    # --recognition window: the reply is the centred face window of that frame.
+    node.settings = node.settings.model_copy(update={"recognition": "window"})
+    window, info = hires()
+    width_px, height_px = recognition_window_px(node.world.config, 2.0)
+    assert (info.width, info.height) == (width_px, height_px) == (96, 96)
+    crop = centred_crop(image, width_px, height_px)
+    assert np.all(window == crop, axis=2).mean() >= 0.995
 
 
 @pytest.mark.parametrize("node_and_edge", ["realtime"], indirect=True)
