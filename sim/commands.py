@@ -306,6 +306,8 @@ def run_cache_oracle(args: argparse.Namespace) -> int:
     cutoff = args.cutoff_distance or SIMULATED_CUTOFF_DISTANCE
     if cutoff <= 0:
         raise CommandError(f"--cutoff-distance must be positive, got {cutoff}")
+    if args.json_path == "-" and args.md_path == "-":
+        raise CommandError("--json and --md cannot both go to stdout: give one of them a PATH")
     _read_spec(args.dir)
     try:
         cache = RenderCache.load(args.dir)

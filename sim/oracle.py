@@ -135,7 +135,8 @@ def oracle_report(
     paper's grid of the cache's setup (or ``grid``: distances_m, angles_deg).
 
     ``scenes[i]``: ``confidence`` and ``steps``, lists of rows (radius steps from
-    ``radius_steps[0]``) of columns (``arc_steps``). ``cells``: per start distance and angle,
+    ``radius_steps[0]``) of columns (``arc_steps``), and ``stay_reward``, the reward of staying
+    at each pose (what the oracle maximises). ``cells``: per start distance and angle,
     the mean over scenes of the best confidence, the fraction of scenes with a correct
     recognition in reach, and the mean steps to the best (scenes in reach only).
     """
@@ -180,6 +181,7 @@ def oracle_report(
                 "radius_steps": [config.min_radius_steps, config.max_radius_steps],
                 "arc_steps": cache.spec.arcs,
                 "best_any_start": round(float(grids[scene].confidence.max()), 4),
+                "stay_reward": np.round(cache.rewards(scene, cutoff_distance), 4).tolist(),
                 "confidence": np.round(grids[scene].confidence, 4).tolist(),
                 "steps": grids[scene].steps.tolist(),
             }
@@ -209,36 +211,40 @@ def oracle_markdown(report: dict[str, Any]) -> str:
 
 
 def write_oracle_plot(report: dict[str, Any], path: Path) -> None:
-    """Mean best confidence over the scenes by start pose: a curve over the start distance
-    (setup 1) or a distance x angle map (setup 2)."""
+    """Means over the scenes by pose: the reward of staying there and the oracle's best from
+    there within the budget; curves over the distance (setup 1) or distance x angle maps."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     scenes = report["scenes"]
-    mean = np.mean([np.asarray(s["confidence"]) for s in scenes], axis=0)
+    stay = np.mean([np.asarray(s["stay_reward"]) for s in scenes], axis=0)
+    best = np.mean([np.asarray(s["confidence"]) for s in scenes], axis=0)
     low, high = scenes[0]["radius_steps"]
     distances_m = np.arange(low, high + 1) * RADIUS_STEP_M
-    figure, axes = plt.subplots(figsize=(7, 4))
+    title = f"setup {report['setup']}, {len(scenes)} scenes, budget {report['budget']} steps"
     if report["setup"] == 1:
-        axes.plot(distances_m, mean[:, 0])
-        axes.set_xlabel("start distance (m)")
-        axes.set_ylabel("best reachable confidence")
+        figure, axes = plt.subplots(figsize=(7, 4))
+        axes.plot(distances_m, stay[:, 0], label="reward of staying at the pose")
+        axes.plot(distances_m, best[:, 0], label="oracle: best reachable from the pose")
+        axes.set_xlabel("distance (m)")
+        axes.set_ylabel("mean confidence")
         axes.set_ylim(0, 1)
+        axes.legend()
+        axes.set_title(f"Oracle, {title}")
     else:
-        arcs = np.asarray(scenes[0]["arc_steps"])
-        step_deg = 360 / len(arcs)
-        image = axes.imshow(
-            mean, origin="lower", aspect="auto", vmin=0, vmax=1,
-            extent=(0, 360, distances_m[0], distances_m[-1]),
-        )  # fmt: skip
-        axes.set_xlabel(f"start angle (deg, {step_deg:g} per arc step)")
-        axes.set_ylabel("start distance (m)")
-        figure.colorbar(image, label="best reachable confidence")
-    axes.set_title(
-        f"Oracle, setup {report['setup']}, budget {report['budget']} steps, {len(scenes)} scenes"
-    )
-    figure.tight_layout()
-    figure.savefig(str(path), dpi=100)
+        figure, panels = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+        extent = (0.0, 360.0, float(distances_m[0]), float(distances_m[-1]))
+        for axes, grid, label in (
+            (panels[0], stay, "reward of staying at the pose"),
+            (panels[1], best, "oracle: best reachable from the pose"),
+        ):
+            image = axes.imshow(grid, origin="lower", aspect="auto", vmin=0, vmax=1, extent=extent)
+            axes.set_xlabel("angle around the person (deg, 0: in front)")
+            axes.set_title(label)
+        panels[0].set_ylabel("distance (m)")
+        figure.colorbar(image, ax=panels, label="mean confidence")
+        figure.suptitle(f"Oracle, {title}")
+    figure.savefig(str(path), dpi=100, bbox_inches="tight")
     plt.close(figure)

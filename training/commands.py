@@ -172,8 +172,10 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
 
 
 def run_eval_table(args: argparse.Namespace) -> int:
+    from activeface.errors import CommandError
     from activeface.training.tables import (
         EvalOptions,
+        check_options,
         evaluate_table,
         write_json,
         write_markdown,
@@ -189,6 +191,10 @@ def run_eval_table(args: argparse.Namespace) -> int:
         distances_m=tuple(args.distances_m) if args.distances_m else None,
         angles_deg=tuple(args.angles_deg) if args.angles_deg else None,
     )  # fmt: skip
+    try:
+        check_options(options)
+    except ValueError as error:
+        raise CommandError(str(error)) from None
     report = evaluate_table(options)
     if args.json_path is not None:
         write_json(report, args.json_path)

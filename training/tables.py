@@ -378,16 +378,33 @@ class _ZenohRunner:
 # -- the whole evaluation ------------------------------------------------------------------------
 
 
+def check_options(options: EvalOptions) -> None:
+    """Raise ValueError for options no evaluation can run with (before anything starts)."""
+    grid = options.grid
+    if not grid.distances_m or not grid.angles_deg:
+        raise ValueError("the grid is empty: give at least one start distance and angle")
+    if any(d <= 0 for d in grid.distances_m):
+        raise ValueError(f"start distances must be positive, got {list(grid.distances_m)}")
+    if options.humans < 1 or options.episodes_per_cell < 1 or options.max_steps < 1:
+        raise ValueError("--humans, --episodes-per-cell and --max-steps must be at least 1")
+    if options.policy is not None:
+        if not options.policy.is_file():
+            raise ValueError(f"no policy at {options.policy}")
+        try:
+            setup = OnnxPolicy(options.policy).setup
+        except Exception as error:  # a bad card or ONNX file (ONNX Runtime's own error types)
+            raise ValueError(f"{options.policy} is not an exported policy ({error})") from None
+        if setup != grid.setup:
+            raise ValueError(f"{options.policy} is a setup-{setup} policy; {options.table} is "
+                             f"setup {grid.setup}")  # fmt: skip
+
+
 def evaluate_table(options: EvalOptions) -> dict[str, Any]:
     """Run every method over the table's grid; the JSON report (one key per method)."""
     from rich.progress import Progress
 
+    check_options(options)
     methods = [m for m in options.methods if m != "proposed" or options.policy is not None]
-    if options.policy is not None:
-        setup = OnnxPolicy(options.policy).setup
-        if setup != options.grid.setup:
-            raise ValueError(f"{options.policy} is a setup-{setup} policy; {options.table} is "
-                             f"setup {options.grid.setup}")  # fmt: skip
     people = resolve_people(options)
     grid = options.grid
     jobs = [

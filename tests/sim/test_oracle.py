@@ -127,6 +127,12 @@ def test_oracle_command_reports_every_start_and_the_papers_cells(
     assert report["setup"] == 2 and report["budget"] == 50
     assert [len(s["confidence"]) for s in report["scenes"]] == [21, 21]
     assert all(len(row) == 12 for s in report["scenes"] for row in s["confidence"])
+    cache_rewards = [
+        RenderCache.load(cache_dir).rewards(s, SIMULATED_CUTOFF_DISTANCE) for s in (0, 1)
+    ]
+    for scene, rewards in zip(report["scenes"], cache_rewards, strict=True):
+        assert np.allclose(scene["stay_reward"], rewards, atol=1e-4)
+        assert (np.asarray(scene["confidence"]) >= np.asarray(scene["stay_reward"])).all()
     # The paper's Table II grid, as far as the cache reaches (3/5/7 m are beyond 2.5 m).
     assert report["cells"] == []
     assert plot.stat().st_size > 1000 and plot.read_bytes()[:4] == b"\x89PNG"
@@ -152,6 +158,7 @@ def test_bad_oracle_invocations_fail_in_one_line_and_change_nothing(
 
     assert "--budget" in refused(str(cache_dir), "--budget", "0")
     assert "--budget" in refused(str(cache_dir), "--budget", "many")
+    assert "stdout" in refused(str(cache_dir), "--json", "--md")
     assert "no render cache" in refused(str(tmp_path / "missing"))
     foreign = tmp_path / "foreign"
     foreign.mkdir()

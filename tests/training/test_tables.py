@@ -84,3 +84,25 @@ def test_the_deployed_path_over_zenoh_matches_the_local_env(
         # Same renders, same pipeline (in-process vs the server behind HTTP): same confidence.
         assert cell["confidence"] == pytest.approx(local["confidence"], abs=1e-4), method
         assert cell["recognizer_calls"] >= 1
+
+
+def test_bad_options_fail_in_one_line_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from activeface.cli import main
+
+    garbage = tmp_path / "policy.onnx"
+    garbage.write_bytes(b"not a model")
+    garbage.with_suffix(".json").write_text('{"input": {"shape": [120, 160, 3]}, "setup": 1}')
+    for args, expected in (
+        (["--policy", str(SHIPPED)], "setup-1 policy"),  # a setup-1 policy for table 2
+        (["--policy", str(tmp_path / "missing.onnx")], "no policy"),
+        (["--policy", str(garbage)], "not an exported policy"),
+        (["--distances-m", "-3"], "positive"),
+        (["--methods", "oracle-of-delphi"], "invalid choice"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            raise SystemExit(main(["eval", "table2", "--people-dir", str(tmp_path), *args]))
+        err = capsys.readouterr().err.strip()
+        assert exit_info.value.code == 2, args
+        assert expected in err and "\n" not in err and "Traceback" not in err, err
