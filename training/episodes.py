@@ -171,8 +171,9 @@ def evaluate_on_cache(
     """A quick check during training: every scene x start distance (x start angle for setup 2)
     on a render cache; per-start means and overall, each beside the oracle's (the best any
     policy reaches within ``max_steps`` from the same starts, :mod:`activeface.sim.oracle`):
-    ``oracle_confidence`` per cell, ``oracle_mean_confidence`` and ``oracle_fraction`` (the
-    policy's mean confidence over the oracle's)."""
+    ``oracle_confidence`` per cell (None for a start outside the cache), and over the cells
+    that have one ``oracle_mean_confidence`` and ``oracle_fraction`` (the policy's mean
+    confidence over the oracle's)."""
     env = CachedActiveFaceEnv(cache, setup=setup, episode_steps=max_steps)
     controller = ArgmaxController(choose, env.actions, setup)
     if angles_deg is None:
@@ -200,15 +201,17 @@ def evaluate_on_cache(
     )
     oracle_cells = {(c["distance_m"], c["angle_deg"]): c["confidence"] for c in oracle["cells"]}
     for cell in cells:
-        cell["oracle_confidence"] = oracle_cells[(cell["distance_m"], cell["angle_deg"])]
-    mean_confidence = float(np.mean([c["confidence"] for c in cells]))
-    oracle_mean = float(np.mean([c["oracle_confidence"] for c in cells]))
+        # None for a start outside the cache (the env clamps it to the cache's limits).
+        cell["oracle_confidence"] = oracle_cells.get((cell["distance_m"], cell["angle_deg"]))
+    placed = [c for c in cells if c["oracle_confidence"] is not None]
+    oracle_mean = float(np.mean([c["oracle_confidence"] for c in placed])) if placed else 0.0
+    placed_mean = float(np.mean([c["confidence"] for c in placed])) if placed else 0.0
     return {
         "episodes": len(runs),
         "max_steps": max_steps,
-        "mean_confidence": mean_confidence,
+        "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
         "success_rate": float(np.mean([c["success_rate"] for c in cells])),
         "oracle_mean_confidence": oracle_mean,
-        "oracle_fraction": mean_confidence / oracle_mean if oracle_mean > 0 else None,
+        "oracle_fraction": placed_mean / oracle_mean if oracle_mean > 0 else None,
         "cells": cells,
     }

@@ -65,6 +65,15 @@ def test_training_writes_a_model_checkpoints_logs_and_a_summary(run: Path) -> No
     assert any((run / "tensorboard").rglob("events.out.tfevents.*"))
     evaluation = summary["evaluation_held_out"]
     assert len(evaluation["cells"]) == 2 and 0.0 <= evaluation["mean_confidence"] < 1.0
+    # Beside the oracle of the same starts and budget, which no policy can beat.
+    assert summary["recognition"] == "window"
+    for cell in evaluation["cells"]:
+        assert cell["confidence"] <= cell["oracle_confidence"] + 1e-4
+    assert evaluation["oracle_mean_confidence"] > 0  # the held-out person is recognisable
+    fraction = evaluation["oracle_fraction"]
+    assert fraction == pytest.approx(
+        evaluation["mean_confidence"] / evaluation["oracle_mean_confidence"]
+    )
 
 
 def test_resume_goes_on_from_the_latest_checkpoint(run: Path, setup1_cache: Path) -> None:
