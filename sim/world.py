@@ -113,7 +113,7 @@ def focal_length_px(config: WorldConfig) -> float:
 
 def face_height_px(config: WorldConfig, distance_m: float) -> float:
     """The height in recognition-camera pixels of :data:`WINDOW_FACE_HEIGHT_M` at
-    ``distance_m`` (measured dlib face boxes of the simulated people: 0.5-0.97 of it)."""
+    ``distance_m`` (measured dlib face boxes of the simulated people: 0.49-0.97 of it)."""
     return WINDOW_FACE_HEIGHT_M * focal_length_px(config) / distance_m
 
 
