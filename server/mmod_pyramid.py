@@ -11,7 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-__all__ = ["Rect", "clamp_level_range", "pyramid_layout", "pyramid_level_sizes"]
+__all__ = [
+    "Rect",
+    "clamp_level_range",
+    "levels_below_face_size",
+    "pyramid_layout",
+    "pyramid_level_sizes",
+]
 
 #: (left, top, right, bottom), inclusive integer corners.
 Rect = tuple[int, int, int, int]
@@ -31,6 +37,25 @@ def pyramid_level_sizes(nr: int, nc: int, n: int = 6, min_height: int = 5) -> li
             break
         sizes.append((nr, nc))
     return sizes
+
+
+def levels_below_face_size(
+    window_px: float, n: int, min_face_px: float, n_levels: int | None = None
+) -> int:
+    """Top levels of a ``pyramid_down<n>`` that only find faces below ``min_face_px``.
+
+    Level k of a detector with a ``window_px`` window reports boxes of about
+    ``window_px * (n / (n - 1))**k`` px of level 0. Levels are skipped while the *next* level's
+    box is still smaller than ``min_face_px``: the largest level whose boxes are smaller is kept
+    as one step of slack. ``n_levels``, when given, keeps at least the last level.
+    """
+    ratio = n / (n - 1.0)
+    skipped = 0
+    while (n_levels is None or skipped < n_levels - 1) and window_px * ratio ** (
+        skipped + 1
+    ) < min_face_px:
+        skipped += 1
+    return skipped
 
 
 def clamp_level_range(n_levels: int, first_level: int, last_level: int | None) -> tuple[int, int]:

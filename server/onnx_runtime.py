@@ -32,6 +32,7 @@ from PIL import Image
 from activeface.server.mmod_pyramid import (
     Rect,
     clamp_level_range,
+    levels_below_face_size,
     pyramid_layout,
     pyramid_level_sizes,
 )
@@ -505,8 +506,7 @@ class MmodDetector:
         first, last = 0, n_levels - 1
         min_face_size = min_face_size or self.min_face_size
         if min_face_size:
-            while first < last and win * ratio ** (first + 1) < min_face_size:
-                first += 1
+            first = levels_below_face_size(win, n, min_face_size, n_levels)
         if self.max_face_size:
             while last > first and win * ratio ** (last - 1) > self.max_face_size:
                 last -= 1

@@ -21,6 +21,7 @@ from PIL import Image
 
 from activeface.server import model_files
 from activeface.server.imaging import RgbImage
+from activeface.server.mmod_pyramid import levels_below_face_size
 from activeface.server.settings import DetectorName, ServerSettings
 
 #: Side of the aligned face chip in pixels and dlib's padding around the landmarks' face box.
@@ -90,20 +91,16 @@ def _from_dlib_corners(left: int, top: int, right: int, bottom: int, score: floa
     return Detection(left, top, right + 1, bottom + 1, score)
 
 
-#: dlib's frontal (HOG) face detector: its detection window (px) and pyramid step (each level
-#: is 5/6 of the one above: ``pyramid_down<6>``).
+#: dlib's frontal (HOG) face detector: its detection window (px) and pyramid (``pyramid_down<6>``:
+#: each level is 5/6 of the one above).
 HOG_WINDOW_PX = 80
-HOG_PYRAMID_RATIO = 6 / 5
+HOG_PYRAMID_DOWN = 6
 
 
 def hog_levels_skipped(min_face_px: int, upsample: int) -> int:
     """Top pyramid levels (of the image upsampled ``upsample`` times) that only find faces
-    smaller than ``min_face_px``, less one level of slack."""
-    target_px = min_face_px * 2**upsample
-    skipped = 0
-    while HOG_WINDOW_PX * HOG_PYRAMID_RATIO ** (skipped + 1) < target_px:
-        skipped += 1
-    return skipped
+    smaller than ``min_face_px``, less one level of slack (the rule MMOD prunes by)."""
+    return levels_below_face_size(HOG_WINDOW_PX, HOG_PYRAMID_DOWN, min_face_px * 2**upsample)
 
 
 class _DlibStages:
@@ -152,7 +149,8 @@ class _DlibStages:
                 rects, scores, _ = self._hog.run(image, self._upsample, 0.0)
             scale = 1.0
         else:
-            scale = 2**self._upsample / HOG_PYRAMID_RATIO**skipped
+            ratio = HOG_PYRAMID_DOWN / (HOG_PYRAMID_DOWN - 1)
+            scale = 2**self._upsample / ratio**skipped
             height, width = image.shape[:2]
             size = (round(width * scale), round(height * scale))
             if min(size) < HOG_WINDOW_PX:  # no window fits: nothing to find at these scales

@@ -24,6 +24,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import tempfile
 import time
@@ -182,16 +183,13 @@ def time_scene_build(
 ) -> tuple[float, int]:
     """(seconds, poses) to build one scene of the first person (window recognition) from
     scratch on ``workers`` processes (the gallery, computed once per cache, not timed)."""
-    from activeface.sim.render_cache import CacheSpec, build, person_digest, prepare
+    from activeface.sim.render_cache import build, plan_cache, prepare
 
-    spec = CacheSpec(
-        config=config,
-        people=people,
-        people_sha256=[person_digest(p) for p in people],
+    # The whole gallery, one scene: the first person facing +x in the default light.
+    spec = dataclasses.replace(
+        plan_cache(config, people, setup=setup),
         scenes=[Scene(people[0], 0.0, Light())],
         scene_person=[0],
-        arcs=[0] if setup == 1 else list(range(config.arc_positions)),
-        recognition="window",
     )
     with tempfile.TemporaryDirectory() as tmp:
         prepare(Path(tmp), spec)

@@ -189,7 +189,9 @@ def cache_spec(args: argparse.Namespace) -> Any:
         observation_width_px=args.obs_size[0],
         observation_height_px=args.obs_size[1],
         min_distance_m=args.min_distance_m,
-        max_distance_m=args.max_distance_m or (20.0 if args.setup == 1 else 8.0),
+        max_distance_m=(20.0 if args.setup == 1 else 8.0)
+        if args.max_distance_m is None
+        else args.max_distance_m,
         arc_step_deg=args.arc_step_deg,
     )
     return plan_cache(

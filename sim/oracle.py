@@ -124,36 +124,34 @@ def start_index(cache: RenderCache, distance_m: float, angle_deg: float) -> tupl
     return radius - config.min_radius_steps, cache.spec.arcs.index(arc)
 
 
-def oracle_report(
-    cache: RenderCache,
-    budget: int,
-    cutoff_distance: float,
-    scenes: list[int] | None = None,
-    grid: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
-) -> dict[str, Any]:
-    """The oracle of every start pose of ``scenes`` (default: all), and per-cell means on the
-    paper's grid of the cache's setup (or ``grid``: distances_m, angles_deg).
-
-    ``scenes[i]``: ``confidence`` and ``steps``, lists of rows (radius steps from
-    ``radius_steps[0]``) of columns (``arc_steps``), and ``stay_reward``, the reward of staying
-    at each pose (what the oracle maximises). ``cells``: per start distance and angle,
-    the mean over scenes of the best confidence, the fraction of scenes with a correct
-    recognition in reach, and the mean steps to the best (scenes in reach only).
-    """
+def oracle_grids(
+    cache: RenderCache, budget: int, cutoff_distance: float, scenes: list[int]
+) -> dict[int, OracleGrid]:
+    """:func:`oracle_grid` of each of ``scenes``."""
     setup = cache_setup(cache)
-    chosen = list(range(len(cache.scenes))) if scenes is None else scenes
-    grids = {
-        scene: oracle_grid(cache.rewards(scene, cutoff_distance), budget, setup) for scene in chosen
+    return {
+        scene: oracle_grid(cache.rewards(scene, cutoff_distance), budget, setup) for scene in scenes
     }
-    distances_m, angles_deg = grid or PAPER_GRID[setup]
+
+
+def oracle_cells(
+    cache: RenderCache,
+    grids: dict[int, OracleGrid],
+    grid: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+) -> list[dict[str, Any]]:
+    """Per start distance and angle of ``grid`` (default: the paper's grid of the cache's
+    setup; starts the cache does not hold are left out), over the scenes of ``grids``: the mean
+    best confidence, the fraction of scenes with a correct recognition in reach, and the mean
+    steps to the best (scenes in reach only)."""
+    distances_m, angles_deg = grid or PAPER_GRID[cache_setup(cache)]
     cells = []
     for distance_m in distances_m:
         for angle_deg in angles_deg:
             index = start_index(cache, distance_m, angle_deg)
             if index is None:
                 continue
-            best = np.array([grids[s].confidence[index] for s in chosen])
-            steps = np.array([grids[s].steps[index] for s in chosen])
+            best = np.array([g.confidence[index] for g in grids.values()])
+            steps = np.array([g.steps[index] for g in grids.values()])
             cells.append(
                 {
                     "distance_m": distance_m,
@@ -161,12 +159,25 @@ def oracle_report(
                     "confidence": round(float(best.mean()), 4),
                     "success_rate": round(float((best > 0).mean()), 4),
                     "steps": round(float(steps[best > 0].mean()), 1) if (best > 0).any() else None,
-                    "scenes": len(chosen),
+                    "scenes": len(grids),
                 }
             )
+    return cells
+
+
+def oracle_report(cache: RenderCache, budget: int, cutoff_distance: float) -> dict[str, Any]:
+    """The oracle of every start pose of every scene, and :func:`oracle_cells` on the paper's
+    grid: what ``sim cache oracle --json`` prints.
+
+    ``scenes[i]``: ``confidence`` and ``steps``, lists of rows (radius steps from
+    ``radius_steps[0]``) of columns (``arc_steps``), and ``stay_reward``, the reward of staying
+    at each pose (what the oracle maximises).
+    """
+    grids = oracle_grids(cache, budget, cutoff_distance, list(range(len(cache.scenes))))
+    cells = oracle_cells(cache, grids)
     config = cache.config
     return {
-        "setup": setup,
+        "setup": cache_setup(cache),
         "budget": budget,
         "cutoff_distance": cutoff_distance,
         "recognition": cache.spec.recognition,
@@ -180,12 +191,12 @@ def oracle_report(
                 "person": cache.scene_person[scene],
                 "radius_steps": [config.min_radius_steps, config.max_radius_steps],
                 "arc_steps": cache.spec.arcs,
-                "best_any_start": round(float(grids[scene].confidence.max()), 4),
+                "best_any_start": round(float(oracle.confidence.max()), 4),
                 "stay_reward": np.round(cache.rewards(scene, cutoff_distance), 4).tolist(),
-                "confidence": np.round(grids[scene].confidence, 4).tolist(),
-                "steps": grids[scene].steps.tolist(),
+                "confidence": np.round(oracle.confidence, 4).tolist(),
+                "steps": oracle.steps.tolist(),
             }
-            for scene in chosen
+            for scene, oracle in grids.items()
         ],
     }
 

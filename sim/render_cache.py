@@ -125,7 +125,7 @@ class CacheSpec:
             scenes=scenes,
             scene_person=scene_person,
             arcs=[int(a) for a in data["arcs"]],
-            recognition=data["recognition"],
+            recognition=_recognition_mode(data["recognition"]),
         )
 
     def differences(self, other: CacheSpec) -> list[str]:
@@ -149,6 +149,12 @@ class CacheSpec:
         """Bytes one scene's observations take in memory (the rest of a row is ~7 B a pose)."""
         width_px, height_px = self.config.observation_size
         return self.poses_per_scene * width_px * height_px * 3
+
+
+def _recognition_mode(value: object) -> RecognitionMode:
+    if value == "window" or value == "full":
+        return value
+    raise CacheMismatch(f"unknown recognition mode {value!r} in the cache manifest")
 
 
 def plan_scenes(

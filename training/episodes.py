@@ -27,7 +27,7 @@ from activeface.actions import Action
 from activeface.client.controllers import Controller, Decision
 from activeface.recognition import confidence
 from activeface.sim.env import CachedActiveFaceEnv
-from activeface.sim.oracle import PAPER_GRID, oracle_report
+from activeface.sim.oracle import PAPER_GRID, oracle_cells, oracle_grids
 from activeface.sim.render_cache import RenderCache
 
 STUCK_STEPS = 20
@@ -196,13 +196,14 @@ def evaluate_on_cache(
         for scene in scenes
     ]
     cells = summarise_cells(runs, starts_m, angles_deg, max_steps)
-    oracle = oracle_report(
-        cache, max_steps, env.cutoff_distance, scenes, (tuple(starts_m), tuple(angles_deg))
-    )
-    oracle_cells = {(c["distance_m"], c["angle_deg"]): c["confidence"] for c in oracle["cells"]}
+    grids = oracle_grids(cache, max_steps, env.cutoff_distance, scenes)
+    oracle = {
+        (c["distance_m"], c["angle_deg"]): c["confidence"]
+        for c in oracle_cells(cache, grids, (tuple(starts_m), tuple(angles_deg)))
+    }
     for cell in cells:
         # None for a start outside the cache (the env clamps it to the cache's limits).
-        cell["oracle_confidence"] = oracle_cells.get((cell["distance_m"], cell["angle_deg"]))
+        cell["oracle_confidence"] = oracle.get((cell["distance_m"], cell["angle_deg"]))
     placed = [c for c in cells if c["oracle_confidence"] is not None]
     oracle_mean = float(np.mean([c["oracle_confidence"] for c in placed])) if placed else 0.0
     placed_mean = float(np.mean([c["confidence"] for c in placed])) if placed else 0.0

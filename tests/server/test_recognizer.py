@@ -103,8 +103,9 @@ def test_hog_skips_only_levels_below_the_minimum_face_size() -> None:
 
 
 @pytest.mark.parametrize("backend", ["dlib-hog", "onnx-hog+mmod"])
-def test_a_minimum_face_size_finds_the_same_large_face_for_less(backend: str) -> None:
-    """The speed hint: levels that only find smaller faces are skipped, the face stays."""
+def test_a_minimum_face_size_still_finds_a_face_above_it(backend: str) -> None:
+    """The speed hint: levels that only find smaller faces are skipped, the face stays (its
+    cost is measured by `bench cache`, not here)."""
     from activeface.paths import default_cache_dir
     from activeface.server.model_cache import ensure_models
     from activeface.server.recognizer import OnnxBackend

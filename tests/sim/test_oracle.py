@@ -15,7 +15,13 @@ from activeface.actions import Action, actions_for
 from activeface.cli import main
 from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.env import CachedActiveFaceEnv
-from activeface.sim.oracle import oracle_grid, oracle_path, oracle_report
+from activeface.sim.oracle import (
+    oracle_cells,
+    oracle_grid,
+    oracle_grids,
+    oracle_path,
+    oracle_report,
+)
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, plan_cache
 from activeface.sim.world import GridPose, WorldConfig, apply_action
 
@@ -138,10 +144,14 @@ def test_oracle_command_reports_every_start_and_the_papers_cells(
     assert plot.stat().st_size > 1000 and plot.read_bytes()[:4] == b"\x89PNG"
     assert "| start (m) |" in md.read_text()
     cache = RenderCache.load(cache_dir)
-    expected = oracle_report(cache, 50, SIMULATED_CUTOFF_DISTANCE, grid=((1.0, 2.0), (0.0, 90.0)))
-    assert [c["distance_m"] for c in expected["cells"]] == [1.0, 1.0, 2.0, 2.0]
-    assert all(0 <= c["confidence"] <= 1 for c in expected["cells"])
-    assert expected["scenes"] == report["scenes"]
+    assert oracle_report(cache, 50, SIMULATED_CUTOFF_DISTANCE)["scenes"] == report["scenes"]
+    grids = oracle_grids(cache, 50, SIMULATED_CUTOFF_DISTANCE, [0, 1])
+    cells = oracle_cells(cache, grids, ((1.0, 2.0, 9.0), (0.0, 90.0)))
+    assert [c["distance_m"] for c in cells] == [1.0, 1.0, 2.0, 2.0]  # 9 m is not in the cache
+    for cell in cells:
+        row, col = round(cell["distance_m"] / 0.1) - 5, round(cell["angle_deg"] / 30)
+        expected = np.mean([grids[s].confidence[row, col] for s in (0, 1)])
+        assert cell["confidence"] == pytest.approx(expected, abs=1e-4)
 
 
 def test_bad_oracle_invocations_fail_in_one_line_and_change_nothing(

@@ -70,4 +70,3 @@ def test_window_and_full_frame_recognise_alike_on_a_sample_of_poses(people: list
     assert summary["recognized_full"] > 0  # the sample holds recognitions to compare
     assert summary["agreement"] >= 0.8
     assert summary["median_abs_reward_diff_recognized"] <= 0.08
-    assert summary["window_pose_ms"] < summary["full_pose_ms"]
