@@ -37,3 +37,27 @@ def describe_machine() -> str:
         parts.append(f"{memory:.1f} GiB")
     parts.append(f"Python {platform.python_version()}")
     return ", ".join(parts)
+
+
+def code_commit() -> str:
+    """The git commit of this checkout (``"<sha>+dirty"`` with uncommitted changes to tracked
+    files), or ``"unknown"`` outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        )
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    if sha.returncode != 0:
+        return "unknown"
+    return sha.stdout.strip() + ("+dirty" if status.stdout.strip() else "")

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from numpy.typing import NDArray
 
 from activeface.actions import Action, actions_for
 from activeface.frames import resize_frame
+from activeface.model_card import check_card_metadata, load_verified_card
 
 
 @dataclass(frozen=True)
@@ -50,15 +50,16 @@ class Controller(Protocol):
 
 
 class OnnxPolicy:
-    """An exported policy (``.onnx`` + model card ``.json`` beside it) run by ONNX Runtime."""
+    """An exported policy (``.onnx`` + model card ``.json`` beside it) run by ONNX Runtime.
+
+    Refused with :class:`activeface.model_card.PolicyCardError` (a ``ValueError``) when the file
+    is not the one its card lists or the card was changed after export."""
 
     def __init__(self, path: Path, threads: int = 1, providers: list[str] | None = None) -> None:
         import onnxruntime
 
-        card_path = Path(path).with_suffix(".json")
-        if path.name.endswith(".int8.onnx"):
-            card_path = path.with_name(path.name.removesuffix(".int8.onnx") + ".json")
-        self.card: dict[str, Any] = json.loads(card_path.read_text())
+        path = Path(path)
+        self.card: dict[str, Any] = load_verified_card(path)
         height_px, width_px, _ = self.card["input"]["shape"]
         self.input_size = (int(width_px), int(height_px))
         self.setup = int(self.card["setup"])
@@ -69,6 +70,7 @@ class OnnxPolicy:
         self._session = onnxruntime.InferenceSession(
             str(path), options, providers=providers or ["CPUExecutionProvider"]
         )
+        check_card_metadata(path, self.card, self._session.get_modelmeta().custom_metadata_map)
 
     def probs(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Action probabilities (n_actions,) for a frame of any size."""

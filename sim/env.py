@@ -6,7 +6,10 @@ actions_for` ``setup`` (setup 1: stay/forward/backward, the person centred in fr
 all five from any angle). Reward (eq. 3): on *stay*, the real recognizer runs on the recognition
 camera's frame against the gallery of every person the env knows; the reward is the confidence
 ``1 - d/a`` when the nearest identity is the episode's person and ``d < a``, else 0. Other actions
-get 0. Episodes are truncated after ``episode_steps`` (1,000) steps and never terminate early.
+get 0. Episodes are truncated after ``episode_steps`` (1,000) steps. By default they never
+terminate early (the paper's task: every *stay* is rewarded); with ``stay_ends_episode`` a *stay*
+ends the episode, so its return is the one recognition the drone commits to (what the
+evaluation scores, see :mod:`activeface.training.episodes`).
 
 ``info``: ``pose`` (a :class:`activeface.protocol.Pose` as a dict), ``distance_m``, ``arc_deg``,
 ``person`` (index into ``people``), ``recognition`` (on *stay*: faces, nearest, distance,
@@ -61,9 +64,11 @@ class _ActiveFaceBase(gym.Env[Observation, np.int64]):
         start_distance_m: tuple[float, float] | None,
         episode_steps: int,
         cutoff_distance: float,
+        stay_ends_episode: bool,
         render_mode: str | None,
     ) -> None:
         self.setup = setup
+        self.stay_ends_episode = stay_ends_episode
         self.actions = actions_for(setup)
         self.config = config
         self.people = people
@@ -148,9 +153,10 @@ class _ActiveFaceBase(gym.Env[Observation, np.int64]):
                 self._frame = self._observe(moved)
         assert self._frame is not None
         self._steps += 1
-        truncated = self._steps >= self.episode_steps
+        terminated = self.stay_ends_episode and chosen is Action.STAY
+        truncated = not terminated and self._steps >= self.episode_steps
         # A copy: callers keep frames, and a stay (or a cached env) returns the same pixels.
-        return self._frame.copy(), reward, False, truncated, self._info(recognition)
+        return self._frame.copy(), reward, terminated, truncated, self._info(recognition)
 
     def render(self) -> Observation | None:
         return self._frame
@@ -190,6 +196,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         episode_steps: int = EPISODE_STEPS,
         cutoff_distance: float = SIMULATED_CUTOFF_DISTANCE,
         recognition: RecognitionMode = "full",
+        stay_ends_episode: bool = False,
         render_mode: str | None = None,
     ) -> None:
         from activeface.people import people_dirs
@@ -208,6 +215,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
             start_distance_m=start_distance_m,
             episode_steps=episode_steps,
             cutoff_distance=cutoff_distance,
+            stay_ends_episode=stay_ends_episode,
             render_mode=render_mode,
         )
         self.person_indices = person_indices or list(range(len(dirs)))
@@ -262,6 +270,7 @@ class CachedActiveFaceEnv(_ActiveFaceBase):
         start_distance_m: tuple[float, float] | None = None,
         episode_steps: int = EPISODE_STEPS,
         cutoff_distance: float = SIMULATED_CUTOFF_DISTANCE,
+        stay_ends_episode: bool = False,
         render_mode: str | None = None,
     ) -> None:
         self.cache = (
@@ -276,6 +285,7 @@ class CachedActiveFaceEnv(_ActiveFaceBase):
             start_distance_m=start_distance_m,
             episode_steps=episode_steps,
             cutoff_distance=cutoff_distance,
+            stay_ends_episode=stay_ends_episode,
             render_mode=render_mode,
         )
         self.scene_indices = scene_indices or list(range(len(self.cache.scenes)))

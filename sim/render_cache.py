@@ -427,6 +427,20 @@ class RenderCache:
         """The world pose, as :meth:`World.pose` gives it, without a PyBullet client."""
         return world_pose(self.config, self.scenes[scene], self._eyes_m[scene], grid)
 
+    def content_digest(self) -> str:
+        """sha256 naming the cache's content wherever it and its people live: the manifest
+        without the people's paths (their digests stay) and every frame and recognition. (Row
+        files embed zip timestamps, so their own sha256 differ between two equal builds.)"""
+        manifest = json.loads(self.spec.to_json())
+        del manifest["people"]
+        digest = hashlib.sha256(json.dumps(manifest, sort_keys=True).encode())
+        for arrays in zip(
+            self._observations, self._nearest, self._distance, self._faces, strict=True
+        ):
+            for array in arrays:
+                digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest()
+
     @property
     def nbytes(self) -> int:
         return sum(o.nbytes for o in self._observations)

@@ -9,11 +9,29 @@ from typing import Any
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
-    train = subparsers.add_parser("train", help="PPO with the paper's network on a render cache")
-    train.add_argument("--setup", type=int, choices=[1, 2], required=True)
-    train.add_argument("--steps", type=int, required=True, help="total environment steps")
-    train.add_argument("--out", type=Path, required=True, help="run directory, e.g. runs/s1")
-    train.add_argument("--cache", type=Path, required=True, help="`sim cache build` output")
+    train = subparsers.add_parser(
+        "train",
+        help="PPO with the paper's network on a render cache, or a shipped policy's recipe",
+    )
+    train.add_argument(
+        "--recipe",
+        choices=["setup1", "setup2"],
+        help="people -> cache -> train -> export -> evaluation of a shipped policy, from seeds",
+    )
+    train.add_argument(
+        "--no-eval",
+        dest="no_eval",
+        action="store_true",
+        help="--recipe: stop after the export (no live table evaluation)",
+    )
+    train.add_argument("--setup", type=int, choices=[1, 2], help="required without --recipe")
+    train.add_argument("--steps", type=int, help="total environment steps (a recipe has its own)")
+    train.add_argument(
+        "--out", type=Path, help="run directory, e.g. runs/s1 (--recipe: runs/recipe-NAME)"
+    )
+    train.add_argument(
+        "--cache", type=Path, help="`sim cache build` output (required without --recipe)"
+    )
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--envs", type=int, default=8, help="vectorised envs")
     train.add_argument("--holdout", type=int, default=3, help="people never trained on (last N)")
@@ -22,6 +40,36 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     train.add_argument("--batch-size", dest="batch_size", type=int, default=256)
     train.add_argument("--epochs", type=int, default=4)
     train.add_argument("--ent-coef", dest="ent_coef", type=float, default=0.01)
+    train.add_argument("--learning-rate", dest="learning_rate", type=float, default=3e-4)
+    train.add_argument("--gamma", type=float, default=0.99, help="discount")
+    train.add_argument("--gae-lambda", dest="gae_lambda", type=float, default=0.95)
+    train.add_argument("--clip-range", dest="clip_range", type=float, default=0.2)
+    train.add_argument(
+        "--stay-ends-episode",
+        dest="stay_ends_episode",
+        action="store_true",
+        help="a stay ends the episode (its return is the one recognition committed to)",
+    )
+    train.add_argument(
+        "--warm-start-epochs",
+        dest="warm_start_epochs",
+        type=int,
+        default=0,
+        help="behaviour cloning of the oracle's moves before PPO (0: PPO alone)",
+    )
+    train.add_argument(
+        "--warm-start-epoch-poses",
+        dest="warm_start_epoch_poses",
+        type=int,
+        help="poses per warm-start epoch, drawn anew each epoch (default: all)",
+    )
+    train.add_argument(
+        "--eval-every",
+        dest="eval_every",
+        type=int,
+        default=50_000,
+        help="steps between held-out evaluations (best.zip is the best)",
+    )
     train.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=100_000)
     train.add_argument("--torch-threads", dest="torch_threads", type=int, default=2)
     train.add_argument("--resume", action="store_true", help="go on from the latest checkpoint")
@@ -118,6 +166,13 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from activeface.errors import CommandError
+
+    if args.recipe is not None:
+        return run_recipe(args)
+    missing = [flag for flag in ("setup", "steps", "out", "cache") if getattr(args, flag) is None]
+    if missing:  # before the imports that load the simulator (and print its banner)
+        raise CommandError("train needs --recipe, or " + ", ".join(f"--{flag}" for flag in missing))
     from activeface.training.train import TrainOptions, train
 
     options = TrainOptions(
@@ -133,6 +188,14 @@ def run_train(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         epochs=args.epochs,
         ent_coef=args.ent_coef,
+        learning_rate=args.learning_rate,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        clip_range=args.clip_range,
+        stay_ends_episode=args.stay_ends_episode,
+        warm_start_epochs=args.warm_start_epochs,
+        warm_start_epoch_poses=args.warm_start_epoch_poses,
+        eval_every=args.eval_every,
         checkpoint_every=args.checkpoint_every,
         torch_threads=args.torch_threads,
         resume=args.resume,
@@ -151,6 +214,16 @@ def run_train(args: argparse.Namespace) -> int:
             }
         )
     )
+    return 0
+
+
+def run_recipe(args: argparse.Namespace) -> int:
+    from activeface.training.recipes import RecipePaths, recipe_named, run_recipe
+
+    recipe = recipe_named(args.recipe)
+    paths = RecipePaths(run=args.out or Path("runs") / f"recipe-{recipe.name}")
+    record = run_recipe(recipe, paths, evaluate=not args.no_eval, steps=args.steps)
+    print(json.dumps({"run": str(paths.run), **record}))
     return 0
 
 

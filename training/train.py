@@ -2,11 +2,15 @@
 
 1. Load the render cache once; split its people into training and held-out identities (the
    gallery always holds everyone, so held-out people are still impostors for the others).
-2. Vectorise ``envs`` cached envs over the training scenes; normalise rewards (the value head is
-   tanh, so returns must stay within its range).
-3. PPO (Adam, lr 3e-4) with :class:`PaperPolicy`; TensorBoard logs, periodic checkpoints with the
-   normaliser, a progress bar, ``--resume`` from the latest checkpoint.
-4. Save ``final.zip``, evaluate greedily on the held-out people, write ``summary.json``.
+2. Vectorise ``envs`` cached envs over the training scenes. In the paper's task (every *stay*
+   rewarded) rewards are normalised, since the value head is tanh and returns must stay within
+   its range; with ``stay_ends_episode`` a return is one confidence in [0, 1] and is left as is.
+3. Optionally warm-start the network on the oracle's moves (:mod:`activeface.training.warm_start`).
+4. PPO (Adam) with :class:`PaperPolicy`; TensorBoard logs, periodic checkpoints with the
+   normaliser, a progress bar, ``--resume`` from the latest checkpoint, and every ``eval_every``
+   steps a greedy evaluation on the held-out people's cached scenes as a fraction of the oracle
+   (``evaluations.json``; the best one is kept as ``best.zip``).
+5. Save ``final.zip``, evaluate ``best.zip`` on the held-out people, write ``summary.json``.
 """
 
 from __future__ import annotations
@@ -21,16 +25,18 @@ from typing import Any
 
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from activeface.machine import describe_machine
+from activeface.machine import code_commit, describe_machine
+from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.render_cache import RenderCache
 from activeface.training.episodes import evaluate_on_cache
 from activeface.training.policy import PaperPolicy
+from activeface.training.warm_start import warm_start
 
 
 @dataclass
@@ -49,11 +55,27 @@ class TrainOptions:
     epochs: int = 4
     learning_rate: float = 3e-4
     gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
     ent_coef: float = 0.01
+    stay_ends_episode: bool = False
+    """A *stay* ends the episode (see :mod:`activeface.sim.env`)."""
+    warm_start_epochs: int = 0
+    """Epochs of behaviour cloning of the oracle's moves before PPO (0: PPO alone, the paper's)."""
+    warm_start_epoch_poses: int | None = None
+    """Poses per warm-start epoch, drawn anew each epoch (None: all of them)."""
+    warm_start_smooth_steps: int = 0
+    """Warm-start targets from rewards averaged over +-this many radius steps (0: as cached)."""
+    warm_start_augment: bool = False
+    """Vary the warm start's frames (brightness, contrast, mirroring: :func:`augment`)."""
+    eval_every: int = 50_000
+    """Steps between held-out evaluations (0: only at the end)."""
     checkpoint_every: int = 100_000
     torch_threads: int = 2
     resume: bool = False
     eval_starts_m: list[float] = field(default_factory=list)
+    recipe: str | None = None
+    """The recipe (:mod:`activeface.training.recipes`) the run belongs to, if any."""
 
 
 def split_people(cache: RenderCache, holdout: int) -> tuple[list[int], list[int]]:
@@ -75,6 +97,56 @@ def latest_checkpoint(out: Path) -> Path | None:
     return max(found, key=lambda p: int(re.findall(r"_(\d+)_steps", p.name)[0]))
 
 
+class HeldOutEvaluation(BaseCallback):
+    """Greedy episodes on the held-out scenes every ``every`` steps (and before the first):
+    logged to TensorBoard and ``out/evaluations.json``; the best by mean confidence (the
+    fraction of the oracle, whose starts are fixed) is saved as ``out/best.zip``."""
+
+    def __init__(self, evaluate: Any, out: Path, every: int, resume: bool) -> None:
+        super().__init__()
+        self._evaluate = evaluate
+        self._out = out
+        self._every = every
+        self._next = 0
+        past = out / "evaluations.json"
+        self.history: list[dict[str, Any]] = (
+            json.loads(past.read_text()) if resume and past.exists() else []
+        )
+        self.best: float | None = max((e["mean_confidence"] for e in self.history), default=None)
+
+    def _run(self) -> None:
+        result = self._evaluate(self.model)
+        entry = {
+            "steps": int(self.num_timesteps),
+            "mean_confidence": round(result["mean_confidence"], 4),
+            "success_rate": round(result["success_rate"], 4),
+            "oracle_fraction": result["oracle_fraction"],
+        }
+        self.history.append(entry)
+        for key in ("mean_confidence", "success_rate"):
+            self.logger.record(f"held_out/{key}", entry[key])
+        if entry["oracle_fraction"] is not None:
+            self.logger.record("held_out/oracle_fraction", entry["oracle_fraction"])
+        (self._out / "evaluations.json").write_text(json.dumps(self.history, indent=1))
+        if self.best is None or entry["mean_confidence"] > self.best:
+            self.best = entry["mean_confidence"]
+            self.model.save(self._out / "best.zip")
+
+    def _on_training_start(self) -> None:
+        self._run()
+        self._next = self.num_timesteps + self._every if self._every > 0 else 2**62
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._run()
+            self._next = self.num_timesteps + self._every
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.history[-1]["steps"] != self.num_timesteps:
+            self._run()
+
+
 def train(options: TrainOptions) -> dict[str, Any]:
     torch.set_num_threads(options.torch_threads)
     started = time.perf_counter()
@@ -91,6 +163,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
                 setup=options.setup,
                 scene_indices=train_scenes,
                 episode_steps=options.episode_steps,
+                stay_ends_episode=options.stay_ends_episode,
             )
             env.reset(seed=options.seed * 1000 + rank)
             return Monitor(env)
@@ -105,7 +178,9 @@ def train(options: TrainOptions) -> dict[str, Any]:
         env = VecNormalize.load(str(normaliser_path).format(steps_done), venv)
         model = PPO.load(checkpoint, env=env, device="cpu")
     else:
-        env = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=options.gamma)
+        env = VecNormalize(
+            venv, norm_obs=False, norm_reward=not options.stay_ends_episode, gamma=options.gamma
+        )
         model = PPO(
             PaperPolicy,
             env,
@@ -114,22 +189,60 @@ def train(options: TrainOptions) -> dict[str, Any]:
             batch_size=options.batch_size,
             n_epochs=options.epochs,
             gamma=options.gamma,
+            gae_lambda=options.gae_lambda,
+            clip_range=options.clip_range,
             ent_coef=options.ent_coef,
             seed=options.seed,
             tensorboard_log=str(out / "tensorboard"),
             device="cpu",
             verbose=0,
         )
+    warm: dict[str, Any] | None = None
+    if checkpoint is None and options.warm_start_epochs > 0:
+        warm = warm_start(
+            model,
+            cache,
+            train_scenes,
+            held_scenes,
+            gamma=options.gamma,
+            epochs=options.warm_start_epochs,
+            cutoff_distance=SIMULATED_CUTOFF_DISTANCE,
+            epoch_poses=options.warm_start_epoch_poses,
+            smooth_radius_steps=options.warm_start_smooth_steps,
+            augmented=options.warm_start_augment,
+            seed=options.seed,
+        )
+        (out / "warm_start.json").write_text(json.dumps(warm, indent=1))
+    elif (out / "warm_start.json").exists():
+        warm = json.loads((out / "warm_start.json").read_text())
+    starts = options.eval_starts_m or list(PAPER_GRID[options.setup][0])
+
+    def evaluate(policy_model: PPO) -> dict[str, Any]:
+        return evaluate_on_cache(
+            lambda frame: int(policy_model.predict(frame, deterministic=True)[0]),
+            cache,
+            setup=options.setup,
+            scenes=held_scenes or train_scenes,
+            starts_m=[float(s) for s in starts],
+            max_steps=400,
+        )
+
+    evaluations = HeldOutEvaluation(evaluate, out, options.eval_every, checkpoint is not None)
     remaining = max(0, options.steps - model.num_timesteps)
     # SB3's progress bar is tqdm's rich bar, which warns that it is experimental.
     warnings.filterwarnings("ignore", message="rich is experimental")
     model.learn(
         total_timesteps=remaining,
-        callback=CheckpointCallback(
-            save_freq=max(1, options.checkpoint_every // options.envs),
-            save_path=str(out / "checkpoints"),
-            name_prefix="ppo",
-            save_vecnormalize=True,
+        callback=CallbackList(
+            [
+                CheckpointCallback(
+                    save_freq=max(1, options.checkpoint_every // options.envs),
+                    save_path=str(out / "checkpoints"),
+                    name_prefix="ppo",
+                    save_vecnormalize=True,
+                ),
+                evaluations,
+            ]
         ),
         progress_bar=True,
         reset_num_timesteps=checkpoint is None,
@@ -138,18 +251,12 @@ def train(options: TrainOptions) -> dict[str, Any]:
     env.save(str(out / "vecnormalize.pkl"))
     wall_s = time.perf_counter() - started
 
-    starts = options.eval_starts_m or list(PAPER_GRID[options.setup][0])
-    evaluation = evaluate_on_cache(
-        lambda frame: int(model.predict(frame, deterministic=True)[0]),
-        cache,
-        setup=options.setup,
-        scenes=held_scenes or train_scenes,
-        starts_m=[float(s) for s in starts],
-        max_steps=400,
-    )
+    best = PPO.load(out / "best.zip", device="cpu")
+    evaluation = evaluate(best)
     summary = {
         "setup": options.setup,
         "steps": int(model.num_timesteps),
+        "model": "best.zip",
         "wall_s": round(wall_s, 1),
         "steps_per_s": round(remaining / wall_s, 1) if wall_s else None,
         "cache": str(options.cache),
@@ -160,9 +267,13 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "people": [str(p) for p in cache.people],
         "train_people": sorted({cache.scene_person[i] for i in train_scenes}),
         "held_out_people": sorted({cache.scene_person[i] for i in held_scenes}),
+        "warm_start": warm,
+        "evaluations": evaluations.history,
         "evaluation_held_out": evaluation,
         "options": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(options).items()},
         "machine": describe_machine(),
+        "code_commit": code_commit(),
+        "recipe": options.recipe,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary

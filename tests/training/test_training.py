@@ -35,6 +35,7 @@ def run(setup1_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     options = TrainOptions(
         setup=1, steps=256, out=out, cache=setup1_cache, envs=2, holdout=1, episode_steps=50,
         n_steps=64, batch_size=64, epochs=1, checkpoint_every=128, eval_starts_m=[0.5, 1.0],
+        stay_ends_episode=True, gamma=0.995, warm_start_epochs=3, eval_every=128,
     )  # fmt: skip
     train(options)
     return out
@@ -63,6 +64,17 @@ def test_training_writes_a_model_checkpoints_logs_and_a_summary(run: Path) -> No
         "ppo_256_steps.zip",
     ]
     assert any((run / "tensorboard").rglob("events.out.tfevents.*"))
+    # Held-out evaluations before PPO (after the warm start) and every 128 steps, to the end;
+    # best.zip is the best of them and is what the summary evaluates and export ships.
+    history = json.loads((run / "evaluations.json").read_text())
+    assert [e["steps"] for e in history] == [0, 128, 256]
+    assert summary["model"] == "best.zip" and (run / "best.zip").exists()
+    best = max(e["mean_confidence"] for e in history)
+    assert summary["evaluation_held_out"]["mean_confidence"] == pytest.approx(best, abs=1e-4)
+    warm = summary["warm_start"]
+    assert [h["epoch"] for h in warm["history"]] == [1, 2, 3]
+    assert warm["train_poses"] == 2 * 6 and warm["held_out_poses"] == 6  # 0.5-1 m
+    assert len(summary["code_commit"]) >= 7
     evaluation = summary["evaluation_held_out"]
     assert len(evaluation["cells"]) == 2 and 0.0 <= evaluation["mean_confidence"] < 1.0
     # Beside the oracle of the same starts and budget, which no policy can beat.
@@ -100,7 +112,7 @@ def test_export_matches_sb3_and_takes_the_contracts_uint8_frame(
     assert [o.name for o in graph.output] == ["probs", "value"]
 
     frames = sample_frames(RenderCache.load(setup1_cache), 100, seed=1)
-    model = PPO.load(run / "final.zip", device="cpu")
+    model = PPO.load(run / "best.zip", device="cpu")
     assert np.abs(onnx_probs(out, frames) - sb3_probs(model, frames)).max() <= 1e-5
     assert card["parity"]["onnx_vs_sb3_max_abs_diff_probs_100_frames"] <= 1e-5
     assert card["actions"] == ["stay", "forward", "backward"]
@@ -134,3 +146,38 @@ def test_the_shipped_int8_policy_acts_as_the_float_one(people: list[Path]) -> No
                 same += int(np.argmax(fp32.probs(frame)) == np.argmax(int8.probs(frame)))
                 total += 1
     assert same / total >= 0.99
+
+
+def test_the_card_names_no_machine_path_and_binds_the_files(
+    run: Path, setup1_cache: Path, tmp_path: Path
+) -> None:
+    from activeface.client.controllers import OnnxPolicy
+    from activeface.model_card import PolicyCardError, card_digest
+
+    out = tmp_path / "policy-card.onnx"
+    card = export_policy(run, out)
+    text = out.with_suffix(".json").read_text()
+    assert str(tmp_path) not in text and str(setup1_cache) not in text and '"/' not in text
+    assert [p["index"] for p in card["training"]["people"]] == [0, 1, 2]
+    assert len(card["training"]["cache"]["content_sha256"]) == 64
+    assert card["intended_use"] and card["limitations"] and "Apache-2.0" in card["licence"]
+    metadata = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert metadata["setup"] == "1" and json.loads(metadata["input_shape"]) == [60, 80, 3]
+    assert json.loads(metadata["actions"]) == ["stay", "forward", "backward"]
+    assert metadata["card_sha256"] == card_digest(card)
+    assert OnnxPolicy(out).setup == 1
+
+    # A model that is not the card's (one byte changed) and a card edited after export.
+    tampered = bytearray(out.read_bytes())
+    tampered[-1] ^= 1
+    out.write_bytes(bytes(tampered))
+    with pytest.raises(PolicyCardError, match="does not match its model card"):
+        OnnxPolicy(out)
+    card = export_policy(run, out)
+    card["setup"] = 2
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(PolicyCardError, match="changed after"):
+        OnnxPolicy(out)
+    out.with_suffix(".json").unlink()
+    with pytest.raises(PolicyCardError, match="no model card"):
+        OnnxPolicy(out.with_suffix(".int8.onnx"))

@@ -1,0 +1,78 @@
+"""``activeface train --recipe``: people -> cache -> train -> export, resumable, from seeds."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from activeface.sim.world import WorldConfig
+from activeface.training.recipes import RECIPES, RecipePaths, recipe_named, run_recipe
+
+
+def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
+    people: list[Path], small_world: WorldConfig, tmp_path: Path
+) -> None:
+    identity = json.loads((people[0] / "identity.json").read_text())
+    recipe = recipe_named(
+        "setup1",
+        world=small_world,
+        people_seed=identity["seed"],
+        people_count=len(people),
+        scenes_per_person=1,
+        train={
+            **RECIPES["setup1"].train,
+            "steps": 128, "envs": 2, "holdout": 1, "episode_steps": 20, "n_steps": 64,
+            "batch_size": 64, "epochs": 1, "warm_start_epochs": 1, "eval_every": 0,
+            "eval_starts_m": [1.0],
+        },
+    )  # fmt: skip
+    # The fixture's people root holds seed_<seed>/person_XX: the people stage reuses it.
+    paths = RecipePaths(
+        run=tmp_path / "run",
+        people_root=people[0].parent.parent,
+        cache_root=tmp_path / "cache",
+        models=tmp_path / "models",
+    )
+    record = run_recipe(recipe, paths, evaluate=False)
+    stages = record["stages"]
+    assert list(stages) == ["people", "cache", "train", "export"]
+    assert all(stage["wall_s"] >= 0 for stage in stages.values())
+    assert stages["people"]["count"] == 3 and stages["cache"]["scenes"] == 3
+    card = json.loads((tmp_path / "models" / "policy-setup1.json").read_text())
+    assert card["training"]["recipe"] == "setup1"
+    assert card["training"]["cache"]["content_sha256"] == stages["cache"]["content_sha256"]
+    assert set(card["files"]) == {"policy-setup1.onnx", "policy-setup1.int8.onnx"}
+
+    # Again: nothing is rebuilt or retrained, the same cache content is found.
+    again = run_recipe(recipe, paths, evaluate=False)["stages"]
+    assert again["cache"]["content_sha256"] == stages["cache"]["content_sha256"]
+    assert again["train"] == stages["train"]  # not retrained: the record is the first run's
+    saved = json.loads((paths.run / "recipe.json").read_text())
+    assert saved["stages"]["export"]["files"] == card["files"]
+
+
+def test_the_shipped_recipes_train_on_the_deployed_cameras() -> None:
+    for name, recipe in RECIPES.items():
+        assert name == f"setup{recipe.setup}"
+        assert recipe.world.observation_size == (160, 120)
+        assert (recipe.world.hires_width_px, recipe.world.hires_height_px) == (1024, 768)
+        assert recipe.train["stay_ends_episode"] and recipe.train["holdout"] >= 2
+        assert recipe.eval_humans_seed != recipe.people_seed
+    with pytest.raises(ValueError, match="no recipe"):
+        recipe_named("setup3")
+
+
+def test_train_without_a_recipe_names_the_missing_flags() -> None:
+    result = subprocess.run(
+        [sys.executable, "-P", "-m", "activeface", "train", "--setup", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    assert "--steps, --out, --cache" in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -1,0 +1,266 @@
+"""``activeface train --recipe setup1|setup2``: one command from seeds to a shipped policy.
+
+Stages, each timed and each resuming where an interrupted run stopped:
+
+1. **people**: ``humans build`` of the recipe's seed and count (the people root is reused when
+   it is complete);
+2. **cache**: the render cache of those people (``sim cache build``; rows already built are
+   kept);
+3. **train**: :func:`activeface.training.train.train` with the recipe's options (``--resume``
+   from the latest checkpoint);
+4. **export**: ONNX, int8 and the model card into ``models/``;
+5. **evaluate**: the policy on the paper's table for the setup with the live simulator and the
+   real full-frame recognizer, on people of another seed (never trained on); the export is then
+   redone with that evaluation in its card (same weights, new card and metadata). The baselines
+   do not depend on the policy and are left to ``activeface eval`` (docs/results.md).
+
+``recipe.json`` in the run directory records each stage's wall time and what identifies its
+output: the people's sha256, the cache's content sha256, the card's files.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from activeface.sim.world import WorldConfig
+
+STAGES = ("people", "cache", "train", "export", "evaluate")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything a shipped policy is made from (sizes in the units their names say)."""
+
+    name: str
+    setup: int
+    scenes_per_person: int
+    world: WorldConfig
+    """The cache's world: camera sizes (observation, recognition), distance range, arc step."""
+    train: dict[str, Any]
+    """:class:`activeface.training.train.TrainOptions` fields besides setup, out and cache."""
+    table: str
+    people_seed: int = 1
+    people_count: int = 14
+    cache_seed: int = 1
+    eval_humans_seed: int = 2
+    eval_humans: int = 4
+    eval_gallery: int = 6
+    eval_max_steps: int = 400
+    cache_workers: int = 2
+
+
+def _world(max_distance_m: float) -> WorldConfig:
+    """The deployed cameras (1024x768 recognition, 400x300 policy frames seen at 160x120)."""
+    return WorldConfig(
+        observation_width_px=160,
+        observation_height_px=120,
+        hires_width_px=1024,
+        hires_height_px=768,
+        max_distance_m=max_distance_m,
+    )
+
+
+#: The levers, documented with their measured effect in docs/training.md.
+_TRAIN_COMMON: dict[str, Any] = {
+    "seed": 1,
+    "envs": 8,
+    "holdout": 2,
+    "episode_steps": 400,
+    "stay_ends_episode": True,
+    "gamma": 0.995,
+    "learning_rate": 1e-4,
+    "clip_range": 0.1,
+    "ent_coef": 0.001,
+    "warm_start_epochs": 6,
+    "eval_every": 25_000,
+}
+
+RECIPES: dict[str, Recipe] = {
+    "setup1": Recipe(
+        name="setup1",
+        setup=1,
+        scenes_per_person=4,
+        world=_world(20.0),
+        train={**_TRAIN_COMMON, "steps": 200_000},
+        table="table1",
+    ),
+    "setup2": Recipe(
+        name="setup2",
+        setup=2,
+        scenes_per_person=2,
+        world=_world(8.0),
+        train={**_TRAIN_COMMON, "steps": 300_000},
+        table="table2",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class RecipePaths:
+    """Where a recipe run keeps its outputs (all relative to the working directory)."""
+
+    run: Path
+    people_root: Path = Path("people")
+    cache_root: Path = Path("cache")
+    models: Path = Path("models")
+
+    def people(self, recipe: Recipe) -> Path:
+        return self.people_root / f"seed_{recipe.people_seed}"
+
+    def cache(self, recipe: Recipe) -> Path:
+        return self.cache_root / recipe.name
+
+    def policy(self, recipe: Recipe) -> Path:
+        return self.models / f"policy-{recipe.name}.onnx"
+
+
+def _people_complete(root: Path, count: int) -> bool:
+    return (root / f"person_{count - 1:02d}" / "identity.json").is_file()
+
+
+def run_recipe(
+    recipe: Recipe, paths: RecipePaths, *, evaluate: bool = True, steps: int | None = None
+) -> dict[str, Any]:
+    """Run ``recipe``'s stages (see the module docstring); returns what ``recipe.json`` holds.
+    ``steps`` overrides the recipe's training steps (for a quick try; the card says so)."""
+    from rich.progress import Progress
+
+    from activeface.people import people_dirs
+    from activeface.reporting import progress_console
+    from activeface.sim.humans import build_people
+    from activeface.sim.render_cache import (
+        RenderCache,
+        build,
+        check_manifest,
+        missing_rows,
+        plan_cache,
+    )
+    from activeface.training.export import export_policy
+    from activeface.training.tables import (
+        EvalOptions,
+        evaluate_table,
+        write_json,
+        write_markdown,
+        write_plot,
+    )
+    from activeface.training.train import TrainOptions, train
+
+    paths.run.mkdir(parents=True, exist_ok=True)
+    record_path = paths.run / "recipe.json"
+    record: dict[str, Any] = (
+        json.loads(record_path.read_text()) if record_path.exists() else {"stages": {}}
+    )
+    record["recipe"] = recipe.name
+
+    def stage_done(name: str, started: float, **facts: Any) -> None:
+        wall_s = round(time.perf_counter() - started, 1)
+        previous = record["stages"].get(name, {})
+        record["stages"][name] = {
+            **facts,
+            "wall_s": wall_s,
+            "wall_s_all_runs": round(previous.get("wall_s_all_runs", 0.0) + wall_s, 1),
+        }
+        record_path.write_text(json.dumps(record, indent=1))
+        progress_console().print(f"[bold]{recipe.name}: {name}[/] done in {wall_s:.0f} s")
+
+    started = time.perf_counter()
+    people_root = paths.people(recipe)
+    if not _people_complete(people_root, recipe.people_count):
+        build_people(seed=recipe.people_seed, count=recipe.people_count, out_root=paths.people_root)
+    people = [p.resolve() for p in people_dirs(people_root)][: recipe.people_count]
+    stage_done("people", started, seed=recipe.people_seed, count=len(people))
+
+    started = time.perf_counter()
+    spec = plan_cache(
+        recipe.world,
+        people,
+        setup=recipe.setup,
+        scenes_per_person=recipe.scenes_per_person,
+        seed=recipe.cache_seed,
+    )
+    cache_dir = paths.cache(recipe)
+    check_manifest(cache_dir, spec)
+    poses = len(spec.scenes) * spec.poses_per_scene
+    with Progress(console=progress_console()) as progress:
+        task = progress.add_task(f"{recipe.name}: cache", total=poses)
+        progress.update(task, completed=poses - len(missing_rows(cache_dir, spec)) * len(spec.arcs))
+        for count in build(cache_dir, spec, workers=recipe.cache_workers):
+            progress.advance(task, count)
+    cache = RenderCache.load(cache_dir)
+    stage_done(
+        "cache",
+        started,
+        scenes=len(spec.scenes),
+        poses=poses,
+        content_sha256=cache.content_digest(),
+        people_sha256=spec.people_sha256,
+    )
+
+    started = time.perf_counter()
+    options = TrainOptions(
+        setup=recipe.setup,
+        out=paths.run / "train",
+        cache=cache_dir,
+        recipe=recipe.name,
+        resume=(paths.run / "train" / "checkpoints").is_dir(),
+        **{**recipe.train, **({"steps": steps} if steps is not None else {})},
+    )
+    summary_path = options.out / "summary.json"
+    done = summary_path.exists() and json.loads(summary_path.read_text())["steps"] >= options.steps
+    summary = json.loads(summary_path.read_text()) if done else train(options)
+    if not done:
+        stage_done("train", started, steps=summary["steps"], train_wall_s=summary["wall_s"])
+
+    started = time.perf_counter()
+    policy = paths.policy(recipe)
+    card = export_policy(options.out, policy, frames_from=cache)
+    stage_done("export", started, files=card["files"], parity=card["parity"])
+    if not evaluate:
+        return record
+
+    started = time.perf_counter()
+    report = evaluate_table(
+        EvalOptions(
+            table=recipe.table,  # type: ignore[arg-type]
+            policy=policy,
+            humans_seed=recipe.eval_humans_seed,
+            humans=recipe.eval_humans,
+            gallery=recipe.eval_gallery,
+            max_steps=recipe.eval_max_steps,
+            # The baselines do not depend on the policy: `activeface eval` runs them (results.md).
+            methods=("proposed",),
+        )
+    )
+    table_json = paths.run / f"{recipe.table}.json"
+    write_json(report, table_json)
+    write_markdown(report, paths.run / f"{recipe.table}.md")
+    write_plot(report, paths.run / f"{recipe.table}.png")
+    live = {
+        "table": recipe.table,
+        "people": {"seed": recipe.eval_humans_seed, "count": recipe.eval_humans},
+        "gallery": recipe.eval_gallery,
+        "max_steps": recipe.eval_max_steps,
+        **{
+            method: {
+                key: result[key]
+                for key in ("mean_confidence", "success_rate", "cells")
+                if key in result
+            }
+            for method, result in report.items()
+            if method != "meta"
+        },
+    }
+    card = export_policy(options.out, policy, frames_from=cache, evaluation_live=live)
+    stage_done("evaluate", started, table=str(table_json.name), files=card["files"])
+    return record
+
+
+def recipe_named(name: str, **overrides: Any) -> Recipe:
+    """A recipe of :data:`RECIPES` by name, with fields replaced."""
+    if name not in RECIPES:
+        raise ValueError(f"no recipe {name!r}: one of {', '.join(RECIPES)}")
+    return replace(RECIPES[name], **overrides)
