@@ -83,18 +83,20 @@ soak: $(VENV)/.deps-dev
 audit: $(VENV)/.deps-dev
 	$(BIN)/pip-audit --strict --skip-editable --progress-spinner off
 
-# Training caches (docs/training.md): CACHE_PEOPLE people of seed 1 and their setup-1 and setup-2
-# render caches at the deployed 1024x768 recognition camera (face-window recognition), 160x120
-# observations. Every step resumes: rerun `make caches` after an interruption.
-CACHE_PEOPLE ?= 14
-.PHONY: caches
+# Training (docs/training.md). `make caches`: the recipes' people (seed 1) and render caches of
+# both setups at the deployed 1024x768 recognition camera, with the oracle of each; `make
+# policies`: each shipped policy from seeds (people -> cache -> train -> export -> evaluation).
+# Every stage resumes: rerun after an interruption.
+.PHONY: caches policies policy-setup1 policy-setup2
 caches: $(VENV)/.deps-dev
 	$(BIN)/pip install --quiet $(EDITABLE)
-	test -f people/seed_1/person_$$(printf %02d $$(($(CACHE_PEOPLE) - 1)))/identity.json || \
-	  $(BIN)/activeface humans build --count $(CACHE_PEOPLE) --seed 1 --out people/
-	$(BIN)/activeface sim cache build --humans people/seed_1 --out cache/setup1 --setup 1 \
-	  --seed 1 --scenes-per-person 4 --obs-size 160x120 --workers 2
-	$(BIN)/activeface sim cache build --humans people/seed_1 --out cache/setup2 --setup 2 \
-	  --seed 1 --scenes-per-person 2 --obs-size 160x120 --workers 2
+	$(BIN)/activeface train --recipe setup1 --until cache
+	$(BIN)/activeface train --recipe setup2 --until cache
 	$(BIN)/activeface sim cache oracle cache/setup1 --budget 400 --md cache/setup1/oracle.md
 	$(BIN)/activeface sim cache oracle cache/setup2 --budget 400 --md cache/setup2/oracle.md
+
+policy-setup1 policy-setup2: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/activeface train --recipe $(patsubst policy-%,%,$@)
+
+policies: policy-setup1 policy-setup2

@@ -47,10 +47,13 @@ def load_verified_card(policy: Path) -> dict[str, Any]:
     if card_path.stat().st_size > MAX_CARD_BYTES:
         raise PolicyCardError(f"{card_path.name} is larger than {MAX_CARD_BYTES} bytes")
     try:
-        card = json.loads(card_path.read_text())
+        loaded = json.loads(card_path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise PolicyCardError(f"{card_path.name} is not a JSON model card: {error}") from None
-    listed = card.get("files", {}).get(policy.name) if isinstance(card, dict) else None
+    if not isinstance(loaded, dict) or not isinstance(loaded.get("files"), dict):
+        raise PolicyCardError(f"{card_path.name} is not a model card (no files section)")
+    card: dict[str, Any] = loaded
+    listed = card["files"].get(policy.name)
     if not isinstance(listed, dict) or "sha256" not in listed:
         raise PolicyCardError(f"{policy.name} is not listed in its model card {card_path.name}")
     actual = sha256_file(policy)

@@ -19,10 +19,10 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         help="people -> cache -> train -> export -> evaluation of a shipped policy, from seeds",
     )
     train.add_argument(
-        "--no-eval",
-        dest="no_eval",
-        action="store_true",
-        help="--recipe: stop after the export (no live table evaluation)",
+        "--until",
+        choices=["people", "cache", "train", "export", "evaluate"],
+        default="evaluate",
+        help="--recipe: the last stage to run (default: all of them)",
     )
     train.add_argument("--setup", type=int, choices=[1, 2], help="required without --recipe")
     train.add_argument("--steps", type=int, help="total environment steps (a recipe has its own)")
@@ -222,7 +222,7 @@ def run_recipe(args: argparse.Namespace) -> int:
 
     recipe = recipe_named(args.recipe)
     paths = RecipePaths(run=args.out or Path("runs") / f"recipe-{recipe.name}")
-    record = run_recipe(recipe, paths, evaluate=not args.no_eval, steps=args.steps)
+    record = run_recipe(recipe, paths, until=args.until, steps=args.steps)
     print(json.dumps({"run": str(paths.run), **record}))
     return 0
 

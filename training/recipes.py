@@ -85,7 +85,7 @@ RECIPES: dict[str, Recipe] = {
         setup=1,
         scenes_per_person=4,
         world=_world(20.0),
-        train={**_TRAIN_COMMON, "steps": 200_000},
+        train={**_TRAIN_COMMON, "steps": 100_000},
         table="table1",
     ),
     "setup2": Recipe(
@@ -93,7 +93,7 @@ RECIPES: dict[str, Recipe] = {
         setup=2,
         scenes_per_person=2,
         world=_world(8.0),
-        train={**_TRAIN_COMMON, "steps": 300_000},
+        train={**_TRAIN_COMMON, "steps": 300_000, "warm_start_epoch_poses": 40_000},
         table="table2",
     ),
 }
@@ -123,10 +123,13 @@ def _people_complete(root: Path, count: int) -> bool:
 
 
 def run_recipe(
-    recipe: Recipe, paths: RecipePaths, *, evaluate: bool = True, steps: int | None = None
+    recipe: Recipe, paths: RecipePaths, *, until: str = "evaluate", steps: int | None = None
 ) -> dict[str, Any]:
-    """Run ``recipe``'s stages (see the module docstring); returns what ``recipe.json`` holds.
-    ``steps`` overrides the recipe's training steps (for a quick try; the card says so)."""
+    """Run ``recipe``'s stages up to and including ``until`` (see the module docstring);
+    returns what ``recipe.json`` holds. ``steps`` overrides the recipe's training steps (for a
+    quick try; the card records the steps)."""
+    if until not in STAGES:
+        raise ValueError(f"no stage {until!r}: one of {', '.join(STAGES)}")
     from rich.progress import Progress
 
     from activeface.people import people_dirs
@@ -173,6 +176,8 @@ def run_recipe(
         build_people(seed=recipe.people_seed, count=recipe.people_count, out_root=paths.people_root)
     people = [p.resolve() for p in people_dirs(people_root)][: recipe.people_count]
     stage_done("people", started, seed=recipe.people_seed, count=len(people))
+    if until == "people":
+        return record
 
     started = time.perf_counter()
     spec = plan_cache(
@@ -199,6 +204,8 @@ def run_recipe(
         content_sha256=cache.content_digest(),
         people_sha256=spec.people_sha256,
     )
+    if until == "cache":
+        return record
 
     started = time.perf_counter()
     options = TrainOptions(
@@ -214,12 +221,14 @@ def run_recipe(
     summary = json.loads(summary_path.read_text()) if done else train(options)
     if not done:
         stage_done("train", started, steps=summary["steps"], train_wall_s=summary["wall_s"])
+    if until == "train":
+        return record
 
     started = time.perf_counter()
     policy = paths.policy(recipe)
     card = export_policy(options.out, policy, frames_from=cache)
     stage_done("export", started, files=card["files"], parity=card["parity"])
-    if not evaluate:
+    if until == "export":
         return record
 
     started = time.perf_counter()

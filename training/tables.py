@@ -45,6 +45,7 @@ from activeface.people import ensure_people, people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.reporting import progress_console
 from activeface.sim.oracle import PAPER_GRID
+from activeface.sim.render_cache import person_digest
 from activeface.training.episodes import STUCK_STEPS, Outcome, run_episode, summarise_cells
 
 METHODS = ("static", "rule_based", "proposed")
@@ -454,7 +455,8 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
         "grid": asdict(grid),
         "people": [p.name for p in people[: options.humans]],
         "gallery_people": [p.name for p in people],
-        "people_root": str(people[0].parent),
+        # Digests, not the folder: a report names no path of the machine it was made on.
+        "gallery_people_sha256": [person_digest(p) for p in people],
         "wall_s": round(time.perf_counter() - started, 1),
         "paper": PAPER_SUMMARY[options.table],
         "metric": "confidence of the last recognition within the budget, 0 when wrong",

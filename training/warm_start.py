@@ -185,7 +185,9 @@ def _losses(
     weight: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(policy loss, value loss, argmax-in-the-optimal-set per sample) of one batch."""
-    log_probs = model.policy.get_distribution(frames).distribution.logits
+    distribution = model.policy.get_distribution(frames).distribution
+    assert isinstance(distribution, torch.distributions.Categorical)
+    log_probs = distribution.logits
     per_sample = -torch.logsumexp(log_probs.masked_fill(~mask, -torch.inf), dim=1)
     policy_loss = (per_sample * weight).sum() / weight.sum()
     value_loss = torch.nn.functional.mse_loss(model.policy.predict_values(frames).squeeze(1), value)
@@ -212,14 +214,14 @@ def accuracy(
     with torch.no_grad():
         for start in range(0, len(chosen), batch_size):
             rows = chosen[start : start + batch_size]
-            _, _, hit = _losses(
+            _, _, batch_hits = _losses(
                 model,
                 data.frames(cache, rows),
                 torch.as_tensor(data.mask[rows]),
                 torch.as_tensor(data.value[rows]),
                 torch.ones(len(rows)),
             )
-            hits.append(hit.numpy())
+            hits.append(batch_hits.numpy())
     if not hits:
         return {"all": None, "stay": None}
     hit = np.concatenate(hits)
@@ -263,7 +265,7 @@ def warm_start(
     weights = stay_weights(train_data.mask, stay_share)
     optimizer = torch.optim.Adam(model.policy.parameters(), lr=learning_rate)
     rng = np.random.default_rng(seed)
-    history = []
+    history: list[dict[str, Any]] = []
     model.policy.set_training_mode(True)
     with Progress(console=progress_console()) as progress:
         task = progress.add_task("warm start (oracle moves)", total=epochs)
@@ -285,7 +287,7 @@ def warm_start(
                 )
                 loss = policy_loss + 0.5 * value_loss
                 optimizer.zero_grad()
-                loss.backward()
+                loss.backward()  # type: ignore[no-untyped-call]
                 torch.nn.utils.clip_grad_norm_(model.policy.parameters(), 0.5)
                 optimizer.step()
                 losses.append(loss.item())

@@ -157,3 +157,24 @@ def test_the_shipped_policy_commands_frames_of_any_size() -> None:
         assert decision.action in policy.actions
     int8 = OnnxPolicy(SHIPPED_POLICY.with_suffix(".int8.onnx"))
     assert int8.input_size == policy.input_size
+
+
+def test_the_edge_refuses_a_policy_that_is_not_its_cards(tmp_path: Path) -> None:
+    import shutil
+    import subprocess
+    import sys
+
+    for name in ("policy-setup1.onnx", "policy-setup1.int8.onnx", "policy-setup1.json"):
+        shutil.copy(SHIPPED_POLICY.parent / name, tmp_path / name)
+    policy = tmp_path / "policy-setup1.int8.onnx"
+    tampered = bytearray(policy.read_bytes())
+    tampered[len(tampered) // 2] ^= 0xFF
+    policy.write_bytes(bytes(tampered))
+    result = subprocess.run(
+        [sys.executable, "-P", "-m", "activeface", "edge", "--drone", "d1", "--controller",
+         "policy", "--policy", str(policy), "--server", "http://127.0.0.1:9"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert "does not match its model card" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -37,7 +37,7 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
         cache_root=tmp_path / "cache",
         models=tmp_path / "models",
     )
-    record = run_recipe(recipe, paths, evaluate=False)
+    record = run_recipe(recipe, paths, until="export")
     stages = record["stages"]
     assert list(stages) == ["people", "cache", "train", "export"]
     assert all(stage["wall_s"] >= 0 for stage in stages.values())
@@ -48,7 +48,7 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
     assert set(card["files"]) == {"policy-setup1.onnx", "policy-setup1.int8.onnx"}
 
     # Again: nothing is rebuilt or retrained, the same cache content is found.
-    again = run_recipe(recipe, paths, evaluate=False)["stages"]
+    again = run_recipe(recipe, paths, until="export")["stages"]
     assert again["cache"]["content_sha256"] == stages["cache"]["content_sha256"]
     assert again["train"] == stages["train"]  # not retrained: the record is the first run's
     saved = json.loads((paths.run / "recipe.json").read_text())
@@ -64,6 +64,8 @@ def test_the_shipped_recipes_train_on_the_deployed_cameras() -> None:
         assert recipe.eval_humans_seed != recipe.people_seed
     with pytest.raises(ValueError, match="no recipe"):
         recipe_named("setup3")
+    with pytest.raises(ValueError, match="no stage"):
+        run_recipe(RECIPES["setup1"], RecipePaths(run=Path("unused")), until="deploy")
 
 
 def test_train_without_a_recipe_names_the_missing_flags() -> None:
