@@ -174,6 +174,8 @@ class DroneNode:
             self._frame = self.world.render_policy(moved)
 
     def _publish(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> DroneState:
+        payload, attachment = protocol.encode_frame(self._frame, self._frame_id, time.time_ns())
+        rgb.put(payload, attachment=attachment)
         scene = self.world.scene
         message = DroneState(
             frame_id=self._frame_id,
@@ -184,10 +186,6 @@ class DroneNode:
             actions_rejected=self.counters.rejected,
         )
         state.put(message.to_json_bytes())
-        # The frame goes last: the drone's own work for this step is done before an edge in the
-        # same process (the benchmarks, the tables) starts deciding on it.
-        payload, attachment = protocol.encode_frame(self._frame, self._frame_id, time.time_ns())
-        rgb.put(payload, attachment=attachment)
         self.counters.frames += 1
         return message
 
