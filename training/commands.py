@@ -64,6 +64,26 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         help="poses per warm-start epoch, drawn anew each epoch (default: all)",
     )
     train.add_argument(
+        "--warm-start-stay-share",
+        dest="warm_start_stay_share",
+        type=float,
+        default=0.25,
+        help="share of the warm-start loss for the poses where staying is optimal",
+    )
+    train.add_argument(
+        "--warm-start-smooth-steps",
+        dest="warm_start_smooth_steps",
+        type=int,
+        default=0,
+        help="warm-start targets from rewards averaged over +-N radius steps",
+    )
+    train.add_argument(
+        "--warm-start-augment",
+        dest="warm_start_augment",
+        action="store_true",
+        help="vary the warm start's frames (brightness, contrast, mirroring)",
+    )
+    train.add_argument(
         "--eval-every",
         dest="eval_every",
         type=int,
@@ -195,6 +215,9 @@ def run_train(args: argparse.Namespace) -> int:
         stay_ends_episode=args.stay_ends_episode,
         warm_start_epochs=args.warm_start_epochs,
         warm_start_epoch_poses=args.warm_start_epoch_poses,
+        warm_start_stay_share=args.warm_start_stay_share,
+        warm_start_smooth_steps=args.warm_start_smooth_steps,
+        warm_start_augment=args.warm_start_augment,
         eval_every=args.eval_every,
         checkpoint_every=args.checkpoint_every,
         torch_threads=args.torch_threads,

@@ -66,6 +66,8 @@ class TrainOptions:
     """Poses per warm-start epoch, drawn anew each epoch (None: all of them)."""
     warm_start_smooth_steps: int = 0
     """Warm-start targets from rewards averaged over +-this many radius steps (0: as cached)."""
+    warm_start_stay_share: float = 0.25
+    """The share of the warm-start loss given to the poses where *stay* is optimal."""
     warm_start_augment: bool = False
     """Vary the warm start's frames (brightness, contrast, mirroring: :func:`augment`)."""
     eval_every: int = 50_000
@@ -210,6 +212,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
             epoch_poses=options.warm_start_epoch_poses,
             smooth_radius_steps=options.warm_start_smooth_steps,
             augmented=options.warm_start_augment,
+            stay_share=options.warm_start_stay_share,
             seed=options.seed,
         )
         (out / "warm_start.json").write_text(json.dumps(warm, indent=1))

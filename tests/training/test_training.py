@@ -181,3 +181,27 @@ def test_the_card_names_no_machine_path_and_binds_the_files(
     out.with_suffix(".json").unlink()
     with pytest.raises(PolicyCardError, match="no model card"):
         OnnxPolicy(out.with_suffix(".int8.onnx"))
+
+
+def test_the_train_command_passes_every_lever_on(setup1_cache: Path, tmp_path: Path) -> None:
+    from activeface.cli import main
+
+    out = tmp_path / "cli-run"
+    assert main([
+        "train", "--setup", "1", "--steps", "64", "--out", str(out), "--cache", str(setup1_cache),
+        "--envs", "2", "--holdout", "1", "--episode-steps", "20", "--n-steps", "32",
+        "--batch-size", "32", "--epochs", "1", "--stay-ends-episode", "--gamma", "0.98",
+        "--learning-rate", "2e-4", "--clip-range", "0.15", "--ent-coef", "0.002",
+        "--warm-start-epochs", "1", "--warm-start-stay-share", "0.5",
+        "--warm-start-smooth-steps", "1", "--warm-start-augment", "--eval-every", "0",
+    ]) == 0  # fmt: skip
+    options = json.loads((out / "summary.json").read_text())["options"]
+    assert options["stay_ends_episode"] and options["gamma"] == 0.98
+    assert (options["learning_rate"], options["clip_range"], options["ent_coef"]) == (
+        2e-4,
+        0.15,
+        0.002,
+    )
+    warm = json.loads((out / "warm_start.json").read_text())
+    assert (warm["stay_share"], warm["smooth_radius_steps"], warm["augmented"]) == (0.5, 1, True)
+    assert warm["gamma"] == 0.98
