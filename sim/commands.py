@@ -207,17 +207,13 @@ def cache_spec(args: argparse.Namespace) -> Any:
 def run_cache_build(args: argparse.Namespace) -> int:
     import time
 
-    from rich.progress import Progress
-
     from activeface.errors import CommandError
     from activeface.people import people_dirs
-    from activeface.reporting import progress_console
     from activeface.sim.render_cache import (
         CacheMismatch,
-        build,
+        build_with_progress,
         cache_size_bytes,
         check_manifest,
-        missing_rows,
     )
 
     if args.workers < 1 or args.scenes_per_person < 1:
@@ -236,12 +232,7 @@ def run_cache_build(args: argparse.Namespace) -> int:
     poses = len(spec.scenes) * spec.poses_per_scene
     start = time.perf_counter()
     try:
-        with Progress(console=progress_console()) as progress:
-            task = progress.add_task("rendering and recognising poses", total=poses)
-            done = poses - len(missing_rows(args.out, spec)) * len(spec.arcs)
-            progress.update(task, completed=done)
-            for count in build(args.out, spec, workers=args.workers):
-                progress.advance(task, count)
+        build_with_progress(args.out, spec, args.workers, "rendering and recognising poses")
     except CacheMismatch as error:
         raise CommandError(str(error)) from None
     summary = {

@@ -333,6 +333,21 @@ def build(root: Path, spec: CacheSpec, workers: int = 1) -> Iterator[int]:
             yield int(count)
 
 
+def build_with_progress(root: Path, spec: CacheSpec, workers: int, description: str) -> None:
+    """:func:`build` with a progress bar (on stderr) counting poses, the rows already built
+    included."""
+    from rich.progress import Progress
+
+    from activeface.reporting import progress_console
+
+    poses = len(spec.scenes) * spec.poses_per_scene
+    with Progress(console=progress_console()) as progress:
+        task = progress.add_task(description, total=poses)
+        progress.update(task, completed=poses - len(missing_rows(root, spec)) * len(spec.arcs))
+        for count in build(root, spec, workers=workers):
+            progress.advance(task, count)
+
+
 def _star_build_row(job: tuple[Path, int, int]) -> int:
     return _build_row(*job)
 

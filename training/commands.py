@@ -241,11 +241,16 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_recipe(args: argparse.Namespace) -> int:
-    from activeface.training.recipes import RecipePaths, recipe_named, run_recipe
+    from activeface.errors import CommandError
+    from activeface.sim.render_cache import CacheMismatch
+    from activeface.training.recipes import RecipeMismatch, RecipePaths, recipe_named, run_recipe
 
     recipe = recipe_named(args.recipe)
     paths = RecipePaths(run=args.out or Path("runs") / f"recipe-{recipe.name}")
-    record = run_recipe(recipe, paths, until=args.until, steps=args.steps)
+    try:
+        record = run_recipe(recipe, paths, until=args.until, steps=args.steps)
+    except (CacheMismatch, RecipeMismatch) as error:  # another cache or run already there
+        raise CommandError(str(error)) from None
     print(json.dumps({"run": str(paths.run), **record}))
     return 0
 

@@ -167,19 +167,26 @@ def build_card(
 RESIZE = "activeface.frames.resize_frame (Pillow bilinear, antialiased) from any size"
 
 
+def metadata_props(card: dict[str, Any]) -> dict[str, str]:
+    """The ONNX files' ``metadata_props`` besides ``card_sha256``, as the card lists them."""
+    return {
+        "setup": str(card["setup"]),
+        "input_shape": json.dumps(card["input"]["shape"]),
+        "input_resize": card["input"]["resize"],
+        "actions": json.dumps(card["actions"]),
+    }
+
+
+CARD_SHA256_PROP = "sha256 of this card's canonical JSON without its files section"
+
+
 def _write_metadata(path: Path, card: dict[str, Any]) -> None:
     """Store what the edge needs to check the model against its card in ``metadata_props``."""
     import onnx
 
     model = onnx.load(str(path))
     del model.metadata_props[:]
-    for key, value in (
-        ("setup", str(card["setup"])),
-        ("input_shape", json.dumps(card["input"]["shape"])),
-        ("input_resize", card["input"]["resize"]),
-        ("actions", json.dumps(card["actions"])),
-        ("card_sha256", card_digest(card)),
-    ):
+    for key, value in {**metadata_props(card), "card_sha256": card_digest(card)}.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(model, str(path))
@@ -244,6 +251,7 @@ def export_policy(
         ),
     }
     card = build_card(summary, cache, out, parity, evaluation_live)
+    card["onnx_metadata_props"] = {**metadata_props(card), "card_sha256": CARD_SHA256_PROP}
     for path in (out, int8):
         _write_metadata(path, card)
     card["files"] = {

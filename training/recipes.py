@@ -22,13 +22,17 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from activeface.sim.world import WorldConfig
 
 STAGES = ("people", "cache", "train", "export", "evaluate")
+
+
+class RecipeMismatch(ValueError):
+    """A recipe run directory that holds another recipe's or other options' work."""
 
 
 @dataclass(frozen=True)
@@ -130,16 +134,13 @@ def run_recipe(
     quick try; the card records the steps)."""
     if until not in STAGES:
         raise ValueError(f"no stage {until!r}: one of {', '.join(STAGES)}")
-    from rich.progress import Progress
-
     from activeface.people import people_dirs
     from activeface.reporting import progress_console
     from activeface.sim.humans import build_people
     from activeface.sim.render_cache import (
         RenderCache,
-        build,
+        build_with_progress,
         check_manifest,
-        missing_rows,
         plan_cache,
     )
     from activeface.training.export import export_policy
@@ -157,6 +158,8 @@ def run_recipe(
     record: dict[str, Any] = (
         json.loads(record_path.read_text()) if record_path.exists() else {"stages": {}}
     )
+    if record.get("recipe", recipe.name) != recipe.name:
+        raise RecipeMismatch(f"{paths.run} holds recipe {record['recipe']!r}, not {recipe.name!r}")
     record["recipe"] = recipe.name
 
     def stage_done(name: str, started: float, **facts: Any) -> None:
@@ -189,18 +192,13 @@ def run_recipe(
     )
     cache_dir = paths.cache(recipe)
     check_manifest(cache_dir, spec)
-    poses = len(spec.scenes) * spec.poses_per_scene
-    with Progress(console=progress_console()) as progress:
-        task = progress.add_task(f"{recipe.name}: cache", total=poses)
-        progress.update(task, completed=poses - len(missing_rows(cache_dir, spec)) * len(spec.arcs))
-        for count in build(cache_dir, spec, workers=recipe.cache_workers):
-            progress.advance(task, count)
+    build_with_progress(cache_dir, spec, recipe.cache_workers, f"{recipe.name}: cache")
     cache = RenderCache.load(cache_dir)
     stage_done(
         "cache",
         started,
         scenes=len(spec.scenes),
-        poses=poses,
+        poses=len(spec.scenes) * spec.poses_per_scene,
         content_sha256=cache.content_digest(),
         people_sha256=spec.people_sha256,
     )
@@ -216,6 +214,18 @@ def run_recipe(
         resume=(paths.run / "train" / "checkpoints").is_dir(),
         **{**recipe.train, **({"steps": steps} if steps is not None else {})},
     )
+    # A run directory trained with other options is not this recipe's: refuse to go on with it.
+    wanted = {k: v for k, v in asdict(options).items() if k != "resume"}
+    wanted = json.loads(json.dumps(wanted, default=str))
+    before = record.get("train_options")
+    if before is not None and before != wanted:
+        changed = sorted(k for k in wanted if before.get(k) != wanted[k])
+        raise RecipeMismatch(
+            f"{options.out} was trained with other options ({', '.join(changed)}): "
+            "give the recipe another --out"
+        )
+    record["train_options"] = wanted
+    record_path.write_text(json.dumps(record, indent=1))
     summary_path = options.out / "summary.json"
     done = summary_path.exists() and json.loads(summary_path.read_text())["steps"] >= options.steps
     summary = json.loads(summary_path.read_text()) if done else train(options)

@@ -5,12 +5,19 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from activeface.sim.world import WorldConfig
-from activeface.training.recipes import RECIPES, RecipePaths, recipe_named, run_recipe
+from activeface.training.recipes import (
+    RECIPES,
+    RecipeMismatch,
+    RecipePaths,
+    recipe_named,
+    run_recipe,
+)
 
 
 def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
@@ -53,6 +60,13 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
     assert again["train"] == stages["train"]  # not retrained: the record is the first run's
     saved = json.loads((paths.run / "recipe.json").read_text())
     assert saved["stages"]["export"]["files"] == card["files"]
+
+    # Other training options, or another recipe, in the same run directory: refused, not mixed.
+    changed = replace(recipe, train={**recipe.train, "gamma": 0.9})
+    with pytest.raises(RecipeMismatch, match="gamma"):
+        run_recipe(changed, paths, until="export")
+    with pytest.raises(RecipeMismatch, match="setup1"):
+        run_recipe(replace(recipe, name="setup2"), paths, until="people")
 
 
 def test_the_shipped_recipes_train_on_the_deployed_cameras() -> None:

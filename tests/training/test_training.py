@@ -165,6 +165,11 @@ def test_the_card_names_no_machine_path_and_binds_the_files(
     assert metadata["setup"] == "1" and json.loads(metadata["input_shape"]) == [60, 80, 3]
     assert json.loads(metadata["actions"]) == ["stay", "forward", "backward"]
     assert metadata["card_sha256"] == card_digest(card)
+    listed = card["onnx_metadata_props"]
+    assert {k: v for k, v in metadata.items() if k != "card_sha256"} == {
+        k: v for k, v in listed.items() if k != "card_sha256"
+    }
+    assert set(listed) == set(metadata)
     assert OnnxPolicy(out).setup == 1
 
     # A model that is not the card's (one byte changed) and a card edited after export.
