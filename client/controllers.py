@@ -21,8 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activeface.actions import Action, actions_for
-from activeface.frames import resize_frame
-from activeface.model_card import check_card_metadata, load_verified_card
+from activeface.frames import RESIZE_METHODS, ResizeMethod, resize_frame
+from activeface.model_card import PolicyCardError, check_card_metadata, load_verified_card
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,13 @@ class OnnxPolicy:
         self.card: dict[str, Any] = load_verified_card(path)
         height_px, width_px, _ = self.card["input"]["shape"]
         self.input_size = (int(width_px), int(height_px))
+        resize = self.card["input"].get("resize")
+        if resize not in RESIZE_METHODS:
+            raise PolicyCardError(
+                f"{path}: its card's input.resize {resize!r} is none of "
+                f"{', '.join(RESIZE_METHODS)}; re-export it with this version"
+            )
+        self.input_resize: ResizeMethod = resize
         self.setup = int(self.card["setup"])
         self.actions = actions_for(self.setup)
         options = onnxruntime.SessionOptions()
@@ -74,7 +81,7 @@ class OnnxPolicy:
 
     def probs(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Action probabilities (n_actions,) for a frame of any size."""
-        resized = resize_frame(frame, *self.input_size)
+        resized = resize_frame(frame, *self.input_size, self.input_resize)
         output: NDArray[np.float32] = self._session.run(["probs"], {"frame": resized})[0][0]
         return output
 

@@ -45,8 +45,10 @@ from activeface.sim.world import (
 )
 
 MANIFEST = "manifest.json"
-VERSION = 2
-"""2: the recognition mode is part of the manifest (version 1 caches were all full-frame)."""
+VERSION = 3
+"""2: the recognition mode is part of the manifest (version 1 caches were all full-frame).
+3: observations resized by area averaging (``config.observation_resize``; version 2 used
+Pillow's bilinear filter)."""
 
 
 class CacheMismatch(ValueError):

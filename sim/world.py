@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.actions import Action
-from activeface.frames import resize_frame
+from activeface.frames import RESIZE_METHODS, ResizeMethod, resize_frame
 from activeface.paths import default_cache_dir
 from activeface.protocol import Pose
 from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
@@ -69,6 +69,8 @@ class WorldConfig:
     observation_height_px: int = 0
     """The env's observation: the policy frame resized to this (0: the policy camera's size)
     with :func:`activeface.frames.resize_frame`, as the edge resizes frames for a policy."""
+    observation_resize: ResizeMethod = "area"
+    """The resize that makes observations (the policy's card names it; the edge uses it)."""
     fov_deg: float = FOV_DEG
     arc_step_deg: float = 5.0
     min_distance_m: float = 0.5
@@ -83,6 +85,8 @@ class WorldConfig:
             raise ValueError("need 0 < min_distance_m < max_distance_m < room_side_m / 2")
         if not 0 < self.arc_step_deg <= 90 or (360 / self.arc_step_deg) % 1:
             raise ValueError("arc_step_deg must divide 360 and be in (0, 90]")
+        if self.observation_resize not in RESIZE_METHODS:
+            raise ValueError(f"observation_resize must be one of {', '.join(RESIZE_METHODS)}")
 
     @property
     def observation_size(self) -> tuple[int, int]:
@@ -267,7 +271,9 @@ class World:
     def render_observation(self, grid: GridPose) -> NDArray[np.uint8]:
         """The env's observation: the policy frame at ``config.observation_size``."""
         width_px, height_px = self.config.observation_size
-        return resize_frame(self.render_policy(grid), width_px, height_px)
+        return resize_frame(
+            self.render_policy(grid), width_px, height_px, self.config.observation_resize
+        )
 
     def render_hires(self, grid: GridPose) -> NDArray[np.uint8]:
         """Recognition camera frame, uint8 (hires_height_px, hires_width_px, 3)."""

@@ -5,7 +5,8 @@ model's input: ``frame``, uint8 (H, W, 3), RGB. Inside the graph: channel-first,
 the paper's trunk and heads. Outputs: ``probs`` float32 (1, n_actions), softmax over the setup's
 actions in :class:`activeface.actions.Action` order; ``value`` float32 (1, 1), in [-1, 1].
 Frames of another size are resized by the edge with :func:`activeface.frames.resize_frame`
-(what the model card's ``input.resize`` names), as the training observations were.
+and the method the model card's ``input.resize`` names, the one that made the training
+observations.
 
 Beside it: ``<name>.int8.onnx`` (weights quantised to int8 by ONNX Runtime's dynamic
 quantisation) and ``<name>.json``, the model card.
@@ -122,7 +123,8 @@ def build_card(
             "dtype": "uint8",
             "shape": [height_px, width_px, 3],
             "layout": "HWC RGB, one frame (no batch axis)",
-            "resize": RESIZE,
+            # Runs from before the area resize recorded none: their caches were bilinear.
+            "resize": summary.get("observation_resize", "pillow-bilinear"),
         },
         "outputs": {
             "probs": "float32 (1, n_actions): softmax over actions",
@@ -162,9 +164,6 @@ def build_card(
         "evaluation_live": evaluation_live,
         "parity": parity,
     }
-
-
-RESIZE = "activeface.frames.resize_frame (Pillow bilinear, antialiased) from any size"
 
 
 def metadata_props(card: dict[str, Any]) -> dict[str, str]:

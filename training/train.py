@@ -264,6 +264,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "steps_per_s": round(remaining / wall_s, 1) if wall_s else None,
         "cache": str(options.cache),
         "observation_px": list(cache.config.observation_size),
+        "observation_resize": cache.config.observation_resize,
         "hires_px": [cache.config.hires_width_px, cache.config.hires_height_px],
         "recognition": cache.spec.recognition,
         "arc_step_deg": cache.config.arc_step_deg,

@@ -81,5 +81,7 @@ def test_invalid_world_configs_are_refused() -> None:
         WorldConfig(min_distance_m=2.0, max_distance_m=1.0)
     with pytest.raises(ValueError):
         WorldConfig(arc_step_deg=7.0)
+    with pytest.raises(ValueError, match="observation_resize"):
+        WorldConfig(observation_resize="bicubic")  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         WorldConfig(room_side_m=20.0, max_distance_m=15.0)

@@ -170,7 +170,11 @@ def test_the_card_names_no_machine_path_and_binds_the_files(
         k: v for k, v in listed.items() if k != "card_sha256"
     }
     assert set(listed) == set(metadata)
-    assert OnnxPolicy(out).setup == 1
+    policy = OnnxPolicy(out)
+    assert policy.setup == 1
+    # The edge resizes frames as the cache made the training observations.
+    assert card["input"]["resize"] == metadata["input_resize"] == "area"
+    assert policy.input_resize == RenderCache.load(setup1_cache).config.observation_resize
 
     # A model that is not the card's (one byte changed) and a card edited after export.
     tampered = bytearray(out.read_bytes())
@@ -182,6 +186,10 @@ def test_the_card_names_no_machine_path_and_binds_the_files(
     card["setup"] = 2
     out.with_suffix(".json").write_text(json.dumps(card))
     with pytest.raises(PolicyCardError, match="changed after"):
+        OnnxPolicy(out)
+    card["setup"], card["input"]["resize"] = 1, "bicubic"
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(PolicyCardError, match=r"input\.resize 'bicubic'"):
         OnnxPolicy(out)
     out.with_suffix(".json").unlink()
     with pytest.raises(PolicyCardError, match="no model card"):
