@@ -47,7 +47,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     demo.add_argument("--humans-seed", dest="humans_seed", type=int, help="people seed (21)")
     demo.add_argument("--people-dir", dest="people_dir", type=Path, help="existing people root")
     demo.add_argument("--setup", type=int, choices=[1, 2], help="1: distance only (default)")
-    demo.add_argument("--controller", choices=["policy", "rule", "static"])
+    demo.add_argument("--controller", choices=["policy", "rule", "rule-paper", "static"])
     demo.add_argument("--policy", type=Path, help="default: models/policy-setup<N>.onnx")
     demo.add_argument("--min-distance-m", dest="min_distance_m", type=float)
     demo.add_argument("--max-distance-m", dest="max_distance_m", type=float)
@@ -70,7 +70,7 @@ def _register_edge(subparsers: Any) -> None:
         "edge", help="the edge process: Zenoh frames -> controller -> commands; recognise on stay"
     )
     edge.add_argument("--drone", help="drone id")
-    edge.add_argument("--controller", choices=["policy", "rule", "static"])
+    edge.add_argument("--controller", choices=["policy", "rule", "rule-paper", "static"])
     edge.add_argument("--policy", type=Path, help="exported policy .onnx (model card beside it)")
     edge.add_argument("--setup", type=int, choices=[1, 2], help="rule/static controllers")
     edge.add_argument("--server", dest="server_url", help="recognition service URL")

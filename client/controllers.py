@@ -1,11 +1,12 @@
 """Edge controllers: frame in, action out. The learned policy and the paper's two baselines.
 
 - :class:`PolicyController`: the exported ONNX policy (the paper's agent), greedy.
-- :class:`RuleController`: the paper's rule-based agent. A face detector runs on every frame
-  (the recognition service's ``/v1/detect``); without a face it searches (setup 2: arc moves;
-  setup 1: forward); with a face off-centre it arcs to centre it; otherwise it alternates
-  recognising (*stay*) and moving forward while the confidence rises, steps back once when it
-  falls, and then holds (stays) at the maximum.
+- :class:`RuleController`: the rule-based agents. A face detector runs on every frame (the
+  recognition service's ``/v1/detect``, or one in-process); with a face off-centre it arcs to
+  centre it; otherwise it alternates recognising (*stay*) and moving forward while the
+  confidence rises, steps back once when it falls, and then holds (stays) at the maximum.
+  Without a face, ``search=True`` (``rule_search``, ours) searches (setup 2: arc moves; setup 1:
+  forward); ``search=False`` (``rule_paper``, the paper's) hovers without recognising.
 - :class:`StaticController`: always *stay*.
 """
 
@@ -30,6 +31,8 @@ class Decision:
     action: Action
     probs: list[float] = field(default_factory=list)
     policy_ms: float = 0.0
+    recognise: bool = True
+    """False: a *stay* that only hovers, without calling the recognizer."""
 
 
 class Controller(Protocol):
@@ -128,14 +131,15 @@ FaceBoxes = Callable[[NDArray[np.uint8]], list[tuple[int, int, int, int]]]
 
 
 class RuleController:
-    """The paper's rule-based agent (see the module docstring)."""
+    """A rule-based agent (see the module docstring)."""
 
-    name = "rule"
     #: A face whose centre is more than this fraction of the width off-centre is re-centred.
     CENTRE_TOLERANCE = 0.04
 
-    def __init__(self, detect: FaceBoxes, setup: int = 2) -> None:
+    def __init__(self, detect: FaceBoxes, setup: int = 2, search: bool = True) -> None:
         self.setup = setup
+        self.search = search
+        self.name = "rule" if search else "rule-paper"
         self._detect = detect
         self.reset()
 
@@ -148,9 +152,16 @@ class RuleController:
     def decide(self, frame: NDArray[np.uint8]) -> Decision:
         start = time.perf_counter()
         action = self._choose(frame)
-        return Decision(action, [], (time.perf_counter() - start) * 1000)
+        hover = action is None
+        return Decision(
+            Action.STAY if action is None else action,
+            [],
+            (time.perf_counter() - start) * 1000,
+            recognise=not hover,
+        )
 
-    def _choose(self, frame: NDArray[np.uint8]) -> Action:
+    def _choose(self, frame: NDArray[np.uint8]) -> Action | None:
+        """The next action; None: hover without recognising."""
         if self._holding:
             return Action.STAY
         if self._step_back:
@@ -158,6 +169,8 @@ class RuleController:
             return Action.BACKWARD
         boxes = self._detect(frame)
         if not boxes:
+            if not self.search:
+                return None
             return Action.RIGHT if self.setup == 2 else Action.FORWARD
         x1, _, x2, _ = boxes[0]
         offset = ((x1 + x2) / 2 - frame.shape[1] / 2) / frame.shape[1]

@@ -55,7 +55,7 @@ class DemoSettings(BaseSettings):
     humans_seed: int = Field(default=21, ge=0, description="Not a seed the policies trained on.")
     people_dir: Path | None = Field(default=None, description="An existing `humans build` root.")
     setup: Literal[1, 2] = 1
-    controller: Literal["policy", "rule", "static"] = "policy"
+    controller: Literal["policy", "rule", "rule-paper", "static"] = "policy"
     policy: Path | None = Field(default=None, description="Default: models/policy-setup<N>.onnx.")
     min_distance_m: float = Field(default=1.5, gt=0)
     max_distance_m: float = Field(

@@ -53,7 +53,10 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
     drone: str = "sim0"
-    controller: Literal["policy", "rule", "static"] = "policy"
+    controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
+        default="policy",
+        description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
+    )
     policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
     setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
     server_url: str = "http://127.0.0.1:8000"
@@ -289,7 +292,7 @@ class EdgeNode:
                     info.frame_id, decision.action.label, decision.policy_ms, latency_ms, frame
                 )
             summary.steps += 1
-            if decision.action is not Action.STAY:
+            if decision.action is not Action.STAY or not decision.recognise:
                 continue
             event = self._recognise(session, frame, info, summary)
             if event is None:
@@ -407,7 +410,7 @@ def build_controller(settings: EdgeSettings, client: RecognitionClient) -> Contr
         except (ServiceUnavailable, ServiceError):
             return []
 
-    return RuleController(detect, settings.setup)
+    return RuleController(detect, settings.setup, search=settings.controller == "rule")
 
 
 def serve(settings: EdgeSettings) -> list[dict[str, Any]]:

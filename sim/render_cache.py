@@ -80,6 +80,13 @@ class CacheSpec:
     def radius_steps(self) -> range:
         return range(self.config.min_radius_steps, self.config.max_radius_steps + 1)
 
+    def portable_json(self) -> str:
+        """The manifest without the people's paths (their sha256 stay), keys sorted: the same
+        text for the same cache on any machine."""
+        manifest = json.loads(self.to_json())
+        del manifest["people"]
+        return json.dumps(manifest, sort_keys=True)
+
     def to_json(self) -> str:
         return json.dumps(
             {
@@ -448,9 +455,7 @@ class RenderCache:
         """sha256 naming the cache's content wherever it and its people live: the manifest
         without the people's paths (their digests stay) and every frame and recognition. (Row
         files embed zip timestamps, so their own sha256 differ between two equal builds.)"""
-        manifest = json.loads(self.spec.to_json())
-        del manifest["people"]
-        digest = hashlib.sha256(json.dumps(manifest, sort_keys=True).encode())
+        digest = hashlib.sha256(self.spec.portable_json().encode())
         for arrays in zip(
             self._observations, self._nearest, self._distance, self._faces, strict=True
         ):

@@ -9,6 +9,8 @@ from typing import Any
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
+    from activeface.training.rows import ALIASES, METHODS
+
     train = subparsers.add_parser(
         "train",
         help="PPO with the paper's network on a render cache, or a shipped policy's recipe",
@@ -149,10 +151,17 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         parser.add_argument(
             "--methods",
             nargs="+",
-            choices=["static", "rule_based", "proposed"],
-            default=["static", "rule_based", "proposed"],
+            choices=[*METHODS, *ALIASES],
+            default=list(METHODS),
+            help="rows (rule_based: rule_search; oracle: from a render cache of the scenes)",
         )
         parser.add_argument("--seed", type=int, default=0, help="headings and lights")
+        parser.add_argument(
+            "--oracle-cache",
+            dest="oracle_cache",
+            type=Path,
+            help="the oracle row's render caches (default: the user cache dir's oracle/)",
+        )
         parser.add_argument(
             "--distances-m",
             dest="distances_m",
@@ -288,7 +297,7 @@ def run_eval_table(args: argparse.Namespace) -> int:
         gallery=max(args.gallery, args.humans), episodes_per_cell=args.episodes_per_cell,
         max_steps=args.max_steps, stop_confidence=args.stop_confidence, transport=args.transport,
         workers=args.workers, quick=args.quick, people_dir=args.people_dir, seed=args.seed,
-        methods=tuple(args.methods),
+        methods=tuple(args.methods), oracle_cache=args.oracle_cache,
         distances_m=tuple(args.distances_m) if args.distances_m else None,
         angles_deg=tuple(args.angles_deg) if args.angles_deg else None,
     )  # fmt: skip

@@ -6,8 +6,9 @@ was none. Also reported: success (that confidence > 0), steps to the first corre
 recognizer calls (stays) and the controller's time per frame.
 
 An episode ends at the step budget, at the first correct recognition reaching ``stop_confidence``
-(when given, as an edge mission does), when the controller stays twice in a row at one pose, or
-when the pose has not changed for :data:`STUCK_STEPS` steps (e.g. *forward* against the minimum
+(when given, as an edge mission does), when the controller stays (or hovers without recognising,
+:attr:`Decision.recognise`) twice in a row at one pose, or when the pose has not changed for
+:data:`STUCK_STEPS` steps (e.g. *forward* against the minimum
 distance between stays): the simulator and the controllers are deterministic, so the rest of the
 budget would only repeat the same frames and recognitions (the reported confidence is the same; the
 recognizer's time is saved).
@@ -88,12 +89,20 @@ def run_episode(
     calls = 0
     step = 0
     previous_stay_grid: tuple[int, int] | None = None
+    previous_hover_grid: tuple[int, int] | None = None
     steps_at_pose = 0
     controller_ms: list[float] = []
     for step in range(1, max_steps + 1):
         decision = controller.decide(frame)
         controller_ms.append(decision.policy_ms)
         grid = info["grid"]
+        if not decision.recognise:
+            # A hover: nothing moves and nobody is asked, so the frame stays the same.
+            if previous_hover_grid == grid:
+                break
+            previous_hover_grid = grid
+            continue
+        previous_hover_grid = None
         frame, reward, _, _, info = env.step(env.actions.index(decision.action))
         steps_at_pose = steps_at_pose + 1 if info["grid"] == grid else 0
         if decision.action is not Action.STAY:

@@ -1,8 +1,13 @@
 """``activeface eval table1|table2``: the paper's Tables I and II with the real recognizer.
 
-Methods (the paper's three): ``static`` (stays where it starts and recognises), ``rule_based``
-(:class:`~activeface.client.controllers.RuleController`: a face detector on every frame),
-``proposed`` (an exported policy, greedy). Grids: Table I, setup 1, starts 1-20 m in front of the
+Rows: ``static`` (stays where it starts and recognises); ``rule_paper``, the paper's rule-based
+agent, and ``rule_search``, ours, which searches where the paper's hovers when it sees no face
+(:class:`~activeface.client.controllers.RuleController`, a face detector on every policy frame);
+``proposed`` (an exported policy, greedy); ``oracle``, the best confidence reachable within the
+budget from each start, from a render cache of the evaluated scenes (:func:`oracle_row`). The
+JSON also holds ``rule_based``, an alias of ``rule_search`` for scripts written before the split.
+
+Grids: Table I, setup 1, starts 1-20 m in front of the
 person; Table II, setup 2, starts at 3/5/7 m and 0-300 degrees around them. People: built from a
 seed (never one a shipped policy trained on); the gallery holds ``gallery`` of them (frontal 1 m
 views), the first ``humans`` are evaluated. Each (person, episode k) gets a seeded heading and
@@ -19,6 +24,7 @@ recognition within the budget, 0 when wrong). Transports:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing
 import os
@@ -44,12 +50,14 @@ from activeface.client.controllers import (
 from activeface.people import ensure_people, people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.reporting import progress_console
+from activeface.server.settings import DetectorName
 from activeface.sim.oracle import PAPER_GRID
+from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import person_digest
+from activeface.sim.world import Scene
 from activeface.training.episodes import STUCK_STEPS, Outcome, run_episode, summarise_cells
+from activeface.training.rows import ALIASES, EDGE_CONTROLLER, METHODS, PAPER_ROWS
 
-METHODS = ("static", "rule_based", "proposed")
-EDGE_CONTROLLER = {"static": "static", "rule_based": "rule", "proposed": "policy"}
 Transport = Literal["local", "zenoh"]
 
 
@@ -66,20 +74,19 @@ QUICK_GRIDS: dict[str, Grid] = {
     "table2": Grid(2, (3, 7), (0, 120, 240)),
 }
 
-# What the paper reports, as summarised in the project's design notes (per-cell values were not
-# transcribed): the markdown table shows these beside the measured numbers.
-PAPER_SUMMARY = {
-    "table1": {
-        "static": "recognised up to 4 m, 0 beyond",
-        "rule_based": "recognised up to 6 m, 0 beyond",
-        "proposed": "~0.76 up to 7 m, 0.48 at 20 m",
-    },
-    "table2": {
-        "static": "0 from most angles",
-        "rule_based": "0 from most angles",
-        "proposed": "~0.76-0.79 from every start",
-    },
-}
+
+def paper_cells(table: str) -> dict[tuple[float, float], dict[str, float]]:
+    """The paper's published confidence per (start distance m, start angle deg) and its row
+    names (``activeface/data/paper_tables.json``; table 1 starts at angle 0)."""
+    from importlib.resources import files
+
+    data = json.loads(files("activeface").joinpath("data/paper_tables.json").read_text())
+    cells: dict[tuple[float, float], dict[str, float]] = {}
+    for distance, entry in data[table]["by_distance_m"].items():
+        by_angle = entry if table == "table2" else {"0": entry}
+        for angle, values in by_angle.items():
+            cells[(float(distance), float(angle))] = {k: float(v) for k, v in values.items()}
+    return cells
 
 
 @dataclass
@@ -98,11 +105,19 @@ class EvalOptions:
     people_dir: Path | None = None
     seed: int = 0
     methods: tuple[str, ...] = METHODS
+    """Rows to produce (``rule_based``: ``rule_search``)."""
+    rule_detector: DetectorName = "hog"
+    """The rule agents' face detector on each 400x300 policy frame, upsampled once."""
+    oracle_cache: Path | None = None
+    """Where the oracle's render caches live (default: the user's cache dir, ``oracle/``)."""
     distances_m: tuple[float, ...] | None = None
     """Start distances instead of the table's (or the quick mode's)."""
     angles_deg: tuple[float, ...] | None = None
     log_dir: Path | None = None
     """zenoh transport: keep the child processes' logs here (default: a temporary dir)."""
+
+    def __post_init__(self) -> None:
+        self.methods = tuple(dict.fromkeys(ALIASES.get(m, m) for m in self.methods))
 
     @property
     def grid(self) -> Grid:
@@ -131,6 +146,12 @@ def _scene_seed(seed: int, person: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, person, episode]).generate_state(1)[0] >> 1)
 
 
+def evaluated_scene(seed: int, person_dir: Path, job: Job) -> Scene:
+    """The heading and light of ``job``'s (person, episode), the same for every row."""
+    rng = np.random.default_rng(_scene_seed(seed, job.person, job.episode))
+    return Scene(person_dir, float(rng.uniform(0, 360)), random_light(rng))
+
+
 def resolve_people(options: EvalOptions) -> list[Path]:
     """The gallery's people folders (built once per seed and count into the cache dir)."""
     if options.people_dir is not None:
@@ -150,14 +171,16 @@ class _LocalRunner:
 
     def __init__(self, people: list[Path], options: EvalOptions) -> None:
         from activeface.sim.env import ActiveFaceEnv
-        from activeface.sim.recognition import simulated_recognizer
+        from activeface.sim.recognition import simulated_recognizer, threads_per_worker
         from activeface.sim.world import WorldConfig
 
         self.options = options
         self.env = ActiveFaceEnv(
             people, setup=options.grid.setup, config=WorldConfig(), episode_steps=options.max_steps
         )
-        detector = simulated_recognizer()
+        detector = simulated_recognizer(
+            options.rule_detector, threads=threads_per_worker(options.workers)
+        )
 
         def detect(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
             faces = detector.run(frame, embed=False).faces
@@ -165,17 +188,14 @@ class _LocalRunner:
 
         self.controllers: dict[str, Controller] = {
             "static": StaticController(options.grid.setup),
-            "rule_based": RuleController(detect, options.grid.setup),
+            "rule_paper": RuleController(detect, options.grid.setup, search=False),
+            "rule_search": RuleController(detect, options.grid.setup),
         }
         if options.policy is not None:
             self.controllers["proposed"] = PolicyController(OnnxPolicy(options.policy))
 
     def run(self, job: Job) -> Outcome:
-        from activeface.sim.person_scene import random_light
-        from activeface.sim.world import Scene
-
-        rng = np.random.default_rng(_scene_seed(self.options.seed, job.person, job.episode))
-        scene = Scene(self.env.people[job.person], float(rng.uniform(0, 360)), random_light(rng))
+        scene = evaluated_scene(self.options.seed, self.env.people[job.person], job)
         return run_episode(
             self.env, self.controllers[job.method], self.options.max_steps,
             self.options.stop_confidence, scene=scene, person=job.person,
@@ -401,11 +421,11 @@ def check_options(options: EvalOptions) -> None:
 
 
 def evaluate_table(options: EvalOptions) -> dict[str, Any]:
-    """Run every method over the table's grid; the JSON report (one key per method)."""
+    """Every row over the table's grid; the JSON report (one key per row, and ``meta``)."""
     from rich.progress import Progress
 
     check_options(options)
-    methods = [m for m in options.methods if m != "proposed" or options.policy is not None]
+    methods = [m for m in options.methods if m != "oracle" and (m != "proposed" or options.policy)]
     people = resolve_people(options)
     grid = options.grid
     jobs = [
@@ -419,6 +439,9 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
     wall_s: dict[str, list[float]] = {m: [] for m in methods}
     started = time.perf_counter()
+    report: dict[str, Any] = {}
+    if "oracle" in options.methods:
+        report["oracle"] = oracle_row(options, people)
     with ExitStack() as stack, Progress(console=progress_console()) as progress:
         task = progress.add_task(f"{options.table} ({options.transport})", total=len(jobs))
         if options.transport == "local":
@@ -433,7 +456,6 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
             )  # fmt: skip
             wall_s[job.method].append(episode_s)
             progress.advance(task)
-    report: dict[str, Any] = {}
     for method in methods:
         cells = summarise_cells(
             runs[method], [float(d) for d in grid.distances_m],
@@ -450,6 +472,9 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
             "controller_ms_mean": float(np.mean([r["controller_ms_mean"] for r in runs[method]])),
             "episodes": runs[method],
         }
+    for alias, method in ALIASES.items():
+        if method in report:
+            report[alias] = report[method]
     report["meta"] = {
         **{k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
         "grid": asdict(grid),
@@ -458,73 +483,154 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
         # Digests, not the folder: a report names no path of the machine it was made on.
         "gallery_people_sha256": [person_digest(p) for p in people],
         "wall_s": round(time.perf_counter() - started, 1),
-        "paper": PAPER_SUMMARY[options.table],
+        "paper_rows": PAPER_ROWS,
+        "aliases": ALIASES,
         "metric": "confidence of the last recognition within the budget, 0 when wrong",
     }
     return report
 
 
+def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
+    """The best confidence reachable within ``max_steps`` from each start of the grid, over the
+    evaluated scenes: a render cache of exactly those scenes (window recognitions, as the
+    training caches), built once per scene digest under the user's cache dir and reused.
+
+    It covers starts to the farthest start + 1 m (capped at the world's 20 m): farther poses
+    only shrink the face. Its observations are 80x60 (the oracle reads no frames)."""
+    from activeface.paths import default_cache_dir
+    from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
+    from activeface.sim.oracle import oracle_cells, oracle_grids
+    from activeface.sim.render_cache import CacheSpec, RenderCache, build_with_progress
+    from activeface.sim.world import WorldConfig
+
+    grid = options.grid
+    world = WorldConfig()
+    config = WorldConfig(
+        max_distance_m=min(world.max_distance_m, max(grid.distances_m) + 1.0),
+        observation_width_px=80,
+        observation_height_px=60,
+    )
+    scenes, owners = [], []
+    for episode in range(options.episodes_per_cell):
+        for person in range(options.humans):
+            job = Job("oracle", person, 0.0, 0.0, episode)
+            scenes.append(evaluated_scene(options.seed, people[person], job))
+            owners.append(person)
+    spec = CacheSpec(
+        config=config, people=people, people_sha256=[person_digest(p) for p in people],
+        scenes=scenes, scene_person=owners,
+        arcs=[0] if grid.setup == 1 else list(range(config.arc_positions)),
+    )  # fmt: skip
+    key = hashlib.sha256(spec.portable_json().encode()).hexdigest()
+    root = (options.oracle_cache or default_cache_dir() / "oracle") / key[:16]
+    started = time.perf_counter()
+    build_with_progress(root, spec, options.workers, f"{options.table} oracle cache")
+    cache = RenderCache.load(root)
+    grids = oracle_grids(
+        cache, options.max_steps, SIMULATED_CUTOFF_DISTANCE, list(range(len(scenes)))
+    )
+    cells = oracle_cells(
+        cache, grids, (tuple(map(float, grid.distances_m)), tuple(map(float, grid.angles_deg)))
+    )
+    return {
+        "cells": cells,
+        "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
+        "success_rate": float(np.mean([c["success_rate"] for c in cells])),
+        "cache_sha256": key,
+        "wall_s": round(time.perf_counter() - started, 1),
+        "source": "render cache of the evaluated scenes, face-window recognitions",
+    }
+
+
+def _rows(report: dict[str, Any]) -> list[str]:
+    return [m for m in METHODS if m in report]
+
+
 def write_markdown(report: dict[str, Any], path: Path) -> None:
     meta = report["meta"]
-    methods = [m for m in METHODS if m in report]
+    methods = _rows(report)
     setup = meta["grid"]["setup"]
+    paper = paper_cells(meta["table"])
+    paper_rows = [m for m in methods if m in PAPER_ROWS]
     lines = [
         f"{meta['table'].replace('table', 'Table ')} (setup {setup}, {meta['transport']}): "
         f"confidence reached (success rate) per start, {len(meta['people'])} people never "
         f"trained on (seed {meta['humans_seed']}), gallery of {len(meta['gallery_people'])}, "
-        f"{meta['episodes_per_cell']} episode(s) per person and cell, {meta['max_steps']} steps.",
+        f"{meta['episodes_per_cell']} episode(s) per person and cell, {meta['max_steps']} steps. "
+        "Paper: the published numbers (its rule-based agent is rule_paper).",
         "",
-        "| start | " + " | ".join(methods) + " |",
-        "| --- | " + " | ".join("---" for _ in methods) + " |",
-    ]
-    for index, cell in enumerate(report[methods[0]]["cells"]):
+        "| start | " + " | ".join(methods) + " | "
+        + " | ".join(f"paper {m}" for m in paper_rows) + " |",
+        "| --- |" + " --- |" * (len(methods) + len(paper_rows)),
+    ]  # fmt: skip
+    by_start = {
+        m: {(c["distance_m"], c["angle_deg"]): c for c in report[m]["cells"]} for m in methods
+    }
+    for cell in report[methods[0]]["cells"]:
         start = f"{cell['distance_m']:g} m" + (f", {cell['angle_deg']:g}°" if setup == 2 else "")
+        key = (cell["distance_m"], cell["angle_deg"])
         values = [
-            f"{report[m]['cells'][index]['confidence']:.2f} "
-            f"({report[m]['cells'][index]['success_rate']:.0%})"
+            "-"
+            if key not in by_start[m]
+            else f"{by_start[m][key]['confidence']:.2f} ({by_start[m][key]['success_rate']:.0%})"
             for m in methods
+        ]
+        published = paper.get((float(cell["distance_m"]), float(cell["angle_deg"])))
+        values += [
+            "-" if published is None else f"{published[PAPER_ROWS[m]]:.2f}" for m in paper_rows
         ]
         lines.append(f"| {start} | " + " | ".join(values) + " |")
     lines.append(
         "| **mean** | "
         + " | ".join(f"**{report[m]['mean_confidence']:.2f}**" for m in methods)
-        + " |"
+        + " |" * (len(paper_rows) + 1)
     )
-    lines.append(
-        "| recognizer calls / episode | "
-        + " | ".join(f"{report[m]['recognizer_calls_per_episode']:.1f}" for m in methods)
-        + " |"
-    )
-    lines.append(
-        "| controller ms / frame | "
-        + " | ".join(f"{report[m]['controller_ms_mean']:.2f}" for m in methods)
-        + " |"
-    )
-    lines.append("| paper (summary) | " + " | ".join(meta["paper"][m] for m in methods) + " |")
+    episodic = [m for m in methods if m != "oracle"]
+    for label, field_name, form in (
+        ("recognizer calls / episode", "recognizer_calls_per_episode", "{:.1f}"),
+        ("controller ms / frame", "controller_ms_mean", "{:.2f}"),
+    ):
+        values = [form.format(report[m][field_name]) if m in episodic else "-" for m in methods]
+        lines.append(f"| {label} | " + " | ".join(values) + " |" * (len(paper_rows) + 1))
     lines += ["", f"Wall time: {meta['wall_s']:.0f} s."]
     path.write_text("\n".join(lines) + "\n")
 
 
 def write_plot(report: dict[str, Any], path: Path) -> None:
+    """Each row's confidence per start, the paper's published rows dashed in the same colour."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     meta = report["meta"]
-    methods = [m for m in METHODS if m in report]
+    methods = _rows(report)
+    paper = paper_cells(meta["table"])
+    colours = {m: f"C{i}" for i, m in enumerate(METHODS)}
+
+    def published(method: str, cells: list[dict[str, Any]]) -> list[float] | None:
+        values = [paper.get((float(c["distance_m"]), float(c["angle_deg"]))) for c in cells]
+        if method not in PAPER_ROWS or any(v is None for v in values):
+            return None
+        return [v[PAPER_ROWS[method]] for v in values if v is not None]
+
     if meta["grid"]["setup"] == 1:
         fig, ax = plt.subplots(figsize=(7, 4))
         for method in methods:
             cells = report[method]["cells"]
-            ax.plot([c["distance_m"] for c in cells], [c["confidence"] for c in cells],
-                    marker="o", label=method)  # fmt: skip
+            distances = [c["distance_m"] for c in cells]
+            ax.plot(distances, [c["confidence"] for c in cells], marker="o", label=method,
+                    color=colours[method])  # fmt: skip
+            values = published(method, cells)
+            if values is not None:
+                ax.plot(distances, values, linestyle="--", color=colours[method], alpha=0.6,
+                        label=f"{method} (paper)")  # fmt: skip
         ax.set_xlabel("start distance (m)")
         ax.set_ylabel("confidence reached")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.legend()
-        ax.set_title("Table I (setup 1): confidence vs start distance")
+        ax.legend(fontsize=8)
+        ax.set_title("Table I (setup 1): confidence vs start distance (dashed: paper)")
     else:
         distances = meta["grid"]["distances_m"]
         fig, axes = plt.subplots(
@@ -535,11 +641,18 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
                 cells = [c for c in report[method]["cells"] if c["distance_m"] == distance_m]
                 angles = np.radians([c["angle_deg"] for c in cells] + [cells[0]["angle_deg"]])
                 values = [c["confidence"] for c in cells] + [cells[0]["confidence"]]
-                ax.plot(angles, values, marker="o", label=method)
+                ax.plot(angles, values, marker="o", label=method, color=colours[method])
+                paper_values = published(method, cells)
+                if paper_values is not None:
+                    ax.plot(angles, paper_values + paper_values[:1], linestyle="--",
+                            color=colours[method], alpha=0.6)  # fmt: skip
             ax.set_ylim(0, 1)
             ax.set_title(f"start {distance_m:g} m")
         np.atleast_1d(axes)[-1].legend(loc="lower right", bbox_to_anchor=(1.3, -0.1))
-        fig.suptitle("Table II (setup 2): confidence vs start angle (0° = in front of the face)")
+        fig.suptitle(
+            "Table II (setup 2): confidence vs start angle (0° = in front of the face; "
+            "dashed: paper)"
+        )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -17,7 +17,8 @@ from activeface.training.tables import (
 )
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"
-CELL_KEYS = {"distance_m", "angle_deg", "confidence", "success_rate", "steps", "recognizer_calls"}
+CELL_KEYS = {"distance_m", "angle_deg", "confidence", "success_rate", "steps"}
+EPISODE_KEYS = CELL_KEYS | {"recognizer_calls"}
 
 
 def _options(people: list[Path], **changes: object) -> EvalOptions:
@@ -29,18 +30,25 @@ def _options(people: list[Path], **changes: object) -> EvalOptions:
 
 
 @pytest.fixture(scope="module")
-def local_report(people: list[Path]) -> dict[str, object]:
-    return evaluate_table(_options(people))
+def oracle_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("oracle")
+
+
+@pytest.fixture(scope="module")
+def local_report(people: list[Path], oracle_cache: Path) -> dict[str, object]:
+    return evaluate_table(_options(people, max_steps=40, oracle_cache=oracle_cache))
 
 
 def test_every_method_has_its_cells_and_the_baselines_behave_as_the_paper_says(
     local_report: dict[str, dict],  # type: ignore[type-arg]
 ) -> None:
-    assert set(METHODS) <= set(local_report)
+    assert set(METHODS) | {"rule_based"} <= set(local_report)
+    assert local_report["rule_based"] == local_report["rule_search"]
     for method in METHODS:
         cells = local_report[method]["cells"]
         assert [c["distance_m"] for c in cells] == [1.0, 15.0]
-        assert all(set(c) >= CELL_KEYS for c in cells)
+        keys = CELL_KEYS if method == "oracle" else EPISODE_KEYS
+        assert all(set(c) >= keys for c in cells), method
         assert 0.0 <= local_report[method]["mean_confidence"] <= 1.0
     static = {c["distance_m"]: c for c in local_report["static"]["cells"]}
     assert static[1.0]["confidence"] > 0.3 and static[1.0]["success_rate"] == 1.0
@@ -49,6 +57,33 @@ def test_every_method_has_its_cells_and_the_baselines_behave_as_the_paper_says(
     assert proposed[1.0]["success_rate"] == 1.0
     # A stay repeated at one pose ends the episode: static stops after two calls.
     assert local_report["static"]["recognizer_calls_per_episode"] == 2.0
+    # The paper's rule sees no face from 15 m on the policy frame and hovers: it never asks.
+    paper_rule = {c["distance_m"]: c for c in local_report["rule_paper"]["cells"]}
+    assert paper_rule[15.0]["recognizer_calls"] == 0 and paper_rule[15.0]["confidence"] == 0
+    assert paper_rule[1.0]["success_rate"] == 1.0
+    assert {c["distance_m"]: c for c in local_report["rule_search"]["cells"]}[1.0][
+        "success_rate"
+    ] == 1.0
+    # No row beats the best reachable confidence of its scenes (window vs full frame: 0.02).
+    oracle = {c["distance_m"]: c["confidence"] for c in local_report["oracle"]["cells"]}
+    for method in ("static", "rule_paper", "rule_search", "proposed"):
+        for cell in local_report[method]["cells"]:
+            assert cell["confidence"] <= oracle[cell["distance_m"]] + 0.02, method
+    assert oracle[1.0] > 0.3
+
+
+def test_the_oracle_cache_is_reused_by_scene_digest(
+    people: list[Path], oracle_cache: Path,
+    local_report: dict[str, dict],  # type: ignore[type-arg]
+) -> None:  # fmt: skip
+    built = {p: p.stat().st_mtime_ns for p in oracle_cache.rglob("*") if p.is_file()}
+    again = evaluate_table(
+        _options(people, max_steps=40, oracle_cache=oracle_cache, methods=("oracle",))
+    )
+    assert again["oracle"]["cells"] == local_report["oracle"]["cells"]
+    assert again["oracle"]["cache_sha256"] == local_report["oracle"]["cache_sha256"]
+    assert len(list(oracle_cache.iterdir())) == 1
+    assert {p: p.stat().st_mtime_ns for p in oracle_cache.rglob("*") if p.is_file()} == built
 
 
 def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) -> None:
@@ -57,7 +92,10 @@ def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) ->
     write_plot(local_report, tmp_path / "t.png")
     assert json.loads((tmp_path / "t.json").read_text())["meta"]["table"] == "table1"
     markdown = (tmp_path / "t.md").read_text()
-    assert "| 15 m |" in markdown and "paper (summary)" in markdown
+    assert "| 15 m |" in markdown and "paper rule_paper" in markdown
+    # The paper's published 15 m cells: static 0, rule-based 0, proposed 0.68.
+    row = next(line for line in markdown.splitlines() if line.startswith("| 15 m |"))
+    assert row.rstrip(" |").endswith("0.00 | 0.00 | 0.68")
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
 
 
