@@ -62,6 +62,13 @@ class FrameInfo(_Message):
     height: int = Field(gt=0, le=16384)
     encoding: Literal["rgb8", "jpeg"] = "rgb8"
     stamp_ns: int = Field(ge=0, le=INT64_MAX, description="Capture time, ns since the Unix epoch.")
+    run_id: int = Field(
+        default=0,
+        ge=0,
+        le=INT64_MAX,
+        description="The drone process's run (e.g. its start time in ns): frame ids increase "
+        "within a run; a restarted drone sends a new one (0: unknown, a frame id 0 starts a run).",
+    )
 
 
 class Command(_Message):
@@ -130,21 +137,28 @@ MessageT = TypeVar("MessageT", bound=_Message)
 
 
 def decode_json(model: type[MessageT], data: bytes | None) -> MessageT:
-    """Parse ``data`` (UTF-8 JSON) as ``model``; :class:`MessageError` when it does not fit."""
+    """Parse ``data`` (UTF-8 JSON) as ``model``; :class:`MessageError` when it does not fit.
+
+    Strict: an integer field takes only a JSON integer (not ``"7"``, ``true`` or ``7.0``); a
+    float field takes any JSON number."""
     if data is None:
         raise MessageError(f"missing {model.__name__}")
     try:
-        return model.model_validate_json(data)
+        return model.model_validate_json(data, strict=True)
     except (ValidationError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise MessageError(f"bad {model.__name__}: {error}") from None
 
 
-def encode_frame(image: NDArray[np.uint8], frame_id: int, stamp_ns: int) -> tuple[bytes, bytes]:
+def encode_frame(
+    image: NDArray[np.uint8], frame_id: int, stamp_ns: int, run_id: int = 0
+) -> tuple[bytes, bytes]:
     """(payload, attachment) of an RGB8 frame of shape (H, W, 3)."""
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
     height, width = image.shape[:2]
-    info = FrameInfo(frame_id=frame_id, width=width, height=height, stamp_ns=stamp_ns)
+    info = FrameInfo(
+        frame_id=frame_id, width=width, height=height, stamp_ns=stamp_ns, run_id=run_id
+    )
     return np.ascontiguousarray(image).tobytes(), info.to_json_bytes()
 
 

@@ -80,15 +80,34 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
 
 
 class FrameSlot:
-    """Latest-frame mailbox between the Zenoh callback and the edge loop."""
+    """Latest-frame mailbox between the Zenoh callback and the edge loop.
 
-    def __init__(self, count: Callable[[str], None] = lambda outcome: None) -> None:
-        self._count = count  # outcome in {"received", "dropped", "malformed"}
+    A frame whose id was already taken in the drone's current run (``run_id``) is a repeat: a
+    lockstep drone re-sends a frame nobody answered, or a link duplicated it. Repeats are
+    counted and never reach the controller; ``on_repeat(frame_id)`` lets the edge answer one
+    again with the command it already sent (a lost command must not stall a lockstep drone)."""
+
+    def __init__(
+        self,
+        count: Callable[[str], None] = lambda outcome: None,
+        on_repeat: Callable[[FrameInfo], None] = lambda info: None,
+    ) -> None:
+        self._count = count  # outcome in {"received", "dropped", "malformed", "repeated"}
+        self._on_repeat = on_repeat
         self._condition = threading.Condition()
         self._frame: tuple[NDArray[np.uint8], FrameInfo, float] | None = None
+        self._taken: tuple[int, int] | None = None  # (run_id, frame_id) last handed out
         self.received = 0
         self.dropped = 0
         self.malformed = 0
+        self.repeated = 0
+
+    def _is_repeat(self, info: FrameInfo) -> bool:
+        if self._taken is None or info.run_id != self._taken[0]:
+            return False
+        if info.run_id == 0 and info.frame_id == 0:
+            return False  # a drone without run ids restarted
+        return info.frame_id <= self._taken[1]
 
     def put_sample(self, payload: bytes, attachment: bytes | None) -> None:
         arrived = time.perf_counter()
@@ -99,6 +118,14 @@ class FrameSlot:
                 self.malformed += 1
             self._count("malformed")
             log.warning("dropped a malformed frame (%d so far): %s", self.malformed, error)
+            return
+        with self._condition:
+            repeat = self._is_repeat(info)
+            if repeat:
+                self.repeated += 1
+        if repeat:
+            self._count("repeated")
+            self._on_repeat(info)
             return
         with self._condition:
             self.received += 1
@@ -124,6 +151,8 @@ class FrameSlot:
             if self._frame is None:
                 self._condition.wait(timeout_s)
             frame, self._frame = self._frame, None
+            if frame is not None:
+                self._taken = (frame[1].run_id, frame[1].frame_id)
             return frame
 
 
@@ -167,7 +196,10 @@ class MissionSummary:
     success: bool = False
     frames_dropped: int = 0
     frames_malformed: int = 0
+    frames_repeated: int = 0
     service_outages: int = 0
+    request_errors: int = 0
+    """Recognitions the service refused (4xx other than 429: e.g. 413, 422); the service is up."""
     wall_s: float = 0.0
     frame_to_cmd_ms_p50: float | None = None
     frame_to_cmd_ms_p99: float | None = None
@@ -221,7 +253,11 @@ class EdgeNode:
         self.client = client
         self.telemetry = telemetry
         self.metrics = _Metrics()
-        self.slot = FrameSlot(lambda outcome: self.metrics.frames.labels(outcome).inc())
+        self.slot = FrameSlot(
+            lambda outcome: self.metrics.frames.labels(outcome).inc(), self._answer_repeat
+        )
+        self._cmd: zenoh.Publisher | None = None
+        self._last_command: tuple[int, int, bytes] | None = None  # run_id, frame_id, payload
         self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
         self._stopping = threading.Event()
         self.summaries: list[MissionSummary] = []
@@ -229,6 +265,12 @@ class EdgeNode:
     def stop(self) -> None:
         self._stopping.set()
         self.slot.wake()
+
+    def _answer_repeat(self, info: FrameInfo) -> None:
+        """Send the command already chosen for a repeated frame again (nothing is re-run)."""
+        last, cmd = self._last_command, self._cmd
+        if last is not None and cmd is not None and last[:2] == (info.run_id, info.frame_id):
+            cmd.put(last[2])
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         attachment = sample.attachment.to_bytes() if sample.attachment else None
@@ -240,6 +282,7 @@ class EdgeNode:
             protocol.key(drone, protocol.CAMERA_RGB), self._on_frame
         )
         cmd = session.declare_publisher(protocol.key(drone, protocol.CMD))
+        self._cmd = cmd
         recognition = session.declare_publisher(protocol.key(drone, protocol.RECOGNITION))
         mission = 0
         while not self._stopping.is_set():
@@ -249,6 +292,7 @@ class EdgeNode:
             self.summaries.append(summary)
             self._report(summary)
             mission += 1
+        self._cmd = None
         del subscriber
         return self.summaries
 
@@ -257,7 +301,7 @@ class EdgeNode:
     ) -> MissionSummary:
         summary = MissionSummary(index, self.controller.name)
         self.controller.reset()
-        dropped0, malformed0 = self.slot.dropped, self.slot.malformed
+        dropped0, malformed0, repeated0 = self.slot.dropped, self.slot.malformed, self.slot.repeated
         latencies: list[float] = []
         controller_ms: list[float] = []
         recognition_ms: list[float] = []
@@ -280,7 +324,9 @@ class EdgeNode:
                 probs=decision.probs,
                 policy_ms=round(decision.policy_ms, 3),
             )
-            cmd.put(command.to_json_bytes())
+            payload = command.to_json_bytes()
+            cmd.put(payload)
+            self._last_command = (info.run_id, info.frame_id, payload)
             latency_ms = (time.perf_counter() - arrived) * 1000
             latencies.append(latency_ms)
             controller_ms.append(decision.policy_ms)
@@ -311,6 +357,7 @@ class EdgeNode:
                 break
         summary.frames_dropped = self.slot.dropped - dropped0
         summary.frames_malformed = self.slot.malformed - malformed0
+        summary.frames_repeated = self.slot.repeated - repeated0
         summary.wall_s = round(time.perf_counter() - started, 3)
         if latencies:
             summary.frame_to_cmd_ms_p50 = round(float(np.percentile(latencies, 50)), 3)
@@ -355,11 +402,15 @@ class EdgeNode:
         try:
             response = self.client.identify(image)
         except (ServiceUnavailable, ServiceError) as error:
-            was_open = self.breaker.open
-            self.breaker.failure()
-            if self.breaker.open and not was_open:
-                summary.service_outages += 1
-                log.warning("recognition service unavailable: %s", error)
+            if isinstance(error, ServiceError) and _refused(error.status):
+                summary.request_errors += 1
+                log.warning("the service refused a recognition request: %s", error)
+            else:
+                was_open = self.breaker.open
+                self.breaker.failure()
+                if self.breaker.open and not was_open:
+                    summary.service_outages += 1
+                    log.warning("recognition service unavailable: %s", error)
             return RecognitionEvent(
                 frame_id=info.frame_id, identity=None, distance=None, confidence=0.0,
                 latency_ms=round((time.perf_counter() - start) * 1000, 3), error=str(error),
@@ -385,6 +436,11 @@ class EdgeNode:
         if self.settings.summary_path is not None:
             with self.settings.summary_path.open("a") as handle:
                 handle.write(line + "\n")
+
+
+def _refused(status: int) -> bool:
+    """A 4xx that says this request was wrong, not that the service is busy or down (429)."""
+    return 400 <= status < 500 and status != 429
 
 
 def build_controller(settings: EdgeSettings, client: RecognitionClient) -> Controller:

@@ -253,7 +253,14 @@ def create_app(
         tags=["gallery"],
     )
     async def enroll(
-        name: Annotated[str, Form(description="Unique display name of the identity.")],
+        name: Annotated[
+            str,
+            Form(
+                description="Display name of the identity, stored in NFC; unique ignoring case "
+                "(case-folded NFC); letters of Latin, Cyrillic or Greek not mixed with another "
+                "script's (docs/api.md, Names)."
+            ),
+        ],
         images: Annotated[list[UploadFile], File(description="Images, exactly one face each.")],
     ) -> schemas.Identity:
         svc = service()

@@ -114,15 +114,30 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
 
 
 def run_server(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from activeface.config import settings_from_args
-    from activeface.server.app import create_app
+    from activeface.errors import CommandError
+    from activeface.server.data_dir_lock import DataDirLock, DataDirLocked
     from activeface.server.settings import ServerSettings
 
     settings = settings_from_args(ServerSettings, args)
-    app = create_app(settings)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+    # One server per SQLite gallery: taken before the gallery, the key file or the models are
+    # touched, and held until this process exits (the kernel drops it on any exit).
+    lock = DataDirLock(settings.data_dir)
+    try:
+        lock.acquire()
+    except DataDirLocked as error:
+        raise CommandError(str(error)) from None
+    except OSError as error:
+        raise CommandError(f"cannot lock the data dir {settings.data_dir}: {error}") from None
+    try:
+        import uvicorn
+
+        from activeface.server.app import create_app
+
+        app = create_app(settings)
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+    finally:
+        lock.release()
     return 0
 
 

@@ -5,6 +5,10 @@ compares embeddings of one model: vectors of different networks live in differen
 Writes are single transactions committed with ``synchronous=FULL``, so an enrollment is
 all-or-nothing and an acknowledged one survives ``kill -9``. The matrix is rebuilt from the
 database at start and updated after each commit, under one lock.
+
+Names are stored in Unicode NFC and are unique under :func:`name_key` (the case-folded NFC
+form), so "José" in NFC and in NFD, or "Alice" and "alice", are one name. The key is a column
+of its own (``name_key``), added to and filled in for galleries written before it existed.
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ CREATE TABLE IF NOT EXISTS embeddings (
 CREATE INDEX IF NOT EXISTS embeddings_by_identity ON embeddings(identity_id);
 """
 
+# The scripts whose letters look alike ("a" in Latin and Cyrillic, "o" in all three): a name's
+# letters from one of these must not be mixed with letters of any other script.
+_CONFUSABLE_SCRIPTS = ("LATIN", "CYRILLIC", "GREEK")
+
 
 @dataclass(frozen=True)
 class IdentityRecord:
@@ -61,15 +69,54 @@ class Match:
     runner_up_distance: float | None
 
 
+def name_key(name: str) -> str:
+    """What names are compared by: the case-folded NFC form of the stripped name.
+
+    Case folding can leave a decomposed sequence, so the folded text is put in NFC again.
+    """
+    return unicodedata.normalize("NFC", unicodedata.normalize("NFC", name.strip()).casefold())
+
+
+def _letter_script(ch: str) -> str:
+    """LATIN, CYRILLIC or GREEK from the character's Unicode name, else OTHER."""
+    script = unicodedata.name(ch, "").split(" ", 1)[0]
+    return script if script in _CONFUSABLE_SCRIPTS else "OTHER"
+
+
+def _check_scripts(name: str) -> None:
+    """Refuse letters (categories L*) of Latin, Cyrillic or Greek mixed with another script's."""
+    letters: dict[str, list[str]] = {}
+    for ch in name:
+        if unicodedata.category(ch).startswith("L"):
+            letters.setdefault(_letter_script(ch), []).append(ch)
+    if len(letters) < 2 or not set(letters) & set(_CONFUSABLE_SCRIPTS):
+        return
+    label = {"LATIN": "Latin", "CYRILLIC": "Cyrillic", "GREEK": "Greek", "OTHER": "another script"}
+    # Show the letters of the rarer script: usually the look-alike that slipped into the name.
+    ordered = sorted(letters, key=lambda script: (-len(letters[script]), script))
+    odd = ordered[-1]
+    odd_letters = list(dict.fromkeys(letters[odd]))
+    shown = ", ".join(f"{ch!r} U+{ord(ch):04X}" for ch in odd_letters)
+    verb = ("is" if len(odd_letters) == 1 else "are") + (" of" if odd == "OTHER" else "")
+    raise InvalidName(
+        "the identity name mixes letters of different scripts, "
+        f"{' and '.join(label[script] for script in ordered)} ({shown} {verb} {label[odd]}). "
+        "Latin, Cyrillic and Greek letters look alike, so a name must not mix them with each "
+        "other or with letters of any other script"
+    )
+
+
 def validate_name(name: str) -> str:
-    """The identity name, stripped; raises InvalidName for empty, long or control characters."""
-    cleaned = name.strip()
+    """The identity name in NFC, stripped; raises InvalidName for an empty or long name, control
+    characters, or letters of Latin, Cyrillic or Greek mixed with letters of another script."""
+    cleaned = unicodedata.normalize("NFC", name).strip()
     if not cleaned:
         raise InvalidName("the identity name is empty")
     if len(cleaned) > MAX_NAME_LENGTH:
         raise InvalidName(f"the identity name is longer than {MAX_NAME_LENGTH} characters")
     if any(unicodedata.category(ch).startswith("C") for ch in cleaned):
         raise InvalidName("the identity name contains control or unassigned characters")
+    _check_scripts(cleaned)
     return cleaned
 
 
@@ -84,6 +131,7 @@ class Gallery:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_SCHEMA)
+        self._add_name_keys()
         self._lock = threading.Lock()
         self._vectors: dict[str, NDArray[np.float32]] = {}
         self._owners: dict[str, NDArray[np.str_]] = {}
@@ -93,6 +141,33 @@ class Gallery:
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+    def _add_name_keys(self) -> None:
+        """Give every identity its ``name_key``: the column is added to a gallery written before
+        it existed, and filled in for rows without one (also rows an older server wrote).
+
+        The index is not UNIQUE: an old gallery may hold names that only differ in case or
+        normalisation; they stay as they are, and ``enroll`` refuses any further one.
+        """
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            columns = {row[1] for row in self._db.execute("PRAGMA table_info(identities)")}
+            if "name_key" not in columns:
+                self._db.execute("ALTER TABLE identities ADD COLUMN name_key TEXT")
+            rows = self._db.execute(
+                "SELECT id, name FROM identities WHERE name_key IS NULL"
+            ).fetchall()
+            self._db.executemany(
+                "UPDATE identities SET name_key = ? WHERE id = ?",
+                [(name_key(name), id_) for id_, name in rows],
+            )
+            self._db.execute(
+                "CREATE INDEX IF NOT EXISTS identities_by_name_key ON identities(name_key)"
+            )
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
 
     def _load(self) -> None:
         with self._lock:
@@ -114,17 +189,31 @@ class Gallery:
     # -- writes -------------------------------------------------------------------------------
 
     def enroll(self, name: str, model_id: str, embeddings: NDArray[np.float32]) -> IdentityRecord:
-        """Create identity ``name`` with ``embeddings`` (n, 128) in one transaction."""
+        """Create identity ``name`` with ``embeddings`` (n, 128) in one transaction.
+
+        Raises DuplicateName when an identity has the same :func:`name_key`; the check runs in
+        the write transaction (``BEGIN IMMEDIATE`` holds SQLite's write lock), so no other
+        writer can slip the same name in between.
+        """
         name = validate_name(name)
+        key = name_key(name)
         _check_embeddings(embeddings)
         identity_id = uuid.uuid4().hex
         created_at = datetime.now(UTC)
         with self._lock:
             try:
                 self._db.execute("BEGIN IMMEDIATE")
+                existing = self._db.execute(
+                    "SELECT name FROM identities WHERE name_key = ? LIMIT 1", (key,)
+                ).fetchone()
+                if existing is not None:
+                    raise DuplicateName(
+                        f"an identity named {existing[0]!r} exists already (names are compared "
+                        "in Unicode NFC, ignoring case)"
+                    )
                 self._db.execute(
-                    "INSERT INTO identities (id, name, created_at) VALUES (?, ?, ?)",
-                    (identity_id, name, created_at.isoformat()),
+                    "INSERT INTO identities (id, name, name_key, created_at) VALUES (?, ?, ?, ?)",
+                    (identity_id, name, key, created_at.isoformat()),
                 )
                 self._insert_embeddings(identity_id, model_id, embeddings, created_at)
                 self._db.execute("COMMIT")

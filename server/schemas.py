@@ -54,7 +54,8 @@ class IdentifiedFace(DetectedFace):
     )
     confidence: float = Field(ge=0.0, le=1.0, description="1 - d/a when d < a, else 0 (eq. 4).")
     runner_up: RunnerUp | None = Field(
-        description="The nearest other identity, null when fewer than two are enrolled."
+        description="The nearest other identity of a recognised face; null when the face is "
+        "unknown (an unknown face names nobody) or fewer than two identities are enrolled."
     )
 
 

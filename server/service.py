@@ -77,21 +77,24 @@ class RecognitionService:
         for face in result.faces:
             assert face.embedding is not None
             match = self.gallery.match(face.embedding, self.model_id)
-            accepted = match is not None and match.distance < cutoff
+            accepted = match if match is not None and match.distance < cutoff else None
+            # An unknown face names nobody: neither its nearest identity nor a runner-up, or
+            # any face at all would tell who is enrolled.
             faces.append(
                 schemas.IdentifiedFace(
                     **_detected(face).model_dump(),
-                    identity=match.name if match and accepted else None,
-                    identity_id=match.identity_id if match and accepted else None,
+                    identity=accepted.name if accepted else None,
+                    identity_id=accepted.identity_id if accepted else None,
                     distance=match.distance if match else None,
                     confidence=confidence(match.distance, cutoff) if match else 0.0,
                     runner_up=(
                         schemas.RunnerUp(
-                            identity=match.runner_up_name, distance=match.runner_up_distance
+                            identity=accepted.runner_up_name,
+                            distance=accepted.runner_up_distance,
                         )
-                        if match
-                        and match.runner_up_name is not None
-                        and match.runner_up_distance is not None
+                        if accepted
+                        and accepted.runner_up_name is not None
+                        and accepted.runner_up_distance is not None
                         else None
                     ),
                 )

@@ -122,6 +122,7 @@ class DroneNode:
         self._inbox: queue.Queue[tuple[str, object]] = queue.Queue()
         self._stopping = threading.Event()
         self._frame_id = 0
+        self._run_id = time.time_ns()  # frame ids restart with the process
         self._pending_action: Action | None = None  # realtime: the latest command since a frame
         self._frame = self.world.render_policy(self.grid)
 
@@ -174,7 +175,9 @@ class DroneNode:
             self._frame = self.world.render_policy(moved)
 
     def _publish(self, rgb: zenoh.Publisher, state: zenoh.Publisher) -> DroneState:
-        payload, attachment = protocol.encode_frame(self._frame, self._frame_id, time.time_ns())
+        payload, attachment = protocol.encode_frame(
+            self._frame, self._frame_id, time.time_ns(), self._run_id
+        )
         rgb.put(payload, attachment=attachment)
         scene = self.world.scene
         message = DroneState(
@@ -191,7 +194,9 @@ class DroneNode:
 
     def _reply_hires(self, query: zenoh.Query) -> None:
         image = self.world.render_recognition(self.grid, self.settings.recognition)
-        payload, attachment = protocol.encode_frame(image, self._frame_id, time.time_ns())
+        payload, attachment = protocol.encode_frame(
+            image, self._frame_id, time.time_ns(), self._run_id
+        )
         try:
             query.reply(query.key_expr, payload, attachment=attachment)
         finally:

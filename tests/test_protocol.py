@@ -10,18 +10,18 @@ import pytest
 from PIL import Image
 
 from activeface import protocol
-from activeface.protocol import Command, FrameInfo, MessageError
+from activeface.protocol import Command, FrameInfo, MessageError, decode_frame, decode_json
 
 
 def test_rgb8_frames_round_trip_with_their_attachment() -> None:
     image = np.random.default_rng(0).integers(0, 256, (30, 40, 3), dtype=np.uint8)
-    payload, attachment = protocol.encode_frame(image, frame_id=7, stamp_ns=123)
+    payload, attachment = protocol.encode_frame(image, frame_id=7, stamp_ns=123, run_id=5)
     assert len(payload) == 30 * 40 * 3
     assert json.loads(attachment) == {
-        "frame_id": 7, "width": 40, "height": 30, "encoding": "rgb8", "stamp_ns": 123,
+        "frame_id": 7, "width": 40, "height": 30, "encoding": "rgb8", "stamp_ns": 123, "run_id": 5,
     }  # fmt: skip
     decoded, info = protocol.decode_frame(payload, attachment)
-    assert np.array_equal(decoded, image) and info.frame_id == 7
+    assert np.array_equal(decoded, image) and (info.frame_id, info.run_id) == (7, 5)
 
 
 def test_jpeg_frames_decode_too() -> None:
@@ -69,3 +69,17 @@ def test_keys_follow_the_contract_and_refuse_wildcards() -> None:
     for bad in ("", "a/b", "*", "x$y"):
         with pytest.raises(ValueError):
             protocol.key(bad, protocol.CMD)
+
+
+@pytest.mark.parametrize("frame_id", ['"7"', "true", "7.0", "7.5", "null"])
+def test_integer_fields_take_only_json_integers(frame_id: str) -> None:
+    attachment = f'{{"frame_id": {frame_id}, "width": 2, "height": 1, "stamp_ns": 0}}'.encode()
+    with pytest.raises(MessageError, match="frame_id"):
+        decode_frame(b"\x00" * 6, attachment)
+    with pytest.raises(MessageError, match="frame_id"):
+        decode_json(Command, f'{{"frame_id": {frame_id}, "action": 0}}'.encode())
+
+
+def test_float_fields_take_any_json_number() -> None:
+    command = decode_json(Command, b'{"frame_id": 7, "action": 0, "policy_ms": 1, "probs": [1]}')
+    assert (command.frame_id, command.policy_ms, command.probs) == (7, 1.0, [1.0])

@@ -176,7 +176,12 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
             nargs="+",
             help="table2: start angles instead of the table's",
         )
-        parser.add_argument("--json", dest="json_path", type=Path, help="every cell and episode")
+        parser.add_argument(
+            "--json",
+            dest="json_path",
+            type=Path,
+            help="every cell and episode (partial results in it while the run goes on)",
+        )
         parser.add_argument("--md", dest="md_path", type=Path, help="markdown table")
         parser.add_argument("--plot", dest="plot_path", type=Path, help="PNG plot")
         parser.set_defaults(run=run_eval_table, table=table)  # fmt: skip
@@ -305,7 +310,7 @@ def run_eval_table(args: argparse.Namespace) -> int:
         check_options(options)
     except ValueError as error:
         raise CommandError(str(error)) from None
-    report = evaluate_table(options)
+    report = evaluate_table(options, partial=args.json_path)
     if args.json_path is not None:
         write_json(report, args.json_path)
     if args.md_path is not None:

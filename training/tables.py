@@ -420,8 +420,16 @@ def check_options(options: EvalOptions) -> None:
                              f"setup {grid.setup}")  # fmt: skip
 
 
-def evaluate_table(options: EvalOptions) -> dict[str, Any]:
-    """Every row over the table's grid; the JSON report (one key per row, and ``meta``)."""
+PARTIAL_EVERY_S = 10.0
+"""How often a running evaluation rewrites its partial results."""
+
+
+def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[str, Any]:
+    """Every row over the table's grid; the JSON report (one key per row, and ``meta``).
+
+    ``partial``: a JSON file rewritten every :data:`PARTIAL_EVERY_S` while the run goes on, with
+    ``{"partial": true, "oracle": ..., "episodes": {row: [...]}}``, so an interrupted run keeps
+    what it had (the caller writes the full report over it at the end)."""
     from rich.progress import Progress
 
     check_options(options)
@@ -442,6 +450,19 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
     report: dict[str, Any] = {}
     if "oracle" in options.methods:
         report["oracle"] = oracle_row(options, people)
+    written = time.monotonic()
+
+    def write_partial(force: bool = False) -> None:
+        nonlocal written
+        if partial is None or (not force and time.monotonic() - written < PARTIAL_EVERY_S):
+            return
+        done = {"partial": True, "table": options.table, "jobs": len(jobs), "episodes": runs}
+        if "oracle" in report:
+            done["oracle"] = report["oracle"]
+        write_json(done, partial)
+        written = time.monotonic()
+
+    write_partial(force=True)
     with ExitStack() as stack, Progress(console=progress_console()) as progress:
         task = progress.add_task(f"{options.table} ({options.transport})", total=len(jobs))
         if options.transport == "local":
@@ -456,6 +477,8 @@ def evaluate_table(options: EvalOptions) -> dict[str, Any]:
             )  # fmt: skip
             wall_s[job.method].append(episode_s)
             progress.advance(task)
+            write_partial()
+    write_partial(force=True)
     for method in methods:
         cells = summarise_cells(
             runs[method], [float(d) for d in grid.distances_m],

@@ -178,3 +178,64 @@ def test_the_edge_refuses_a_policy_that_is_not_its_cards(tmp_path: Path) -> None
     assert result.returncode == 2, result.stderr
     assert "does not match its model card" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_repeated_frame_id_is_answered_again_but_not_recognised_again(
+    edge_and_drone: tuple[EdgeNode, _Drone],
+) -> None:
+    node, drone = edge_and_drone
+    assert drone.send(_frame(), frame_id=5).frame_id == 5
+    assert drone.last_event().frame_id == 5
+    payload, attachment = protocol.encode_frame(_frame(), 5, 0)
+    drone.rgb.put(payload, attachment=attachment)  # e.g. a lockstep drone that lost the command
+    again = drone.commands.get(timeout=10)
+    assert (again.frame_id, again.action_name) == (5, "stay")
+    with pytest.raises(queue.Empty):
+        drone.events.get(timeout=1.0)  # the service was not asked again
+    assert node.slot.repeated >= 1
+    assert drone.send(_frame(), frame_id=6).frame_id == 6  # the next frame goes on as before
+    assert drone.last_event().frame_id == 6
+
+
+def test_frame_ids_of_a_new_drone_run_are_not_repeats() -> None:
+    from activeface.client.edge import FrameSlot
+
+    slot = FrameSlot()
+    image = np.zeros((30, 40, 3), np.uint8)
+    for run_id, frame_id, fresh in (
+        (7, 3, True), (7, 3, False), (7, 2, False), (7, 4, True),
+        (8, 0, True),  # the drone restarted: a new run
+        (0, 5, True), (0, 5, False), (0, 0, True),  # no run ids: frame 0 starts a run
+    ):  # fmt: skip
+        slot.put_sample(*protocol.encode_frame(image, frame_id, 0, run_id))
+        taken = slot.take(0.01)
+        assert (taken is not None) == fresh, (run_id, frame_id)
+    assert slot.repeated == 3
+
+
+def test_a_request_the_service_refuses_is_not_an_outage(tmp_path: Path, api_key: str) -> None:
+    """A 413 (frame over the server's pixel limit) costs that recognition, not the breaker."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = EdgeSettings(
+        drone=DRONE, controller="static", target_confidence=1.0, max_steps=10_000,
+        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=30.0,
+        zenoh_connect=[endpoint],
+    )  # fmt: skip
+    with ServerProcess(
+        tmp_path / "server", port=free_port(),
+        env={"ACTIVEFACE_API_KEY": api_key, "ACTIVEFACE_MAX_PIXELS": "50000"},
+    ) as server, RecognitionClient(server.url, timeout_s=5.0, retries=0) as client:  # fmt: skip
+        node = EdgeNode(settings, StaticController(), client)
+        with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
+            drone = _Drone(drone_session)
+            with open_session(settings) as edge_session:
+                thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
+                thread.start()
+                for frame_id in (1, 2):
+                    assert drone.send(_frame(), frame_id).frame_id == frame_id
+                    event = drone.last_event()
+                    assert event.error is not None and "413" in event.error
+                assert not node.breaker.open  # both were asked: the breaker stayed closed
+                node.stop()
+                thread.join(timeout=30)
+    assert node.summaries[0].request_errors == 2 and node.summaries[0].service_outages == 0

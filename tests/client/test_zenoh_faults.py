@@ -648,16 +648,20 @@ def edge_target(tmp_path: Path) -> Iterator[_EdgeTarget]:
 def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
     edge_target: _EdgeTarget,
 ) -> None:
-    sent = 0
+    sent = runs = 0
 
     @given(st.lists(malformed_frames, min_size=1, max_size=6), valid_frames())
     @FUZZ
     def fire(batch: list[tuple[bytes, bytes | None]], valid: tuple[bytes, bytes, int]) -> None:
-        nonlocal sent
+        nonlocal sent, runs
         for payload, attachment in batch:
             edge_target.rgb.put(payload, attachment=attachment)
         sent += len(batch)
-        edge_target.command_for(*valid)  # still commanding, and only valid frames
+        # Each valid frame as a new drone run: the same frame id again would be a repeat.
+        runs += 1
+        payload, attachment, frame_id = valid
+        info = {**json.loads(attachment), "run_id": runs}
+        edge_target.command_for(payload, json.dumps(info).encode(), frame_id)
         assert edge_target.malformed() == sent
 
     fire()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import unicodedata
 
 import httpx
 import pytest
@@ -121,6 +122,38 @@ def test_runner_up_names_the_other_identity(
         http.delete(f"/v1/identities/{created.json()['id']}", headers=auth)
 
 
+def test_unknown_face_names_nobody(
+    auth: dict[str, str],
+    http: httpx.Client,
+    hopper_id: str,
+    hopper_variant_jpeg: bytes,
+    collins_jpeg: bytes,
+) -> None:
+    """With two identities enrolled, a stranger's face gets neither the nearest identity nor a
+    runner-up: nothing in the response names (or points at) anyone enrolled."""
+    created = http.post(
+        "/v1/identities",
+        data={"name": "hopper_again"},
+        files=[("images", ("v.jpg", hopper_variant_jpeg, "image/jpeg"))],
+        headers=auth,
+    )
+    assert created.status_code == 201, created.text
+    second_id = created.json()["id"]
+    try:
+        response = http.post(
+            "/v1/identify", content=collins_jpeg, headers={"Content-Type": "image/jpeg"}
+        )
+        assert response.status_code == 200
+        face = response.json()["faces"][0]
+        assert face["distance"] >= 0.6, "the stranger must be unknown for this test"
+        assert face["identity"] is None and face["identity_id"] is None
+        assert face["runner_up"] is None
+        for enrolled in ("grace_hopper", "hopper_again", hopper_id, second_id):
+            assert enrolled not in response.text, enrolled
+    finally:
+        http.delete(f"/v1/identities/{second_id}", headers=auth)
+
+
 def test_gallery_listing_and_lookup(http: httpx.Client, hopper_id: str) -> None:
     listed = http.get("/v1/identities").json()
     entry = next(item for item in listed if item["id"] == hopper_id)
@@ -171,6 +204,60 @@ def test_duplicate_name_is_a_conflict(
         headers=auth,
     )
     _assert_error(response, 409, "duplicate_name")
+
+
+def test_names_equal_in_nfc_are_a_conflict(
+    auth: dict[str, str], http: httpx.Client, hopper_jpeg: bytes
+) -> None:
+    files = [("images", ("h.jpg", hopper_jpeg, "image/jpeg"))]
+    nfc = unicodedata.normalize("NFC", "José")
+    nfd = unicodedata.normalize("NFD", "José")
+    assert nfc != nfd
+    created = http.post("/v1/identities", data={"name": nfc}, files=files, headers=auth)
+    assert created.status_code == 201, created.text
+    try:
+        assert created.json()["name"] == nfc
+        error = _assert_error(
+            http.post("/v1/identities", data={"name": nfd}, files=files, headers=auth),
+            409,
+            "duplicate_name",
+        )
+        assert "José" in str(error["message"])
+        names = [item["name"] for item in http.get("/v1/identities").json()]
+        assert names.count(nfc) == 1 and nfd not in names
+    finally:
+        http.delete(f"/v1/identities/{created.json()['id']}", headers=auth)
+
+
+def test_names_equal_under_case_folding_are_a_conflict(
+    auth: dict[str, str], http: httpx.Client, hopper_id: str, hopper_jpeg: bytes
+) -> None:
+    files = [("images", ("h.jpg", hopper_jpeg, "image/jpeg"))]
+    before = http.get("/v1/identities").json()
+    for name in ("Grace_Hopper", "GRACE_HOPPER"):
+        _assert_error(
+            http.post("/v1/identities", data={"name": name}, files=files, headers=auth),
+            409,
+            "duplicate_name",
+        )
+    assert http.get("/v1/identities").json() == before
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["\u0430lice", "gr\u0430ce_hopper", "Alic\u03b5", "Li \u674e"],
+    ids=["cyrillic-a", "cyrillic-in-enrolled", "greek-epsilon", "latin-cjk"],
+)
+def test_names_mixing_scripts_are_refused(
+    auth: dict[str, str], http: httpx.Client, hopper_jpeg: bytes, name: str
+) -> None:
+    before = http.get("/v1/identities").json()
+    files = [("images", ("h.jpg", hopper_jpeg, "image/jpeg"))]
+    response = http.post("/v1/identities", data={"name": name}, files=files, headers=auth)
+    error = _assert_error(response, 422, "invalid_name")
+    assert set(response.json()) == {"error"}
+    assert "mixes letters of different scripts" in str(error["message"])
+    assert http.get("/v1/identities").json() == before
 
 
 def test_gallery_writes_need_the_key(

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import sqlite3
+import unicodedata
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from activeface.server.errors import DuplicateName, IdentityNotFound, InvalidName
-from activeface.server.gallery import Gallery
+from activeface.server.gallery import Gallery, validate_name
 
 MODEL = "model-a"
 
@@ -113,3 +114,154 @@ def test_database_uses_wal_and_passes_integrity_check(gallery: Gallery, tmp_path
     db = sqlite3.connect(tmp_path / "gallery.sqlite3")
     assert db.execute("PRAGMA journal_mode").fetchone() == ("wal",)
     assert db.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+
+
+# -- names: NFC, case folding, scripts -------------------------------------------------------
+
+
+def _nfd(text: str) -> str:
+    return unicodedata.normalize("NFD", text)
+
+
+def test_names_are_stored_in_nfc(gallery: Gallery) -> None:
+    record = gallery.enroll(_nfd("José"), MODEL, _unit(16)[None, :])
+    assert record.name == "José" and unicodedata.is_normalized("NFC", record.name)
+    assert [r.name for r in gallery.list()] == ["José"]
+
+
+@pytest.mark.parametrize(
+    ("first", "second"),
+    [
+        ("José", _nfd("José")),
+        (_nfd("José"), "José"),
+        ("Alice", "alice"),
+        ("alice", "ALICE"),
+        ("Straße", "STRASSE"),
+        ("Zoë", _nfd("ZOË")),
+        ("Ελένη", "ΕΛΈΝΗ"),
+        ("  bob", "Bob  "),
+    ],
+)
+def test_names_equal_under_nfc_and_case_folding_are_duplicates(
+    gallery: Gallery, first: str, second: str
+) -> None:
+    gallery.enroll(first, MODEL, _unit(17)[None, :])
+    with pytest.raises(DuplicateName) as refused:
+        gallery.enroll(second, MODEL, _unit(18)[None, :])
+    assert refused.value.status_code == 409
+    assert gallery.count() == 1 and gallery.embedding_count() == 1
+
+
+def test_names_that_differ_after_folding_are_distinct(gallery: Gallery) -> None:
+    for seed, name in enumerate(["alice", "alice2", "alicé", "Алиса"]):
+        gallery.enroll(name, MODEL, _unit(20 + seed)[None, :])
+    assert gallery.count() == 4
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "\u0430lice",  # Cyrillic a, then Latin
+        "Alic\u0435",  # Latin, then a Cyrillic e
+        "p\u0430ypal",
+        "Alic\u03b5",  # Greek epsilon
+        "\u0391\u043b\u0438\u0441\u0430",  # Greek Alpha + Cyrillic
+        "Li \u674e",  # Latin with CJK
+        "\u0430\u043b\u0438\u0441\u0430 \u0645",  # Cyrillic with Arabic
+    ],
+)
+def test_names_mixing_confusable_scripts_are_refused(gallery: Gallery, name: str) -> None:
+    with pytest.raises(InvalidName, match="mixes letters of different scripts") as refused:
+        gallery.enroll(name, MODEL, _unit(30)[None, :])
+    assert refused.value.status_code == 422
+    assert gallery.count() == 0
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "O'Brien-Smith Jr. 3",
+        "grace_hopper",
+        "Алиса Петрова",
+        "Ελένη",
+        "李小龍",
+        "山田 太郎",
+        "すずき はなこ",
+        "محمد",
+        "José María",
+    ],
+)
+def test_names_of_one_script_are_accepted(name: str) -> None:
+    assert validate_name(name) == unicodedata.normalize("NFC", name).strip()
+
+
+_OLD_SCHEMA = """
+CREATE TABLE identities (
+    id TEXT PRIMARY KEY,
+    name TEXT NOT NULL UNIQUE,
+    created_at TEXT NOT NULL
+);
+CREATE TABLE embeddings (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    identity_id TEXT NOT NULL REFERENCES identities(id) ON DELETE CASCADE,
+    model_id TEXT NOT NULL,
+    vector BLOB NOT NULL,
+    created_at TEXT NOT NULL
+);
+CREATE INDEX embeddings_by_identity ON embeddings(identity_id);
+"""
+
+
+def test_a_gallery_written_before_name_keys_opens_and_compares_normalised(
+    tmp_path: Path,
+) -> None:
+    """Rows of the old schema (no name_key, names as the client sent them, even two that only
+    differ in case) stay as they are and match; new names are compared with them folded."""
+    path = tmp_path / "old.sqlite3"
+    old = sqlite3.connect(path)
+    old.executescript(_OLD_SCHEMA)
+    rows = [("id-jose", _nfd("José")), ("id-bob", "Bob"), ("id-bob2", "bob")]
+    for seed, (id_, name) in enumerate(rows):
+        old.execute(
+            "INSERT INTO identities VALUES (?, ?, ?)", (id_, name, f"2026-01-0{seed + 1}T00:00:00")
+        )
+        old.execute(
+            "INSERT INTO embeddings (identity_id, model_id, vector, created_at)"
+            " VALUES (?, ?, ?, ?)",
+            (id_, MODEL, _unit(40 + seed).tobytes(), "2026-01-01T00:00:00"),
+        )
+    old.commit()
+    old.close()
+
+    gallery = Gallery(path)
+    assert [(r.id, r.name) for r in gallery.list()] == rows
+    match = gallery.match(_unit(40), MODEL)
+    assert match is not None and match.identity_id == "id-jose"
+    for duplicate in ("José", "JOSÉ", "BOB"):
+        with pytest.raises(DuplicateName):
+            gallery.enroll(duplicate, MODEL, _unit(50)[None, :])
+    gallery.enroll("Carol", MODEL, _unit(51)[None, :])
+    gallery.close()
+
+    # Idempotent: reopened, the keys are there once and still refuse.
+    reopened = Gallery(path)
+    with pytest.raises(DuplicateName):
+        reopened.enroll("carol", MODEL, _unit(52)[None, :])
+    assert reopened.count() == 4
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT COUNT(*) FROM identities WHERE name_key IS NULL").fetchone() == (0,)
+    assert db.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+
+
+def test_rows_written_without_a_key_get_one_when_the_gallery_opens(tmp_path: Path) -> None:
+    """An older server writing into a migrated gallery leaves name_key NULL: filled at open."""
+    path = tmp_path / "g.sqlite3"
+    Gallery(path).close()
+    db = sqlite3.connect(path)
+    db.execute(
+        "INSERT INTO identities (id, name, created_at) VALUES ('x', 'Dana', '2026-01-01T00:00:00')"
+    )
+    db.commit()
+    db.close()
+    with pytest.raises(DuplicateName):
+        Gallery(path).enroll("DANA", MODEL, _unit(53)[None, :])

@@ -308,10 +308,15 @@ def test_paths_in_requests_are_never_opened_or_written(
 
     for path in planted:
         assert not path.exists(), path
-    # The data dir holds the SQLite database and its WAL files, nothing else.
+    # The data dir holds the SQLite database, its WAL files and the server's lock, nothing else.
     written = {entry.name for entry in server.data_dir.iterdir()}
-    assert "gallery.sqlite3" in written
-    assert written <= {"gallery.sqlite3", "gallery.sqlite3-wal", "gallery.sqlite3-shm"}, written
+    assert {"gallery.sqlite3", "server.lock"} <= written
+    assert written <= {
+        "gallery.sqlite3",
+        "gallery.sqlite3-wal",
+        "gallery.sqlite3-shm",
+        "server.lock",
+    }, written
 
 
 def test_key_from_the_environment_is_never_logged(

@@ -102,8 +102,13 @@ def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) ->
 def test_a_rerun_with_the_same_seed_gives_the_same_numbers(
     people: list[Path],
     local_report: dict[str, dict],  # type: ignore[type-arg]
+    tmp_path: Path,
 ) -> None:
-    again = evaluate_table(_options(people, methods=("static",), workers=1))
+    partial = tmp_path / "partial.json"
+    again = evaluate_table(_options(people, methods=("static",), workers=1), partial=partial)
+    kept = json.loads(partial.read_text())  # what an interrupted run would have left
+    assert kept["partial"] is True and kept["jobs"] == 4
+    assert len(kept["episodes"]["static"]) == 4
     assert [c["confidence"] for c in again["static"]["cells"]] == [
         c["confidence"] for c in local_report["static"]["cells"]
     ]
