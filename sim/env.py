@@ -182,7 +182,8 @@ class ActiveFaceEnv(_ActiveFaceBase):
     equality tests and the evaluation use it); ``person`` defaults to the index of
     ``scene.person_dir`` in ``people``. The gallery holds every person in ``people``.
     ``recognition``: the recognizer sees the full recognition frame (default, as deployed) or
-    its centred face window (as render caches are built by default).
+    its centred face window (as render caches are built by default). ``recognizer_threads``:
+    ONNX Runtime threads per network (0: every core; a pool of envs gives each its share).
     """
 
     def __init__(
@@ -198,6 +199,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         recognition: RecognitionMode = "full",
         stay_ends_episode: bool = False,
         render_mode: str | None = None,
+        recognizer_threads: int = 0,
     ) -> None:
         from activeface.people import people_dirs
         from activeface.sim.recognition import (
@@ -221,7 +223,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         self.person_indices = person_indices or list(range(len(dirs)))
         self.recognition = recognition
         self.world = World(self.config)
-        recognizer = simulated_recognizer()
+        recognizer = simulated_recognizer(threads=recognizer_threads)
         self.recognizer = SimulatedRecognizer(
             recognizer, gallery_embeddings(self.world, dirs, recognizer)
         )

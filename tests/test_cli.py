@@ -29,6 +29,17 @@ def test_help_lists_the_commands() -> None:
         assert command in result.stdout
 
 
+def test_settings_out_of_bounds_are_one_line_errors(tmp_path: Path) -> None:
+    for args, env, field in (
+        (("server", "--port", "70000", "--data-dir", str(tmp_path)), {}, "port"),
+        (("edge",), {"ACTIVEFACE_ONNX_THREADS": "-1"}, "onnx_threads"),
+    ):
+        result = _cli(*args, env=env)
+        assert result.returncode == 2, result.stderr
+        assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+        assert result.stderr.startswith(f"activeface: error: bad setting: {field}:")
+
+
 def test_gallery_enroll_list_identify_delete(
     server: ServerProcess, api_key: str, tmp_path: Path
 ) -> None:

@@ -175,12 +175,12 @@ class _LocalRunner:
         from activeface.sim.world import WorldConfig
 
         self.options = options
+        threads = threads_per_worker(options.workers)
         self.env = ActiveFaceEnv(
-            people, setup=options.grid.setup, config=WorldConfig(), episode_steps=options.max_steps
-        )
-        detector = simulated_recognizer(
-            options.rule_detector, threads=threads_per_worker(options.workers)
-        )
+            people, setup=options.grid.setup, config=WorldConfig(),
+            episode_steps=options.max_steps, recognizer_threads=threads,
+        )  # fmt: skip
+        detector = simulated_recognizer(options.rule_detector, threads=threads)
 
         def detect(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
             faces = detector.run(frame, embed=False).faces
