@@ -162,9 +162,21 @@ def encode_frame(
     return np.ascontiguousarray(image).tobytes(), info.to_json_bytes()
 
 
-def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[NDArray[np.uint8], FrameInfo]:
-    """The (H, W, 3) uint8 image and its info; JPEG payloads are decoded with Pillow."""
+def decode_frame(
+    payload: bytes, attachment: bytes | None, max_pixels: int | None = None
+) -> tuple[NDArray[np.uint8], FrameInfo]:
+    """The (H, W, 3) uint8 image and its info; JPEG payloads are decoded with Pillow.
+
+    ``max_pixels``: a frame declaring more (``width * height``), or whose payload is larger than
+    such a frame's RGB8 bytes, is a :class:`MessageError` before any pixel is decoded."""
     info = decode_json(FrameInfo, attachment)
+    if max_pixels is not None:
+        if info.width * info.height > max_pixels:
+            raise MessageError(
+                f"frame of {info.width}x{info.height} is over the limit of {max_pixels} pixels"
+            )
+        if len(payload) > max_pixels * 3:
+            raise MessageError(f"frame payload of {len(payload)} bytes is over the limit")
     if info.encoding == "jpeg":
         import io
 

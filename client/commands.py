@@ -83,6 +83,10 @@ def _register_edge(subparsers: Any) -> None:
     edge.add_argument("--metrics-port", dest="metrics_port", type=int, help="Prometheus port")
     edge.add_argument("--summary", dest="summary_path", type=Path, help="JSON lines per mission")
     edge.add_argument(
+        "--max-frame-pixels", dest="max_frame_pixels", type=int,
+        help="larger frames are dropped before decoding (default 3840x2160)",
+    )  # fmt: skip
+    edge.add_argument(
         "--dashboard", action="store_const", const=True, default=None,
         help="feed the server's /dashboard (needs the gallery key)",
     )  # fmt: skip

@@ -68,6 +68,12 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
     missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
     frame_timeout_s: float = Field(default=10.0, gt=0)
     hires_timeout_s: float = Field(default=1.0, gt=0)
+    max_frame_pixels: int = Field(
+        default=3840 * 2160,
+        gt=0,
+        description="Frames (policy and hires) declaring more pixels, or with a larger payload "
+        "than such an RGB8 frame, are dropped as malformed before decoding (default: 4K UHD).",
+    )
     http_timeout_s: float = Field(default=5.0, gt=0)
     http_retries: int = Field(default=1, ge=0)
     breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
@@ -91,7 +97,9 @@ class FrameSlot:
         self,
         count: Callable[[str], None] = lambda outcome: None,
         on_repeat: Callable[[FrameInfo], None] = lambda info: None,
+        max_pixels: int | None = None,
     ) -> None:
+        self.max_pixels = max_pixels
         self._count = count  # outcome in {"received", "dropped", "malformed", "repeated"}
         self._on_repeat = on_repeat
         self._condition = threading.Condition()
@@ -112,7 +120,7 @@ class FrameSlot:
     def put_sample(self, payload: bytes, attachment: bytes | None) -> None:
         arrived = time.perf_counter()
         try:
-            image, info = protocol.decode_frame(payload, attachment)
+            image, info = protocol.decode_frame(payload, attachment, self.max_pixels)
         except MessageError as error:
             with self._condition:
                 self.malformed += 1
@@ -254,7 +262,9 @@ class EdgeNode:
         self.telemetry = telemetry
         self.metrics = _Metrics()
         self.slot = FrameSlot(
-            lambda outcome: self.metrics.frames.labels(outcome).inc(), self._answer_repeat
+            lambda outcome: self.metrics.frames.labels(outcome).inc(),
+            self._answer_repeat,
+            settings.max_frame_pixels,
         )
         self._cmd: zenoh.Publisher | None = None
         self._last_command: tuple[int, int, bytes] | None = None  # run_id, frame_id, payload
@@ -380,7 +390,9 @@ class EdgeNode:
                 if sample is None:
                     continue
                 attachment = sample.attachment.to_bytes() if sample.attachment else None
-                image, _ = protocol.decode_frame(sample.payload.to_bytes(), attachment)
+                image, _ = protocol.decode_frame(
+                    sample.payload.to_bytes(), attachment, self.settings.max_frame_pixels
+                )
                 return image
         except MessageError as error:
             log.warning("bad hires reply, using the policy frame: %s", error)

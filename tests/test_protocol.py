@@ -83,3 +83,29 @@ def test_integer_fields_take_only_json_integers(frame_id: str) -> None:
 def test_float_fields_take_any_json_number() -> None:
     command = decode_json(Command, b'{"frame_id": 7, "action": 0, "policy_ms": 1, "probs": [1]}')
     assert (command.frame_id, command.policy_ms, command.probs) == (7, 1.0, [1.0])
+
+
+def _jpeg_declaring(width: int, height: int) -> bytes:
+    """A small real JPEG whose frame header (SOF0) is patched to claim width x height."""
+    buffer = io.BytesIO()
+    Image.new("RGB", (16, 16), (90, 90, 90)).save(buffer, format="JPEG", optimize=False)
+    data = bytearray(buffer.getvalue())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5 : sof + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(data)
+
+
+def test_frames_over_the_pixel_limit_are_refused_before_decoding() -> None:
+    limit = 3840 * 2160
+    bomb = FrameInfo(frame_id=1, width=12000, height=12000, encoding="jpeg", stamp_ns=0)
+    with pytest.raises(MessageError, match="over the limit"):
+        decode_frame(_jpeg_declaring(12000, 12000), bomb.to_json_bytes(), limit)
+    big = FrameInfo(frame_id=1, width=4096, height=4096, stamp_ns=0)
+    with pytest.raises(MessageError, match="over the limit"):
+        decode_frame(bytes(50 * 1024 * 1024), big.to_json_bytes(), limit)
+    small = FrameInfo(frame_id=1, width=40, height=30, encoding="jpeg", stamp_ns=0)
+    with pytest.raises(MessageError, match="payload"):
+        decode_frame(bytes(limit * 3 + 1), small.to_json_bytes(), limit)
+    uhd = FrameInfo(frame_id=1, width=3840, height=2160, stamp_ns=0)
+    image, _ = decode_frame(bytes(3840 * 2160 * 3), uhd.to_json_bytes(), limit)
+    assert image.shape == (2160, 3840, 3)  # a 4K camera is within the default

@@ -239,3 +239,23 @@ def test_a_request_the_service_refuses_is_not_an_outage(tmp_path: Path, api_key:
                 node.stop()
                 thread.join(timeout=30)
     assert node.summaries[0].request_errors == 2 and node.summaries[0].service_outages == 0
+
+
+def test_a_frame_declaring_too_many_pixels_is_dropped_before_decoding(
+    edge_and_drone: tuple[EdgeNode, _Drone],
+) -> None:
+    import io
+
+    from PIL import Image
+
+    node, drone = edge_and_drone
+    assert drone.send(_frame(), frame_id=1).frame_id == 1
+    buffer = io.BytesIO()
+    Image.new("RGB", (16, 16)).save(buffer, format="JPEG")
+    jpeg = bytearray(buffer.getvalue())
+    sof = jpeg.index(b"\xff\xc0")
+    jpeg[sof + 5 : sof + 9] = (12000).to_bytes(2, "big") * 2  # the header claims 12000x12000
+    info = protocol.FrameInfo(frame_id=2, width=12000, height=12000, encoding="jpeg", stamp_ns=0)
+    drone.rgb.put(bytes(jpeg), attachment=info.to_json_bytes())
+    assert drone.send(_frame(), frame_id=3).frame_id == 3
+    assert node.slot.malformed == 1
