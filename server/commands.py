@@ -135,7 +135,11 @@ def run_server(args: argparse.Namespace) -> int:
         from activeface.server.app import create_app
 
         app = create_app(settings)
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+        uvicorn.run(
+            app, host=settings.host, port=settings.port, log_level=settings.log_level,
+            timeout_graceful_shutdown=settings.shutdown_timeout_s,
+            timeout_keep_alive=settings.keep_alive_timeout_s,
+        )  # fmt: skip
     finally:
         lock.release()
     return 0

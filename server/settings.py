@@ -82,6 +82,16 @@ class ServerSettings(BaseSettings):
     )
     max_body_bytes: int = Field(default=10 * 1024 * 1024, gt=0)
     max_pixels: int = Field(default=40_000_000, gt=0, description="Decompression-bomb guard.")
+    shutdown_timeout_s: int = Field(
+        default=10,
+        gt=0,
+        le=300,
+        description="On SIGTERM, requests still open after this (e.g. telemetry streams) are "
+        "cancelled and the process exits.",
+    )
+    keep_alive_timeout_s: int = Field(
+        default=5, gt=0, le=300, description="Idle keep-alive connections are closed after this."
+    )
     cors_origins: list[str] = Field(
         default_factory=list, description="Origins allowed by CORS; empty means CORS is closed."
     )

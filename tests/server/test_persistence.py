@@ -104,3 +104,43 @@ def test_second_server_on_the_same_data_dir_exits_2_naming_the_holder(
 def _env_without_activeface() -> dict[str, str]:
     """This environment without ACTIVEFACE_* variables that could point elsewhere."""
     return {k: v for k, v in os.environ.items() if not k.startswith("ACTIVEFACE_")}
+
+
+def test_sigterm_with_open_telemetry_streams_exits_within_the_shutdown_timeout(
+    tmp_path: Path, api_key: str
+) -> None:
+    import threading
+    import time
+
+    server = ServerProcess(
+        tmp_path / "data", port=free_port(), extra_args=["--detector", "hog"],
+        env={"ACTIVEFACE_API_KEY": api_key, "ACTIVEFACE_SHUTDOWN_TIMEOUT_S": "2"},
+    )  # fmt: skip
+    opened = threading.Semaphore(0)
+
+    def watch() -> None:  # a dashboard tab: the stream never ends by itself
+        try:
+            with httpx.stream(
+                "GET", f"{server.url}/v1/telemetry/stream", headers={"X-API-Key": api_key},
+                timeout=30,
+            ) as response:  # fmt: skip
+                opened.release()
+                for _ in response.iter_lines():
+                    pass
+        except httpx.HTTPError:
+            pass  # closed by the server as it shut down
+
+    with server:
+        streams = [threading.Thread(target=watch, daemon=True) for _ in range(3)]
+        for stream in streams:
+            stream.start()
+        for _ in streams:
+            assert opened.acquire(timeout=30)
+        started = time.monotonic()
+        server.stop(grace_s=20)
+        elapsed_s = time.monotonic() - started
+    assert elapsed_s < 6, elapsed_s  # 2 s of grace, then the streams are cancelled
+    assert server.returncode in (0, -15)  # it exited by itself, not killed
+    for stream in streams:
+        stream.join(timeout=5)
+        assert not stream.is_alive()
