@@ -5,6 +5,7 @@ from __future__ import annotations
 import queue
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -71,25 +72,36 @@ class _Drone:
         return self.events.get(timeout=30)
 
 
-@pytest.fixture()
-def edge_and_drone(hopper_server: ServerProcess) -> Iterator[tuple[EdgeNode, _Drone]]:
+@contextmanager
+def _running_edge(
+    server_url: str, breaker_reset_s: float = 0.3
+) -> Iterator[tuple[EdgeNode, _Drone]]:
+    """A static-controller edge loop in a thread against ``server_url``, and the test's drone
+    peered with it; the loop is stopped (its summaries written) on exit."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = EdgeSettings(
         drone=DRONE, controller="static", target_confidence=1.0, max_steps=10_000,
-        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=0.3,
+        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=breaker_reset_s,
         zenoh_connect=[endpoint],
     )  # fmt: skip
-    client = RecognitionClient(hopper_server.url, timeout_s=5.0, retries=0)
-    node = EdgeNode(settings, StaticController(), client)
-    with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
-        drone = _Drone(drone_session)
-        with open_session(settings) as edge_session:
-            thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
-            thread.start()
-            yield node, drone
-            node.stop()
-            thread.join(timeout=30)
-    client.close()
+    with RecognitionClient(server_url, timeout_s=5.0, retries=0) as client:
+        node = EdgeNode(settings, StaticController(), client)
+        with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
+            drone = _Drone(drone_session)
+            with open_session(settings) as edge_session:
+                thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
+                thread.start()
+                try:
+                    yield node, drone
+                finally:
+                    node.stop()
+                    thread.join(timeout=30)
+
+
+@pytest.fixture()
+def edge_and_drone(hopper_server: ServerProcess) -> Iterator[tuple[EdgeNode, _Drone]]:
+    with _running_edge(hopper_server.url) as running:
+        yield running
 
 
 def _frame() -> np.ndarray:
@@ -215,29 +227,15 @@ def test_frame_ids_of_a_new_drone_run_are_not_repeats() -> None:
 
 def test_a_request_the_service_refuses_is_not_an_outage(tmp_path: Path, api_key: str) -> None:
     """A 413 (frame over the server's pixel limit) costs that recognition, not the breaker."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = EdgeSettings(
-        drone=DRONE, controller="static", target_confidence=1.0, max_steps=10_000,
-        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=30.0,
-        zenoh_connect=[endpoint],
-    )  # fmt: skip
     with ServerProcess(
         tmp_path / "server", port=free_port(),
         env={"ACTIVEFACE_API_KEY": api_key, "ACTIVEFACE_MAX_PIXELS": "50000"},
-    ) as server, RecognitionClient(server.url, timeout_s=5.0, retries=0) as client:  # fmt: skip
-        node = EdgeNode(settings, StaticController(), client)
-        with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
-            drone = _Drone(drone_session)
-            with open_session(settings) as edge_session:
-                thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
-                thread.start()
-                for frame_id in (1, 2):
-                    assert drone.send(_frame(), frame_id).frame_id == frame_id
-                    event = drone.last_event()
-                    assert event.error is not None and "413" in event.error
-                assert not node.breaker.open  # both were asked: the breaker stayed closed
-                node.stop()
-                thread.join(timeout=30)
+    ) as server, _running_edge(server.url, breaker_reset_s=30.0) as (node, drone):  # fmt: skip
+        for frame_id in (1, 2):
+            assert drone.send(_frame(), frame_id).frame_id == frame_id
+            event = drone.last_event()
+            assert event.error is not None and "413" in event.error
+        assert not node.breaker.open  # both were asked: the breaker stayed closed
     assert node.summaries[0].request_errors == 2 and node.summaries[0].service_outages == 0
 
 
