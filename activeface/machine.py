@@ -25,6 +25,17 @@ def _memory_gib() -> float | None:
     return None
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MiB (0.0 where the OS does not say)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0.0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Linux reports KiB, macOS bytes.
+    return peak / 1024 / 1024 if platform.system() == "Darwin" else peak / 1024
+
+
 def describe_machine() -> str:
     """E.g. ``"Linux x86_64, 2 cores, AMD EPYC 9B14, 23.5 GiB, Python 3.11.7"``."""
     memory = _memory_gib()

@@ -15,11 +15,16 @@ Decoders raise :class:`MessageError` on anything malformed; receivers count and 
 
 from __future__ import annotations
 
+import io
 import json
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image, UnidentifiedImageError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 PREFIX = "activeface"
@@ -165,10 +170,21 @@ def encode_frame(
 def decode_frame(
     payload: bytes, attachment: bytes | None, max_pixels: int | None = None
 ) -> tuple[NDArray[np.uint8], FrameInfo]:
-    """The (H, W, 3) uint8 image and its info; JPEG payloads are decoded with Pillow.
+    """The (H, W, 3) uint8 image and its info: :func:`check_frame`, then :func:`decode_pixels`."""
+    info = check_frame(payload, attachment, max_pixels)
+    return decode_pixels(payload, info), info
+
+
+def check_frame(
+    payload: bytes, attachment: bytes | None, max_pixels: int | None = None
+) -> FrameInfo:
+    """The frame's info, checked against its payload without decoding a pixel (cheap enough
+    for a Zenoh callback).
 
     ``max_pixels``: a frame declaring more (``width * height``), or whose payload is larger than
-    such a frame's RGB8 bytes, is a :class:`MessageError` before any pixel is decoded."""
+    such a frame's RGB8 bytes, is a :class:`MessageError`. A JPEG's own header must declare the
+    size the info does: a few bytes can claim a 65535x65535 image, and Pillow refuses only the
+    largest of those."""
     info = decode_json(FrameInfo, attachment)
     if max_pixels is not None:
         if info.width * info.height > max_pixels:
@@ -178,25 +194,41 @@ def decode_frame(
         if len(payload) > max_pixels * 3:
             raise MessageError(f"frame payload of {len(payload)} bytes is over the limit")
     if info.encoding == "jpeg":
-        import io
-
-        from PIL import Image, UnidentifiedImageError
-
-        try:
-            with Image.open(io.BytesIO(payload), formats=["JPEG"]) as jpeg:
-                # The header's size is checked before decoding: a few bytes can claim a
-                # 65535x65535 image, and Pillow refuses only the largest of those.
-                if jpeg.size != (info.width, info.height):
-                    raise MessageError(
-                        f"JPEG is {jpeg.size[0]}x{jpeg.size[1]}, info says "
-                        f"{info.width}x{info.height}"
-                    )
-                image = np.asarray(jpeg.convert("RGB"), dtype=np.uint8)
-        except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as error:
-            raise MessageError(f"bad JPEG frame: {error}") from None
-        return image, info
+        with _open_jpeg(payload) as jpeg:
+            if jpeg.size != (info.width, info.height):
+                raise MessageError(
+                    f"JPEG is {jpeg.size[0]}x{jpeg.size[1]}, info says {info.width}x{info.height}"
+                )
+        return info
     expected = info.width * info.height * 3
     if len(payload) != expected:
         raise MessageError(f"rgb8 frame has {len(payload)} bytes, expected {expected}")
-    image = np.frombuffer(payload, dtype=np.uint8).reshape(info.height, info.width, 3)
-    return image, info
+    return info
+
+
+def decode_pixels(payload: bytes, info: FrameInfo) -> NDArray[np.uint8]:
+    """The (H, W, 3) uint8 image of a frame that passed :func:`check_frame` with ``info``."""
+    if info.encoding == "jpeg":
+        with _open_jpeg(payload) as jpeg:
+            try:
+                image = np.asarray(jpeg.convert("RGB"), dtype=np.uint8)
+            except OSError as error:
+                raise MessageError(f"bad JPEG frame: {error}") from None
+        if image.shape[:2] != (info.height, info.width):
+            raise MessageError(f"JPEG decoded to {image.shape[1]}x{image.shape[0]}")
+        return image
+    return np.frombuffer(payload, dtype=np.uint8).reshape(info.height, info.width, 3)
+
+
+@contextmanager
+def _open_jpeg(payload: bytes) -> Iterator[Image.Image]:
+    """The JPEG opened (its header read, no pixel decoded); MessageError when it is none."""
+    try:
+        with warnings.catch_warnings():
+            # The caller's own size checks replace Pillow's decompression-bomb warning.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            jpeg = Image.open(io.BytesIO(payload), formats=["JPEG"])
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as error:
+        raise MessageError(f"bad JPEG frame: {error}") from None
+    with jpeg:
+        yield jpeg

@@ -5,7 +5,8 @@ Loop (one thread; Zenoh callbacks only fill the frame slot):
 1. take the latest frame (a frame arriving while the controller runs replaces the waiting one;
    replaced frames are counted as dropped; malformed ones are counted and dropped);
 2. the controller picks an action; publish ``cmd`` with that frame's ``frame_id``;
-3. on *stay*: fetch ``camera/hires`` (falling back to the frame itself), ``POST /v1/identify``
+3. on *stay*: fetch ``camera/hires`` (falling back to the frame itself), send it as a JPEG
+   fitted to the limits the service advertises in ``/readyz`` to ``POST /v1/identify``
    through the typed client behind a circuit breaker, publish ``recognition``.
    While the service is down the edge keeps commanding (a *stay* is then a hover without
    recognition), reports the outage in the events and retries when the breaker half-opens;
@@ -35,10 +36,17 @@ from pydantic_settings import SettingsConfigDict
 from activeface import protocol
 from activeface.actions import Action
 from activeface.client.controllers import Controller
-from activeface.client.http import RecognitionClient, ServiceError, ServiceUnavailable
+from activeface.client.http import (
+    RecognitionClient,
+    ServiceError,
+    ServiceUnavailable,
+    fitted_jpeg,
+)
 from activeface.client.settings import ApiKeySettings
 from activeface.client.telemetry import TelemetryPoster
+from activeface.machine import peak_rss_mb
 from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
+from activeface.server.schemas import UploadLimits
 from activeface.zenoh_session import ZenohSettings
 
 if TYPE_CHECKING:
@@ -88,6 +96,11 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
 class FrameSlot:
     """Latest-frame mailbox between the Zenoh callback and the edge loop.
 
+    The callback only checks a frame (its info, and its size against ``max_pixels``, from the
+    attachment and the JPEG header: :func:`activeface.protocol.check_frame`) and keeps its
+    bytes; pixels are decoded in :meth:`take`, on the edge loop, so that a large frame never
+    holds up Zenoh's delivery thread and a frame replaced while waiting is never decoded.
+
     A frame whose id was already taken in the drone's current run (``run_id``) is a repeat: a
     lockstep drone re-sends a frame nobody answered, or a link duplicated it. Repeats are
     counted and never reach the controller; ``on_repeat(frame_id)`` lets the edge answer one
@@ -103,7 +116,7 @@ class FrameSlot:
         self._count = count  # outcome in {"received", "dropped", "malformed", "repeated"}
         self._on_repeat = on_repeat
         self._condition = threading.Condition()
-        self._frame: tuple[NDArray[np.uint8], FrameInfo, float] | None = None
+        self._frame: tuple[bytes, FrameInfo, float] | None = None  # payload, info, arrival
         self._taken: tuple[int, int] | None = None  # (run_id, frame_id) last handed out
         self.received = 0
         self.dropped = 0
@@ -117,15 +130,18 @@ class FrameSlot:
             return False  # a drone without run ids restarted
         return info.frame_id <= self._taken[1]
 
+    def _malformed(self, error: MessageError) -> None:
+        with self._condition:
+            self.malformed += 1
+        self._count("malformed")
+        log.warning("dropped a malformed frame (%d so far): %s", self.malformed, error)
+
     def put_sample(self, payload: bytes, attachment: bytes | None) -> None:
         arrived = time.perf_counter()
         try:
-            image, info = protocol.decode_frame(payload, attachment, self.max_pixels)
+            info = protocol.check_frame(payload, attachment, self.max_pixels)
         except MessageError as error:
-            with self._condition:
-                self.malformed += 1
-            self._count("malformed")
-            log.warning("dropped a malformed frame (%d so far): %s", self.malformed, error)
+            self._malformed(error)
             return
         with self._condition:
             repeat = self._is_repeat(info)
@@ -144,7 +160,7 @@ class FrameSlot:
                 if waiting is not None:
                     self.dropped += 1
                     self._count("dropped")
-                self._frame = (image, info, arrived)
+                self._frame = (payload, info, arrived)
                 self._condition.notify()
         self._count("received")
 
@@ -154,14 +170,26 @@ class FrameSlot:
             self._condition.notify_all()
 
     def take(self, timeout_s: float) -> tuple[NDArray[np.uint8], FrameInfo, float] | None:
-        """The waiting frame (image, info, arrival perf_counter), or None after ``timeout_s``."""
-        with self._condition:
-            if self._frame is None:
-                self._condition.wait(timeout_s)
-            frame, self._frame = self._frame, None
-            if frame is not None:
-                self._taken = (frame[1].run_id, frame[1].frame_id)
-            return frame
+        """The waiting frame (image, info, arrival perf_counter), or None after ``timeout_s``
+        (or when woken). A frame whose pixels do not decode is counted malformed and skipped."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._condition:
+                if self._frame is None:
+                    self._condition.wait(max(0.0, deadline - time.monotonic()))
+                frame, self._frame = self._frame, None
+                if frame is None:
+                    return None
+                payload, info, arrived = frame
+                # Taken now, so that a copy arriving while it decodes is a repeat.
+                taken_before, self._taken = self._taken, (info.run_id, info.frame_id)
+            try:
+                return protocol.decode_pixels(payload, info), info, arrived
+            except MessageError as error:
+                with self._condition:
+                    if self._taken == (info.run_id, info.frame_id):
+                        self._taken = taken_before
+                self._malformed(error)
 
 
 class CircuitBreaker:
@@ -213,6 +241,8 @@ class MissionSummary:
     frame_to_cmd_ms_p99: float | None = None
     controller_ms_mean: float | None = None
     recognition_ms_p50: float | None = None
+    peak_rss_mb: float = 0.0
+    """The edge process's peak resident memory so far (MiB)."""
 
 
 class _Metrics:
@@ -269,6 +299,7 @@ class EdgeNode:
         self._cmd: zenoh.Publisher | None = None
         self._last_command: tuple[int, int, bytes] | None = None  # run_id, frame_id, payload
         self.breaker = CircuitBreaker(settings.breaker_failures, settings.breaker_reset_s)
+        self._limits: UploadLimits | None = None
         self._stopping = threading.Event()
         self.summaries: list[MissionSummary] = []
 
@@ -369,6 +400,7 @@ class EdgeNode:
         summary.frames_malformed = self.slot.malformed - malformed0
         summary.frames_repeated = self.slot.repeated - repeated0
         summary.wall_s = round(time.perf_counter() - started, 3)
+        summary.peak_rss_mb = round(peak_rss_mb(), 1)
         if latencies:
             summary.frame_to_cmd_ms_p50 = round(float(np.percentile(latencies, 50)), 3)
             summary.frame_to_cmd_ms_p99 = round(float(np.percentile(latencies, 99)), 3)
@@ -412,10 +444,16 @@ class EdgeNode:
         image = self._hires(session, frame)
         summary.recognizer_calls += 1
         try:
-            response = self.client.identify(image)
-        except (ServiceUnavailable, ServiceError) as error:
-            if isinstance(error, ServiceError) and _refused(error.status):
+            if self._limits is None:  # the service's own, so that a 4K frame is never a 413
+                self._limits = self.client.ready().limits
+            response = self.client.identify(fitted_jpeg(image, self._limits))
+        except (ServiceUnavailable, ServiceError, ValueError) as error:
+            refused = isinstance(error, ValueError) or (
+                isinstance(error, ServiceError) and _refused(error.status)
+            )
+            if refused:
                 summary.request_errors += 1
+                self._limits = None  # a refused request may mean the limits changed: ask again
                 log.warning("the service refused a recognition request: %s", error)
             else:
                 was_open = self.breaker.open

@@ -9,6 +9,7 @@ applied twice.
 from __future__ import annotations
 
 import io
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from activeface.server.imaging import size_within
 from activeface.server.schemas import (
     DetectResponse,
     ErrorResponse,
@@ -26,9 +28,14 @@ from activeface.server.schemas import (
     Identity,
     ReadyResponse,
     TelemetryBatch,
+    UploadLimits,
 )
 
 _RETRY_STATUSES = {429, 502, 503, 504}
+
+#: JPEG quality of images sent to fit the service's limits: a 1024x768 photo is ~120 KB at 90
+#: (~750 KB as PNG); distances to the enrolled face moved by at most 0.04 (docs/edge.md).
+JPEG_QUALITY = 90
 
 ImageInput = bytes | Path | NDArray[np.uint8]
 """Encoded JPEG/PNG/WebP bytes, a path to such a file, or an RGB uint8 array (H, W, 3)."""
@@ -63,6 +70,29 @@ def encode_image(image: ImageInput) -> tuple[bytes, str]:
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
         return data, "image/webp"
     return data, "image/jpeg"
+
+
+def fitted_jpeg(
+    image: NDArray[np.uint8], limits: UploadLimits, quality: int = JPEG_QUALITY
+) -> bytes:
+    """``image`` (H, W, 3) as a JPEG the service accepts: scaled down to its pixel limit, and
+    further by 0.8 per try until it fits the body limit too (aspect kept, antialiased).
+
+    Raises ValueError when no size of at least 64 px a side fits (a body limit of a few KB)."""
+    picture = Image.fromarray(np.ascontiguousarray(image))
+    size = size_within(picture.width, picture.height, limits.max_pixels)
+    while min(size) >= 64 or size == picture.size:
+        scaled = (
+            picture
+            if size == picture.size
+            else picture.resize(size, Image.Resampling.BILINEAR, reducing_gap=2.0)
+        )
+        buffer = io.BytesIO()
+        scaled.save(buffer, format="JPEG", quality=quality)
+        if buffer.tell() <= limits.max_body_bytes:
+            return buffer.getvalue()
+        size = (math.floor(size[0] * 0.8), math.floor(size[1] * 0.8))
+    raise ValueError(f"no JPEG of this image fits the service's {limits.max_body_bytes} bytes")
 
 
 def _raise_for_error(response: httpx.Response) -> None:

@@ -10,7 +10,7 @@ import logging
 import threading
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, FastAPI, File, Form, Request, Response, Security, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -20,12 +20,15 @@ from fastapi.security import APIKeyHeader
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from activeface import __version__
 from activeface.server import schemas
+from activeface.server.admission import PixelAdmission
 from activeface.server.dashboard import TelemetryHub, dashboard_router
 from activeface.server.errors import ApiError, NotReady, UndecodableImage
-from activeface.server.gallery import Gallery
+from activeface.server.gallery import Gallery, validate_name
+from activeface.server.heap import LARGE_REQUEST_PIXELS, release_free_memory
 from activeface.server.imaging import SUPPORTED_TYPES, check_declared_type
 from activeface.server.metrics import ServerMetrics
 from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
@@ -35,6 +38,8 @@ from activeface.server.service import RecognitionService, UploadedImage, to_iden
 from activeface.server.settings import ServerSettings
 
 logger = logging.getLogger(__name__)
+
+Result = TypeVar("Result")
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     status: {"model": schemas.ErrorResponse, "description": description}
@@ -70,12 +75,35 @@ _IMAGE_BODY: dict[str, Any] = {
 
 
 def _error_response(
-    status: int, code: str, message: str, details: list[dict[str, str | int | None]] | None = None
+    status: int,
+    code: str,
+    message: str,
+    details: list[dict[str, str | int | None]] | None = None,
+    headers: dict[str, str] | None = None,
 ) -> JSONResponse:
     body = schemas.ErrorResponse(
         error=schemas.ErrorDetail(code=code, message=message, details=details)
     )
-    return JSONResponse(status_code=status, content=body.model_dump(mode="json", exclude_none=True))
+    return JSONResponse(
+        status_code=status,
+        content=body.model_dump(mode="json", exclude_none=True),
+        headers=headers,
+    )
+
+
+def _api_error_response(error: ApiError) -> JSONResponse:
+    return _error_response(
+        error.status_code, error.code, error.message, error.details, error.headers
+    )
+
+
+#: nginx's status for a request whose client closed the connection first; recorded in the
+#: request metrics (never sent: nobody is there to read it), so an abort is no 5xx.
+CLIENT_CLOSED_REQUEST = 499
+
+
+def _client_left() -> Response:
+    return Response(status_code=CLIENT_CLOSED_REQUEST)
 
 
 _HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}
@@ -88,14 +116,19 @@ _KEY_HEADER = APIKeyHeader(name="X-API-Key", auto_error=False, description="The 
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_: Request, error: ApiError) -> JSONResponse:
-        return _error_response(error.status_code, error.code, error.message, error.details)
+        return _api_error_response(error)
+
+    @app.exception_handler(ClientDisconnect)
+    async def client_disconnect(_: Request, error: ClientDisconnect) -> Response:
+        return _client_left()
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_: Request, error: StarletteHTTPException) -> JSONResponse:
+    async def http_error(_: Request, error: StarletteHTTPException) -> Response:
         # FastAPI wraps failures while reading a form (e.g. our body limit) in a 400.
         if isinstance(error.__cause__, ApiError):
-            cause = error.__cause__
-            return _error_response(cause.status_code, cause.code, cause.message, cause.details)
+            return _api_error_response(error.__cause__)
+        if isinstance(error.__cause__, ClientDisconnect):
+            return _client_left()
         code = _HTTP_CODES.get(error.status_code, f"http_{error.status_code}")
         return _error_response(error.status_code, code, str(error.detail))
 
@@ -153,7 +186,8 @@ def create_app(
         try:
             factory = backend_factory or (lambda: create_backend(settings))
             loaded = factory()
-            holder["service"] = RecognitionService(settings, Recognizer(loaded), gallery, metrics)
+            recognizer = Recognizer(loaded, settings.detect_max_pixels)
+            holder["service"] = RecognitionService(settings, recognizer, gallery, metrics)
             logger.info("models loaded: backend=%s detector=%s", loaded.name, loaded.detector)
         except BaseException as error:  # reported by /readyz, never silently lost
             logger.exception("loading the recognizer failed")
@@ -173,7 +207,11 @@ def create_app(
         lifespan=lifespan,
     )
     _install_error_handlers(app)
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+    )
     if settings.cors_origins:
         # Only the configured origins; a page there may write with the key like any client.
         app.add_middleware(
@@ -183,6 +221,22 @@ def create_app(
             allow_headers=["X-API-Key", "Content-Type"],
         )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.state.metrics = metrics  # the HTTP protocol counts the connections it refuses there
+
+    admission = PixelAdmission(
+        settings.max_inflight_pixels, settings.max_queued_images, settings.queue_timeout_s
+    )
+
+    async def admitted(pixels: int, work: Callable[..., Result], *args: Any) -> Result:
+        """``work(*args)`` in the thread pool once ``pixels`` fit the admission budget."""
+        async with admission.admitted(pixels):
+            try:
+                return await run_in_threadpool(work, *args)
+            finally:
+                if pixels > LARGE_REQUEST_PIXELS:
+                    await run_in_threadpool(release_free_memory)
+
+    metrics.images_waiting.set_function(lambda: admission.waiting)
 
     def service() -> RecognitionService:
         if "service" not in holder:
@@ -212,6 +266,11 @@ def create_app(
             detector=svc.recognizer.backend.detector,
             backend=svc.recognizer.backend.name,
             identities=svc.gallery.count(),
+            limits=schemas.UploadLimits(
+                max_body_bytes=settings.max_body_bytes,
+                max_pixels=settings.max_pixels,
+                detect_max_pixels=settings.detect_max_pixels,
+            ),
         )
 
     @app.get("/metrics", response_class=Response, tags=["ops"])
@@ -228,7 +287,8 @@ def create_app(
     async def identify(request: Request) -> schemas.IdentifyResponse:
         svc = service()
         data = await _read_image_body(request)
-        result = await run_in_threadpool(svc.identify, data)
+        pixels = await run_in_threadpool(svc.detection_pixels, data)
+        result = await admitted(pixels, svc.identify, data)
         telemetry.add_server_stages(result.timing_ms.model_dump())
         return result
 
@@ -242,7 +302,8 @@ def create_app(
     async def detect(request: Request) -> schemas.DetectResponse:
         svc = service()
         data = await _read_image_body(request)
-        return await run_in_threadpool(svc.detect, data)
+        pixels = await run_in_threadpool(svc.detection_pixels, data)
+        return await admitted(pixels, svc.detect, data)
 
     @app.post(
         "/v1/identities",
@@ -265,7 +326,9 @@ def create_app(
     ) -> schemas.Identity:
         svc = service()
         uploads = await _read_uploads(images)
-        return await run_in_threadpool(svc.enroll, name, uploads)
+        validate_name(name)  # 422 before any waiting or model work
+        pixels = await run_in_threadpool(svc.enrollment_pixels, uploads)
+        return await admitted(pixels, svc.enroll, name, uploads)
 
     # Plain def: FastAPI runs these in its thread pool, so that waiting for the gallery lock
     # (held while an enrolment commits and fsyncs) never blocks the event loop.
@@ -295,7 +358,9 @@ def create_app(
     ) -> schemas.Identity:
         svc = service()
         uploads = await _read_uploads(images)
-        return await run_in_threadpool(svc.add_images, identity_id, uploads)
+        await run_in_threadpool(gallery.get, identity_id)  # 404 before any waiting
+        pixels = await run_in_threadpool(svc.enrollment_pixels, uploads)
+        return await admitted(pixels, svc.add_images, identity_id, uploads)
 
     @app.delete(
         "/v1/identities/{identity_id}",

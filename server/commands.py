@@ -91,6 +91,19 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     _add_model_flags(load)
     load.set_defaults(run=run_bench_load)
 
+    memory = bench_subparsers.add_parser(
+        "memory", help="server RSS under 12 MP JPEG uploads, one at a time then all at once"
+    )
+    memory.add_argument("--json", action="store_true", help="print one JSON object")
+    memory.add_argument("--sequential", type=int, default=5, help="requests one at a time")
+    memory.add_argument("--concurrent", type=int, default=8, help="requests sent at once")
+    memory.add_argument(
+        "--settle-s", dest="settle_s", type=float, default=10.0,
+        help="wait after the burst before RSS is read again",
+    )  # fmt: skip
+    _add_model_flags(memory)
+    memory.set_defaults(run=run_bench_memory)
+
     recognizer = bench_subparsers.add_parser(
         "recognizer", help="ONNX vs dlib-bin: embedding and MMOD detection speed and parity"
     )
@@ -133,13 +146,24 @@ def run_server(args: argparse.Namespace) -> int:
         import uvicorn
 
         from activeface.server.app import create_app
+        from activeface.server.heap import tune_allocator
+        from activeface.server.http_protocol import guarded_protocol
 
+        tune_allocator()
         app = create_app(settings)
-        uvicorn.run(
+        refused = app.state.metrics.connections_refused
+        protocol = guarded_protocol(
+            settings.max_header_bytes,
+            settings.header_timeout_s,
+            lambda reason: refused.labels(reason).inc(),
+        )
+        config = uvicorn.Config(
             app, host=settings.host, port=settings.port, log_level=settings.log_level,
+            http=protocol, h11_max_incomplete_event_size=settings.max_header_bytes,
             timeout_graceful_shutdown=settings.shutdown_timeout_s,
             timeout_keep_alive=settings.keep_alive_timeout_s,
         )  # fmt: skip
+        uvicorn.Server(config).run()
     finally:
         lock.release()
     return 0
@@ -211,6 +235,21 @@ _SERVER_FLAGS = {
     "onnx_providers": "--onnx-provider",
     "cache_dir": "--cache-dir",
 }
+
+
+def run_bench_memory(args: argparse.Namespace) -> int:
+    from activeface.reporting import print_report
+    from activeface.server.bench_memory import MemoryBenchOptions, run_memory_benchmark
+
+    options = MemoryBenchOptions(
+        sequential=args.sequential,
+        concurrent=args.concurrent,
+        settle_s=args.settle_s,
+        server_args=_server_args(args),
+    )
+    report = run_memory_benchmark(options)
+    print_report(report, as_json=args.json)
+    return 0 if report["all_answered"] else 1
 
 
 def run_bench_recognizer(args: argparse.Namespace) -> int:

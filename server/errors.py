@@ -16,6 +16,11 @@ class ApiError(Exception):
         self.message = message
         self.details = details
 
+    @property
+    def headers(self) -> dict[str, str]:
+        """Extra response headers (e.g. ``Retry-After``)."""
+        return {}
+
 
 class PayloadTooLarge(ApiError):
     status_code = 413
@@ -70,3 +75,27 @@ class DuplicateName(ApiError):
 class NotReady(ApiError):
     status_code = 503
     code = "not_ready"
+
+
+class RequestTimeout(ApiError):
+    status_code = 408
+    code = "request_timeout"
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Connection": "close"}  # the rest of the body may still be on its way
+
+
+class Overloaded(ApiError):
+    """Too many images wait for processing: come back after ``retry_after_s``."""
+
+    status_code = 503
+    code = "overloaded"
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import io
+import math
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +54,15 @@ def check_declared_type(content_type: str | None) -> None:
         )
 
 
+def probe_image(data: bytes, max_pixels: int) -> tuple[int, int]:
+    """(width, height) of an image from its header, before any pixel is decoded.
+
+    Raises the errors of :func:`decode_image` that its header shows.
+    """
+    with _opened(data, max_pixels) as opened:
+        return opened.size
+
+
 def decode_image(data: bytes, max_pixels: int) -> RgbImage:
     """Decode JPEG/PNG/WebP bytes into an RGB uint8 array, applying EXIF orientation.
 
@@ -59,6 +71,18 @@ def decode_image(data: bytes, max_pixels: int) -> RgbImage:
         ImageTooLarge: more than ``max_pixels`` pixels (checked before pixels are decoded).
         UndecodableImage: empty, truncated or corrupt data, or zero-sized images.
     """
+    with _opened(data, max_pixels) as opened:
+        try:
+            opened.load()
+            rgb = _to_rgb(_upright(opened))
+        except (OSError, ValueError, SyntaxError) as error:
+            raise UndecodableImage(f"the image could not be decoded: {error}") from None
+    return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+
+
+@contextmanager
+def _opened(data: bytes, max_pixels: int) -> Iterator[Image.Image]:
+    """The image opened (its header read, its size checked), closed again on exit."""
     if not data:
         raise UndecodableImage("the image is empty")
     mime = sniff_type(data)
@@ -71,16 +95,6 @@ def decode_image(data: bytes, max_pixels: int) -> RgbImage:
             # Our own pixel limit below replaces Pillow's decompression-bomb warning.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             opened = Image.open(io.BytesIO(data), formats=[SUPPORTED_TYPES[mime]])
-            width, height = opened.size
-            if width * height > max_pixels:
-                raise ImageTooLarge(
-                    f"the image has {width}x{height} = {width * height} pixels; "
-                    f"the limit is {max_pixels}"
-                )
-            if width == 0 or height == 0:
-                raise UndecodableImage(f"the image has no pixels ({width}x{height})")
-            opened.load()
-            rgb = _to_rgb(_upright(opened))
     except Image.DecompressionBombError:
         # Pillow refuses far larger images at open; its message names its own limit, not ours.
         raise ImageTooLarge(f"the image has more pixels than the limit of {max_pixels}") from None
@@ -89,7 +103,36 @@ def decode_image(data: bytes, max_pixels: int) -> RgbImage:
         raise UndecodableImage(f"the data is not a valid {mime} image") from None
     except (OSError, ValueError, SyntaxError) as error:
         raise UndecodableImage(f"the image could not be decoded: {error}") from None
-    return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+    with opened:
+        width, height = opened.size
+        if width * height > max_pixels:
+            raise ImageTooLarge(
+                f"the image has {width}x{height} = {width * height} pixels; "
+                f"the limit is {max_pixels}"
+            )
+        if width == 0 or height == 0:
+            raise UndecodableImage(f"the image has no pixels ({width}x{height})")
+        yield opened
+
+
+def size_within(width: int, height: int, max_pixels: int) -> tuple[int, int]:
+    """``width`` x ``height`` scaled down, aspect kept, to at most ``max_pixels`` pixels
+    (unchanged when it already fits)."""
+    if width * height <= max_pixels:
+        return width, height
+    scale = math.sqrt(max_pixels / (width * height))
+    return max(1, math.floor(width * scale)), max(1, math.floor(height * scale))
+
+
+def detection_copy(image: RgbImage, max_pixels: int) -> RgbImage:
+    """``image`` itself when it has at most ``max_pixels`` pixels; else an antialiased
+    (bilinear) copy of :func:`size_within`."""
+    height, width = image.shape[:2]
+    size = size_within(width, height, max_pixels)
+    if size == (width, height):
+        return image
+    small = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR, reducing_gap=2.0)
+    return np.ascontiguousarray(np.asarray(small, dtype=np.uint8))
 
 
 # EXIF orientation (tag 0x0112) -> the transposition that shows the image upright.

@@ -34,6 +34,18 @@ class ServerMetrics:
             buckets=STAGE_BUCKETS_S,
             registry=self.registry,
         )
+        self.connections_refused = Counter(
+            "activeface_http_connections_refused",
+            "Connections answered and closed before routing (headers_too_large, "
+            "header_timeout, bad_request).",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.images_waiting = Gauge(
+            "activeface_images_waiting",
+            "Requests waiting for the pixel budget to decode and detect.",
+            registry=self.registry,
+        )
         self.gallery_identities = Gauge(
             "activeface_gallery_identities", "Enrolled identities.", registry=self.registry
         )

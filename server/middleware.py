@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 
@@ -10,7 +11,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from activeface.server.errors import PayloadTooLarge
+from activeface.server.errors import PayloadTooLarge, RequestTimeout
 from activeface.server.metrics import ServerMetrics
 
 
@@ -19,15 +20,17 @@ def _error_body(code: str, message: str) -> bytes:
 
 
 class BodyLimitMiddleware:
-    """Refuse request bodies over ``max_body_bytes`` with 413, by Content-Length or while reading.
+    """Refuse request bodies over ``max_body_bytes`` with 413, by Content-Length or while reading,
+    and bodies not received in full within ``body_timeout_s`` of the first read with 408.
 
-    A body that grows past the limit while streaming raises PayloadTooLarge inside the app, which
-    the app's error handlers render as 413.
+    A body that grows past the limit or runs out of time while streaming raises
+    PayloadTooLarge / RequestTimeout inside the app, which the app's error handlers render.
     """
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, body_timeout_s: float) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -38,14 +41,27 @@ class BodyLimitMiddleware:
             await self._refuse(send)
             return
         received = 0
+        deadline: float | None = None
+        body_done = False
 
         async def limited_receive() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, deadline, body_done
+            if body_done:
+                return await receive()  # only http.disconnect is left: wait for it as long
+            loop = asyncio.get_running_loop()
+            if deadline is None:
+                deadline = loop.time() + self.body_timeout_s
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                raise RequestTimeout(
+                    f"the request body did not arrive within {self.body_timeout_s:g} s"
+                ) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
                     raise PayloadTooLarge(self._message())
+                body_done = not message.get("more_body", False)
             return message
 
         await self.app(scope, limited_receive, send)

@@ -29,6 +29,7 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 from PIL import Image
 
+from activeface.server.heap import LARGE_REQUEST_PIXELS
 from activeface.server.mmod_pyramid import (
     Rect,
     clamp_level_range,
@@ -438,6 +439,21 @@ def scores_to_detections(
 # ----------------------------------------------------------------------------------------
 
 
+_SHRINK_ARENA = ort.RunOptions()
+_SHRINK_ARENA.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+
+
+def _run_scores(session: ort.InferenceSession, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """The merged pyramid + detector graph on a uint8 [H,W,3] image -> [n_windows,H',W']."""
+    # ONNX Runtime's arena otherwise keeps each cached session's peak (~0.4 GB per million
+    # pixels) for good.
+    large = rgb.shape[0] * rgb.shape[1] > LARGE_REQUEST_PIXELS
+    out = session.run(
+        ["scores"], {"rgb": np.ascontiguousarray(rgb)}, _SHRINK_ARENA if large else None
+    )[0][0]
+    return np.asarray(out, dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class _MergedPyramid:
     """Pyramid + detector session for one image size and level range."""
@@ -571,8 +587,7 @@ class MmodDetector:
             if not merged.rects:
                 return []
             rects, levels = merged.rects, merged.levels
-            out = merged.session.run(["scores"], {"rgb": np.ascontiguousarray(img)})[0][0]
-            s = np.asarray(out, dtype=np.float32)
+            s = _run_scores(merged.session, img)
         return scores_to_detections(s, rects, levels, self.meta, self.adjust_threshold)
 
     def _pruned_detections(
@@ -591,9 +606,8 @@ class MmodDetector:
         merged = self._merged(rows, cols, 0, len(kept) - 1)
         if not merged.rects:
             return []
-        out = merged.session.run(["scores"], {"rgb": np.ascontiguousarray(small)})[0][0]
         found = scores_to_detections(
-            np.asarray(out, dtype=np.float32),
+            _run_scores(merged.session, small),
             merged.rects,
             merged.levels,
             self.meta,

@@ -7,6 +7,7 @@ networks. Images are RGB uint8 arrays of shape (height, width, 3).
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -20,7 +21,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.server import model_files
-from activeface.server.imaging import RgbImage
+from activeface.server.imaging import RgbImage, detection_copy
 from activeface.server.mmod_pyramid import levels_below_face_size
 from activeface.server.settings import DetectorName, ServerSettings
 
@@ -313,6 +314,17 @@ class PipelineResult:
     embed_ms: float
 
 
+def _scaled(detection: Detection, scale: float) -> Detection:
+    """A detection on a downscaled copy, in the original image's pixels."""
+    return Detection(
+        math.floor(detection.x1 * scale),
+        math.floor(detection.y1 * scale),
+        math.ceil(detection.x2 * scale),
+        math.ceil(detection.y2 * scale),
+        detection.score,
+    )
+
+
 def clip_detection(detection: Detection, width: int, height: int) -> Detection:
     """The detection with its box clipped to the image (detectors may reach past the border)."""
     return Detection(
@@ -331,17 +343,27 @@ class Recognizer:
     (measured: serialising whole runs lowers throughput on 2 cores, see docs/benchmarks.md).
     """
 
-    def __init__(self, backend: FaceBackend) -> None:
+    def __init__(self, backend: FaceBackend, detect_max_pixels: int | None = None) -> None:
         self.backend = backend
+        self.detect_max_pixels = detect_max_pixels
 
     def run(self, image: RgbImage, *, embed: bool = True, min_face_px: int = 0) -> PipelineResult:
         """Detect, align and embed the faces of ``image``; ``min_face_px``: the backend's speed
-        hint (see :meth:`FaceBackend.detect`)."""
+        hint (see :meth:`FaceBackend.detect`).
+
+        Detection runs on a copy of at most ``detect_max_pixels`` pixels (its memory and time
+        grow with the pixels); landmarks and chips come from the original pixels."""
         height, width = image.shape[:2]
         start = time.perf_counter()
-        detections = sorted(
-            self.backend.detect(image, min_face_px), key=lambda d: d.area_px, reverse=True
-        )
+        working = image
+        if self.detect_max_pixels is not None:
+            working = detection_copy(image, self.detect_max_pixels)
+        scale = width / working.shape[1]  # original px per working px (>= 1)
+        found = self.backend.detect(working, math.floor(min_face_px / scale))
+        if working is not image:
+            found = [_scaled(d, scale) for d in found]
+            del working
+        detections = sorted(found, key=lambda d: d.area_px, reverse=True)
         landmarks = [self.backend.landmarks(image, d) for d in detections]
         detect_done = time.perf_counter()
         embeddings: list[NDArray[np.float32] | None] = [None] * len(detections)

@@ -102,12 +102,24 @@ class HealthResponse(BaseModel):
     status: str
 
 
+class UploadLimits(BaseModel):
+    """What one uploaded image may be; clients scale and encode their images to fit."""
+
+    max_body_bytes: int = Field(description="Request body limit (413 above it).")
+    max_pixels: int = Field(description="Pixels of one image (413 above it).")
+    detect_max_pixels: int = Field(
+        description="Detection sees at most this many pixels: sending more costs bandwidth "
+        "and finds no smaller faces than a copy scaled to it."
+    )
+
+
 class ReadyResponse(BaseModel):
     status: str
     model: str
     detector: str
     backend: str
     identities: int
+    limits: UploadLimits
 
 
 _DRONE_ID = r"^[A-Za-z0-9_.-]{1,64}$"

@@ -11,7 +11,7 @@ from activeface.recognition import confidence
 from activeface.server import schemas
 from activeface.server.errors import ApiError, EnrollmentRejected
 from activeface.server.gallery import Gallery, IdentityRecord, validate_name
-from activeface.server.imaging import decode_image
+from activeface.server.imaging import decode_image, probe_image, size_within
 from activeface.server.metrics import ServerMetrics
 from activeface.server.recognizer import FaceObservation, Recognizer
 from activeface.server.settings import ServerSettings
@@ -65,6 +65,25 @@ class RecognitionService:
     def refresh_gallery_metrics(self) -> None:
         self.metrics.gallery_identities.set(self.gallery.count())
         self.metrics.gallery_embeddings.set(self.gallery.embedding_count())
+
+    def detection_pixels(self, data: bytes) -> int:
+        """Pixels the detector will process for an image (its admission weight); refuses an
+        undecodable or too large image from its header, before any waiting or decoding."""
+        width, height = probe_image(data, self.settings.max_pixels)
+        small_width, small_height = size_within(width, height, self.settings.detect_max_pixels)
+        upsampled = 4 ** int(self.settings.upsample)  # each upsampling doubles both sides
+        return int(small_width * small_height * upsampled)
+
+    def enrollment_pixels(self, images: list[UploadedImage]) -> int:
+        """:meth:`detection_pixels` of every image, errors naming the image."""
+        total = 0
+        for index, upload in enumerate(images):
+            try:
+                total += self.detection_pixels(upload.data)
+            except ApiError as error:
+                error.message = f"image {index} ({upload.label}): {error.message}"
+                raise
+        return total
 
     def identify(self, data: bytes) -> schemas.IdentifyResponse:
         start = time.perf_counter()

@@ -82,6 +82,44 @@ class ServerSettings(BaseSettings):
     )
     max_body_bytes: int = Field(default=10 * 1024 * 1024, gt=0)
     max_pixels: int = Field(default=40_000_000, gt=0, description="Decompression-bomb guard.")
+    detect_max_pixels: int = Field(
+        default=1920 * 1080,
+        ge=64 * 64,
+        description="Detection runs on a copy scaled down to at most this many pixels (memory "
+        "and time grow with them); in a larger image the smallest face found is ~80 px times "
+        "sqrt(pixels / this). Landmarks and embeddings use the original pixels.",
+    )
+    max_inflight_pixels: int = Field(
+        default=2 * 1920 * 1080,
+        gt=0,
+        description="Detection pixels of the images processed at once; more images wait in a "
+        "queue (an image larger than this runs alone).",
+    )
+    max_queued_images: int = Field(
+        default=16, ge=0, description="Requests waiting to be processed; more get 503."
+    )
+    queue_timeout_s: float = Field(
+        default=30.0, gt=0, le=600, description="A request waiting longer gets 503."
+    )
+    max_header_bytes: int = Field(
+        default=64 * 1024,
+        ge=1024,
+        le=16 * 1024 * 1024,
+        description="Request line and headers larger than this get 431.",
+    )
+    header_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        le=600,
+        description="A connection that has not sent a request's headers within this (from its "
+        "first byte, or from opening) gets 408 and is closed.",
+    )
+    body_timeout_s: float = Field(
+        default=60.0,
+        gt=0,
+        le=3600,
+        description="A request body not received in full within this gets 408 and is closed.",
+    )
     shutdown_timeout_s: int = Field(
         default=10,
         gt=0,

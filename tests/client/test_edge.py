@@ -71,10 +71,22 @@ class _Drone:
     def last_event(self) -> RecognitionEvent:
         return self.events.get(timeout=30)
 
+    def serve_hires(self, session: zenoh.Session, image: np.ndarray) -> zenoh.Queryable[None]:
+        """Answer the edge's ``camera/hires`` queries with ``image`` (keep the handle alive)."""
+        payload, attachment = protocol.encode_frame(image, 0, 0)
+
+        def reply(query: zenoh.Query) -> None:
+            try:
+                query.reply(query.key_expr, payload, attachment=attachment)
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+
+        return session.declare_queryable(protocol.key(DRONE, protocol.CAMERA_HIRES), reply)
+
 
 @contextmanager
 def _running_edge(
-    server_url: str, breaker_reset_s: float = 0.3
+    server_url: str, breaker_reset_s: float = 0.3, hires: np.ndarray | None = None
 ) -> Iterator[tuple[EdgeNode, _Drone]]:
     """A static-controller edge loop in a thread against ``server_url``, and the test's drone
     peered with it; the loop is stopped (its summaries written) on exit."""
@@ -88,6 +100,7 @@ def _running_edge(
         node = EdgeNode(settings, StaticController(), client)
         with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
             drone = _Drone(drone_session)
+            queryable = None if hires is None else drone.serve_hires(drone_session, hires)
             with open_session(settings) as edge_session:
                 thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
                 thread.start()
@@ -96,6 +109,7 @@ def _running_edge(
                 finally:
                     node.stop()
                     thread.join(timeout=30)
+                    del queryable
 
 
 @pytest.fixture()
@@ -226,17 +240,30 @@ def test_frame_ids_of_a_new_drone_run_are_not_repeats() -> None:
 
 
 def test_a_request_the_service_refuses_is_not_an_outage(tmp_path: Path, api_key: str) -> None:
-    """A 413 (frame over the server's pixel limit) costs that recognition, not the breaker."""
-    with ServerProcess(
-        tmp_path / "server", port=free_port(),
-        env={"ACTIVEFACE_API_KEY": api_key, "ACTIVEFACE_MAX_PIXELS": "50000"},
-    ) as server, _running_edge(server.url, breaker_reset_s=30.0) as (node, drone):  # fmt: skip
-        for frame_id in (1, 2):
-            assert drone.send(_frame(), frame_id).frame_id == frame_id
-            event = drone.last_event()
-            assert event.error is not None and "413" in event.error
-        assert not node.breaker.open  # both were asked: the breaker stayed closed
-    assert node.summaries[0].request_errors == 2 and node.summaries[0].service_outages == 0
+    """The service restarts with a lower pixel limit than the edge read from it: the next
+    recognition is a 413, which costs that recognition, not the breaker; the edge reads the
+    limits again and the one after fits."""
+    port = free_port()
+    env = {"ACTIVEFACE_API_KEY": api_key}
+    args = ["--detector", "hog"]
+    first = ServerProcess(tmp_path / "server", port=port, extra_args=args, env=env).start()
+    try:
+        with _running_edge(first.url, breaker_reset_s=30.0) as (node, drone):
+            assert drone.send(_frame(), 1).frame_id == 1
+            assert drone.last_event().error is None  # limits read: 40 MP
+            first.stop()
+            lower = {**env, "ACTIVEFACE_MAX_PIXELS": "50000"}  # below the 400x300 frames
+            with ServerProcess(tmp_path / "server", port=port, extra_args=args, env=lower):
+                assert drone.send(_frame(), 2).frame_id == 2
+                refused = drone.last_event()
+                assert refused.error is not None and "413" in refused.error
+                assert not node.breaker.open
+                assert drone.send(_frame(), 3).frame_id == 3
+                assert drone.last_event().error is None  # sent scaled to 50,000 px
+    finally:
+        first.stop()
+    summary = node.summaries[0]
+    assert (summary.request_errors, summary.service_outages) == (1, 0)
 
 
 def test_a_frame_declaring_too_many_pixels_is_dropped_before_decoding(
@@ -257,3 +284,78 @@ def test_a_frame_declaring_too_many_pixels_is_dropped_before_decoding(
     drone.rgb.put(bytes(jpeg), attachment=info.to_json_bytes())
     assert drone.send(_frame(), frame_id=3).frame_id == 3
     assert node.slot.malformed == 1
+
+
+def test_a_4k_hires_frame_is_fitted_to_the_service_limits_and_recognised(
+    tmp_path: Path, api_key: str
+) -> None:
+    """A 3840x2160 hires frame (25 MB of RGB8, 8.3 MP) against a service accepting 4 MP and
+    10 MB: the edge scales and encodes it to fit, so it is recognised and nothing is refused."""
+    with ServerProcess(
+        tmp_path / "server", port=free_port(), extra_args=["--detector", "hog"],
+        env={"ACTIVEFACE_API_KEY": api_key, "ACTIVEFACE_MAX_PIXELS": "4000000"},
+    ) as server:  # fmt: skip
+        with RecognitionClient(server.url, api_key=api_key) as client:
+            client.enroll("grace", [to_array(load_photo("grace_hopper"))])
+        hires = to_array(framed(load_photo("grace_hopper"), 3840, 2160))
+        with _running_edge(server.url, breaker_reset_s=30.0, hires=hires) as (node, drone):
+            assert drone.send(_frame(), frame_id=1).frame_id == 1
+            event = drone.last_event()
+            assert event.error is None and event.identity == "grace", event
+            assert not node.breaker.open
+    summary = node.summaries[0]
+    assert (summary.request_errors, summary.service_outages) == (0, 0)
+
+
+def test_an_edge_process_drops_bombs_without_memory_or_latency_cost(tmp_path: Path) -> None:
+    """``activeface edge`` as users run it: a JPEG declaring 12000x12000 and a 50 MB frame are
+    dropped and counted before decoding; the process stays under 500 MB and the next frames are
+    commanded as fast as before (no server: recognitions just fail over to hovering)."""
+    import io
+    import json
+    import time
+
+    from PIL import Image
+
+    from activeface.process import ChildProcess
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    summary_path = tmp_path / "summary.jsonl"
+    edge = ChildProcess(
+        [
+            "edge", "--drone", DRONE, "--controller", "static", "--max-steps", "3",
+            "--missions", "1", "--server", f"http://127.0.0.1:{free_port()}",
+            "--summary", str(summary_path), "--zenoh-connect", endpoint,
+        ],
+        tmp_path / "edge.log",
+        # One failed recognition opens the breaker for the test: the loop is then idle when
+        # each frame arrives, and the latency is the frame's own.
+        env={"ACTIVEFACE_HTTP_RETRIES": "0", "ACTIVEFACE_BREAKER_FAILURES": "1",
+             "ACTIVEFACE_BREAKER_RESET_S": "600"},
+    )  # fmt: skip
+    buffer = io.BytesIO()
+    Image.new("RGB", (16, 16)).save(buffer, format="JPEG")
+    bomb = bytearray(buffer.getvalue())
+    sof = bomb.index(b"\xff\xc0")
+    bomb[sof + 5 : sof + 9] = (12000).to_bytes(2, "big") * 2  # the header claims 12000x12000
+    with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session, edge:
+        drone = _Drone(drone_session)
+        assert drone.send(_frame(), frame_id=1).frame_id == 1
+        time.sleep(0.5)  # its recognition fails (no server) and opens the breaker
+        # Blocking congestion control: Zenoh would drop a 50 MB sample rather than queue it.
+        bulk = drone_session.declare_publisher(
+            protocol.key(DRONE, protocol.CAMERA_RGB),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        declared = protocol.FrameInfo(frame_id=2, width=16, height=16, encoding="jpeg", stamp_ns=0)
+        bulk.put(bytes(bomb), attachment=declared.to_json_bytes())
+        huge = protocol.FrameInfo(frame_id=3, width=400, height=300, stamp_ns=0)
+        bulk.put(bytes(50 * 1024 * 1024), attachment=huge.to_json_bytes())
+        time.sleep(1.0)  # both delivered and dropped before the next frame
+        assert drone.send(_frame(), frame_id=4).frame_id == 4
+        assert drone.send(_frame(), frame_id=5).frame_id == 5
+        assert edge.wait(timeout_s=60) == 0
+    summary = json.loads(summary_path.read_text().splitlines()[0])
+    assert summary["frames_malformed"] == 2 and summary["steps"] == 3
+    assert summary["peak_rss_mb"] <= 500, summary
+    assert summary["frame_to_cmd_ms_p99"] <= 10, summary

@@ -141,3 +141,28 @@ def test_mmod_on_onnx_skips_levels_below_a_per_call_minimum() -> None:
     (pruned,) = detector.detect(image, min_face_px=120)
     box, pruned_box = Detection(*face[:4], 1.0), Detection(*pruned[:4], 1.0)
     assert _iou(box, pruned_box) > 0.6  # the same face, found at a neighbouring level
+
+
+def test_a_large_image_is_detected_on_a_bounded_copy_and_embedded_from_its_own_pixels(
+    hog: Recognizer,
+) -> None:
+    """A 2400x1800 image detected on a 640x480 copy: the box comes back in the image's own
+    pixels, the landmarks and embedding come from them (as from the full-size detection)."""
+    image = to_array(framed(load_photo("grace_hopper"), 2400, 1800))
+    full = hog.run(image).faces
+    bounded = Recognizer(hog.backend, detect_max_pixels=640 * 480).run(image).faces
+    assert len(full) == len(bounded) == 1
+    box_full, box_bounded = full[0].detection, bounded[0].detection
+    side = box_full.x2 - box_full.x1
+    for a, b in zip(
+        (box_full.x1, box_full.y1, box_full.x2, box_full.y2),
+        (box_bounded.x1, box_bounded.y1, box_bounded.x2, box_bounded.y2),
+        strict=True,
+    ):
+        assert abs(a - b) <= 0.15 * side  # detected at another scale: close, not equal
+    landmark_shift = np.abs(full[0].landmarks - bounded[0].landmarks).max()
+    assert landmark_shift <= 0.05 * side
+    assert bounded[0].embedding is not None and full[0].embedding is not None
+    # The same person by a wide margin (cut-off 0.6): the boxes differ a little, and so do the
+    # landmarks fitted in them.
+    assert float(np.linalg.norm(bounded[0].embedding - full[0].embedding)) < 0.15
