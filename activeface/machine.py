@@ -26,14 +26,22 @@ def _memory_gib() -> float | None:
 
 
 def peak_rss_mb() -> float:
-    """This process's peak resident memory so far, in MiB (0.0 where the OS does not say)."""
+    """This process's peak resident memory so far, in MiB (0.0 where the OS does not say).
+
+    Linux: ``VmHWM``, the peak of this program's own address space. ``getrusage``'s
+    ``ru_maxrss`` is not used there: it survives fork and exec, so a child started by a large
+    parent reports the parent's peak."""
+    status = Path("/proc/self/status")
+    if status.is_file():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
     try:
         import resource
     except ImportError:  # Windows
         return 0.0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # Linux reports KiB, macOS bytes.
-    return peak / 1024 / 1024 if platform.system() == "Darwin" else peak / 1024
+    return peak / 1024 / 1024 if platform.system() == "Darwin" else peak / 1024  # bytes / KiB
 
 
 def describe_machine() -> str:

@@ -191,8 +191,7 @@ def check_frame(
             raise MessageError(
                 f"frame of {info.width}x{info.height} is over the limit of {max_pixels} pixels"
             )
-        if len(payload) > max_pixels * 3:
-            raise MessageError(f"frame payload of {len(payload)} bytes is over the limit")
+        check_payload_size(len(payload), max_pixels)
     if info.encoding == "jpeg":
         with _open_jpeg(payload) as jpeg:
             if jpeg.size != (info.width, info.height):
@@ -204,6 +203,13 @@ def check_frame(
     if len(payload) != expected:
         raise MessageError(f"rgb8 frame has {len(payload)} bytes, expected {expected}")
     return info
+
+
+def check_payload_size(size_bytes: int, max_pixels: int) -> None:
+    """A frame payload larger than an RGB8 frame of ``max_pixels`` is a :class:`MessageError`
+    (a receiver can check this before it copies the payload out of its transport)."""
+    if size_bytes > max_pixels * 3:
+        raise MessageError(f"frame payload of {size_bytes} bytes is over the limit")
 
 
 def decode_pixels(payload: bytes, info: FrameInfo) -> NDArray[np.uint8]:

@@ -87,6 +87,10 @@ def _register_edge(subparsers: Any) -> None:
         help="larger frames are dropped before decoding (default 3840x2160)",
     )  # fmt: skip
     edge.add_argument(
+        "--upload-encoding", dest="upload_encoding", choices=["jpeg", "png"],
+        help="recognition images to the service: jpeg q90 (default) or lossless png",
+    )  # fmt: skip
+    edge.add_argument(
         "--dashboard", action="store_const", const=True, default=None,
         help="feed the server's /dashboard (needs the gallery key)",
     )  # fmt: skip

@@ -40,7 +40,8 @@ from activeface.client.http import (
     RecognitionClient,
     ServiceError,
     ServiceUnavailable,
-    fitted_jpeg,
+    UploadEncoding,
+    fitted_upload,
 )
 from activeface.client.settings import ApiKeySettings
 from activeface.client.telemetry import TelemetryPoster
@@ -81,6 +82,11 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
         gt=0,
         description="Frames (policy and hires) declaring more pixels, or with a larger payload "
         "than such an RGB8 frame, are dropped as malformed before decoding (default: 4K UHD).",
+    )
+    upload_encoding: UploadEncoding = Field(
+        default="jpeg",
+        description="How recognition images are sent: jpeg (quality 90, ~1/6 of png's bytes) "
+        "or png (lossless: the service sees the camera's pixels).",
     )
     http_timeout_s: float = Field(default=5.0, gt=0)
     http_retries: int = Field(default=1, ge=0)
@@ -130,7 +136,8 @@ class FrameSlot:
             return False  # a drone without run ids restarted
         return info.frame_id <= self._taken[1]
 
-    def _malformed(self, error: MessageError) -> None:
+    def reject(self, error: MessageError) -> None:
+        """Count and log a frame found malformed before it reached :meth:`put_sample`."""
         with self._condition:
             self.malformed += 1
         self._count("malformed")
@@ -141,7 +148,7 @@ class FrameSlot:
         try:
             info = protocol.check_frame(payload, attachment, self.max_pixels)
         except MessageError as error:
-            self._malformed(error)
+            self.reject(error)
             return
         with self._condition:
             repeat = self._is_repeat(info)
@@ -189,7 +196,7 @@ class FrameSlot:
                 with self._condition:
                     if self._taken == (info.run_id, info.frame_id):
                         self._taken = taken_before
-                self._malformed(error)
+                self.reject(error)
 
 
 class CircuitBreaker:
@@ -314,6 +321,12 @@ class EdgeNode:
             cmd.put(last[2])
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
+        if self.slot.max_pixels is not None:
+            try:  # before the payload is copied out of Zenoh: a 50 MB frame costs nothing more
+                protocol.check_payload_size(len(sample.payload), self.slot.max_pixels)
+            except MessageError as error:
+                self.slot.reject(error)
+                return
         attachment = sample.attachment.to_bytes() if sample.attachment else None
         self.slot.put_sample(sample.payload.to_bytes(), attachment)
 
@@ -446,7 +459,8 @@ class EdgeNode:
         try:
             if self._limits is None:  # the service's own, so that a 4K frame is never a 413
                 self._limits = self.client.ready().limits
-            response = self.client.identify(fitted_jpeg(image, self._limits))
+            upload = fitted_upload(image, self._limits, self.settings.upload_encoding)
+            response = self.client.identify(upload)
         except (ServiceUnavailable, ServiceError, ValueError) as error:
             refused = isinstance(error, ValueError) or (
                 isinstance(error, ServiceError) and _refused(error.status)

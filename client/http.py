@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Literal
 
 import httpx
 import numpy as np
@@ -72,12 +73,20 @@ def encode_image(image: ImageInput) -> tuple[bytes, str]:
     return data, "image/jpeg"
 
 
-def fitted_jpeg(
-    image: NDArray[np.uint8], limits: UploadLimits, quality: int = JPEG_QUALITY
-) -> bytes:
-    """``image`` (H, W, 3) as a JPEG the service accepts: scaled down to its pixel limit, and
-    further by 0.8 per try until it fits the body limit too (aspect kept, antialiased).
+UploadEncoding = Literal["jpeg", "png"]
 
+
+def fitted_upload(
+    image: NDArray[np.uint8],
+    limits: UploadLimits,
+    encoding: UploadEncoding = "jpeg",
+    quality: int = JPEG_QUALITY,
+) -> bytes:
+    """``image`` (H, W, 3) encoded as the service accepts it: scaled down to its pixel limit,
+    and further by 0.8 per try until it fits the body limit too (aspect kept, antialiased).
+
+    ``encoding``: ``jpeg`` (``quality``) for the wire; ``png`` where the pixels must reach the
+    service unchanged (evaluations comparing against the in-process pipeline).
     Raises ValueError when no size of at least 64 px a side fits (a body limit of a few KB)."""
     picture = Image.fromarray(np.ascontiguousarray(image))
     size = size_within(picture.width, picture.height, limits.max_pixels)
@@ -88,11 +97,16 @@ def fitted_jpeg(
             else picture.resize(size, Image.Resampling.BILINEAR, reducing_gap=2.0)
         )
         buffer = io.BytesIO()
-        scaled.save(buffer, format="JPEG", quality=quality)
+        if encoding == "png":
+            scaled.save(buffer, format="PNG", compress_level=1)
+        else:
+            scaled.save(buffer, format="JPEG", quality=quality)
         if buffer.tell() <= limits.max_body_bytes:
             return buffer.getvalue()
         size = (math.floor(size[0] * 0.8), math.floor(size[1] * 0.8))
-    raise ValueError(f"no JPEG of this image fits the service's {limits.max_body_bytes} bytes")
+    raise ValueError(
+        f"no {encoding} of this image fits the service's {limits.max_body_bytes} bytes"
+    )
 
 
 def _raise_for_error(response: httpx.Response) -> None:

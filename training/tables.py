@@ -327,7 +327,8 @@ class _ZenohRunner:
             "--controller", EDGE_CONTROLLER[job.method], "--setup", str(options.grid.setup),
             "--target", person, "--target-confidence", str(options.stop_confidence or 1.0),
             "--max-steps", str(options.max_steps), "--missions", "1",
-            "--zenoh-connect", self.endpoint,
+            # Lossless: the service then sees the pixels the local transport recognises.
+            "--upload-encoding", "png", "--zenoh-connect", self.endpoint,
         ]  # fmt: skip
         if job.method == "proposed":
             assert options.policy is not None

@@ -1,0 +1,199 @@
+"""One local activeface stack on loopback: recognition server, simulated drone, edge command line.
+
+What the demo, the evaluation's Zenoh transport and the pipeline benchmark share:
+
+1. ``activeface server --people simulated`` with a fresh SQLite gallery and a random key;
+2. every person enrolled over HTTP from their ``gallery.png`` (frontal, 1 m; written first where
+   it is missing);
+3. ``activeface sim`` (lockstep or realtime) listening on a free loopback Zenoh endpoint;
+4. a Zenoh session of the harness, connected to the sim, for ``sim/reset`` and observers;
+5. :meth:`LocalStack.edge_args`: the ``activeface edge`` command line of one mission.
+
+Use it as a context manager: every child process is stopped on exit, error or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import tempfile
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Literal
+
+from activeface import protocol
+from activeface.client.http import RecognitionClient
+from activeface.people import people_dirs
+from activeface.process import ChildProcess, ServerProcess, free_port
+from activeface.protocol import DroneState, SimReset
+from activeface.zenoh_session import ZenohSettings, open_session
+
+if TYPE_CHECKING:
+    import zenoh
+
+
+class StackError(RuntimeError):
+    """The stack could not start, or the sim refused or did not answer a reset."""
+
+
+@dataclass(frozen=True)
+class StackOptions:
+    people: list[Path]
+    """Person folders, enrolled in this order; they share one people root (the sim's)."""
+    setup: Literal[1, 2]
+    sim_mode: Literal["lockstep", "realtime"] = "lockstep"
+    fps: float | None = None
+    """Realtime frame rate (the sim's default when None)."""
+    drone: str = "sim0"
+    server_port: int | None = None
+    """None: a free port."""
+    log_dir: Path | None = None
+    """Child logs and the server's data dir; None: a temporary directory, removed on exit."""
+    sim_env: dict[str, str] = field(default_factory=dict)
+    """Extra ``ACTIVEFACE_*`` settings of the sim (e.g. its hires size)."""
+
+
+class LocalStack:
+    """Server + sim on loopback, people enrolled (see the module docstring)."""
+
+    def __init__(self, options: StackOptions) -> None:
+        if not options.people:
+            raise StackError("a stack needs at least one person")
+        self.options = options
+        self.api_key = secrets.token_urlsafe(24)
+        self._stack = ExitStack()
+        self._root_people: list[Path] = []
+        self.logs = Path()
+        self.endpoint = ""
+        self.server: ServerProcess | None = None
+        self._session: zenoh.Session | None = None
+
+    @property
+    def child_env(self) -> dict[str, str]:
+        """Environment of a child that talks to the server (its gallery key)."""
+        return {"ACTIVEFACE_API_KEY": self.api_key}
+
+    @property
+    def server_url(self) -> str:
+        assert self.server is not None, "the stack is not started"
+        return self.server.url
+
+    @property
+    def session(self) -> zenoh.Session:
+        assert self._session is not None, "the stack is not started"
+        return self._session
+
+    def __enter__(self) -> LocalStack:
+        try:
+            self._start()
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._stack.close()
+
+    def _start(self) -> None:
+        options = self.options
+        self.logs = options.log_dir or Path(
+            self._stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-stack-"))
+        )
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.server = self._stack.enter_context(
+            ServerProcess(
+                self.logs / "data",
+                port=options.server_port,
+                extra_args=["--people", "simulated"],
+                env=self.child_env,
+                log_path=self.logs / "server.log",
+            )
+        )
+        self._enroll()
+        root = Path(os.path.commonpath([str(p) for p in options.people]))
+        self._root_people = people_dirs(root)  # the sim's people, whose indices resets name
+        strays = [p for p in options.people if p not in self._root_people]
+        if strays:
+            raise StackError(f"{strays[0]} is not a person under the people root {root}")
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        sim_args = [
+            "sim", "--drone", options.drone, "--human", str(root), "--mode", options.sim_mode,
+            "--setup", str(options.setup), "--zenoh-listen", self.endpoint,
+        ]  # fmt: skip
+        if options.fps is not None:
+            sim_args += ["--fps", str(options.fps)]
+        self._stack.enter_context(
+            ChildProcess(sim_args, self.logs / "sim.log", {**self.child_env, **options.sim_env})
+        )
+        self._session = self._stack.enter_context(
+            open_session(ZenohSettings(zenoh_connect=[self.endpoint]))
+        )
+
+    def _enroll(self) -> None:
+        missing = [p for p in self.options.people if not (p / "gallery.png").is_file()]
+        if missing:
+            from activeface.sim.recognition import write_gallery_images
+            from activeface.sim.world import WorldConfig
+
+            write_gallery_images(missing, WorldConfig())
+        with RecognitionClient(self.server_url, api_key=self.api_key, timeout_s=120.0) as client:
+            for person in self.options.people:
+                client.enroll(person.name, [person / "gallery.png"])
+
+    def reset(
+        self,
+        person: int,
+        distance_m: float,
+        arc_deg: float = 0.0,
+        seed: int | None = None,
+        timeout_s: float = 120.0,
+    ) -> DroneState:
+        """Start a new sim episode with ``options.people[person]`` and return its first state;
+        retried until the sim's queryable answers (it may still be starting)."""
+        index = self._root_people.index(self.options.people[person])
+        request = SimReset(person=index, distance_m=distance_m, arc_deg=arc_deg, seed=seed)
+        key = protocol.key(self.options.drone, protocol.SIM_RESET)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for reply in self.session.get(key, payload=request.to_json_bytes(), timeout=30.0):
+                if reply.ok is None:
+                    raise StackError(f"the sim refused a reset: {reply.err}")
+                return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
+            time.sleep(0.5)
+        raise StackError(f"the sim did not answer a reset within {timeout_s:g} s")
+
+    def edge_args(
+        self,
+        *,
+        controller: str,
+        target: str,
+        target_confidence: float,
+        max_steps: int,
+        policy: Path | None = None,
+        summary: Path | None = None,
+        dashboard: bool = False,
+        upload_encoding: Literal["jpeg", "png"] = "jpeg",
+    ) -> list[str]:
+        """The ``activeface edge`` command line of one mission against this stack."""
+        args = [
+            "edge", "--drone", self.options.drone, "--server", self.server_url,
+            "--controller", controller, "--setup", str(self.options.setup), "--target", target,
+            "--target-confidence", str(target_confidence), "--max-steps", str(max_steps),
+            "--missions", "1", "--upload-encoding", upload_encoding,
+            "--zenoh-connect", self.endpoint,
+        ]  # fmt: skip
+        if policy is not None:
+            args += ["--policy", str(policy)]
+        if summary is not None:
+            args += ["--summary", str(summary)]
+        if dashboard:
+            args.append("--dashboard")
+        return args
