@@ -84,6 +84,10 @@ class Command(_Message):
     action_name: str = ""
     probs: list[float] = Field(default_factory=list)
     policy_ms: float = 0.0
+    recognise: bool = Field(
+        default=True,
+        description="For a stay: whether the edge runs recognition on it (false: a hover).",
+    )
 
 
 class Pose(_Message):

@@ -164,10 +164,11 @@ def run_identify(args: argparse.Namespace) -> int:
 def run_demo(args: argparse.Namespace) -> int:
     from activeface.client.demo import DemoError, DemoSettings, run
     from activeface.client.http import ServiceError, ServiceUnavailable
+    from activeface.client.stack import StackError
     from activeface.config import settings_from_args
 
     try:
         return run(settings_from_args(DemoSettings, args))
-    except (DemoError, ServiceError, ServiceUnavailable) as error:
+    except (DemoError, StackError, ServiceError, ServiceUnavailable) as error:
         print(f"activeface demo: {error}", file=sys.stderr)
         return 1

@@ -18,11 +18,9 @@ HTTP, as a user's own tooling would.
 from __future__ import annotations
 
 import json
-import secrets
 import shutil
 import signal
 import tempfile
-import time
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,12 +33,10 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from rich.console import Console
 from rich.table import Table
 
-from activeface import protocol
-from activeface.client.http import RecognitionClient
+from activeface.client.stack import LocalStack, StackOptions
 from activeface.people import cached_people_root, people_dirs
-from activeface.process import ChildProcess, ServerProcess, free_port
-from activeface.protocol import DroneState, SimReset
-from activeface.zenoh_session import ZenohSettings, open_session
+from activeface.process import ChildProcess
+from activeface.protocol import DroneState
 
 DRONE = "demo"
 
@@ -125,22 +121,6 @@ def _run_to_end(
         raise DemoError(f"`activeface {' '.join(args)}` failed ({status}); see {log_path}")
 
 
-def _reset(session: object, request: SimReset, timeout_s: float = 60.0) -> DroneState:
-    """Ask the sim for a new episode; retried until its queryable answers (it may be starting)."""
-    import zenoh
-
-    assert isinstance(session, zenoh.Session)
-    deadline = time.monotonic() + timeout_s
-    key = protocol.key(DRONE, protocol.SIM_RESET)
-    while time.monotonic() < deadline:
-        for reply in session.get(key, payload=request.to_json_bytes(), timeout=10.0):
-            if reply.ok is not None:
-                return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
-            raise DemoError(f"the sim refused the reset: {reply.err}")
-        time.sleep(0.5)
-    raise DemoError(f"the sim did not answer a reset within {timeout_s} s")
-
-
 def _telemetry_p50(server_url: str, series: str) -> float | None:
     """The p50 of a dashboard series (all points of this run: the server started with it)."""
     import httpx
@@ -166,54 +146,35 @@ def run(settings: DemoSettings) -> int:
 
     previous = signal.signal(signal.SIGTERM, on_sigterm)
     missions: list[Mission] = []
-    api_key = secrets.token_urlsafe(24)
-    child_env = {"ACTIVEFACE_API_KEY": api_key}
     try:
         with ExitStack() as stack:
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-demo-")))
             logs = settings.log_dir or tmp / "logs"
             logs.mkdir(parents=True, exist_ok=True)
             people = _people(settings, logs, console)
-            with console.status("starting the recognition server (loading the models)…"):
-                server = stack.enter_context(
-                    ServerProcess(
-                        tmp / "data",
-                        port=settings.port or None,
-                        extra_args=["--people", "simulated"],
-                        env=child_env,
-                        log_path=logs / "server.log",
+            with console.status("starting the server (loading the models), enrolling, the sim…"):
+                local = stack.enter_context(
+                    LocalStack(
+                        StackOptions(
+                            people=people,
+                            setup=settings.setup,
+                            sim_mode="realtime",
+                            fps=settings.fps,
+                            drone=DRONE,
+                            server_port=settings.port or None,
+                            log_dir=logs,
+                        )
                     )
                 )
-            client = stack.enter_context(
-                RecognitionClient(server.url, api_key=api_key, timeout_s=120.0)
-            )
-            with console.status(f"enrolling {len(people)} people…"):
-                for person in people:
-                    client.enroll(person.name, [person / "gallery.png"])
-            console.print(f"dashboard: [bold]{server.url}/dashboard[/bold]")
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            people_root = people[0].parent
-            sim_args = [
-                "sim", "--drone", DRONE, "--human", str(people_root), "--mode", "realtime",
-                "--fps", str(settings.fps), "--setup", str(settings.setup),
-                "--zenoh-listen", endpoint,
-            ]  # fmt: skip
-            stack.enter_context(ChildProcess(sim_args, logs / "sim.log", child_env))
-            session = stack.enter_context(open_session(ZenohSettings(zenoh_connect=[endpoint])))
+            console.print(f"dashboard: [bold]{local.server_url}/dashboard[/bold]")
             rng = np.random.default_rng(settings.seed)
             for index in range(settings.episodes):
                 person_index = int(rng.integers(len(people)))
                 distance_m = float(rng.uniform(settings.min_distance_m, settings.max_distance_m))
                 arc_deg = 0.0 if settings.setup == 1 else float(rng.uniform(0, 360))
                 with console.status(f"mission {index + 1}/{settings.episodes}: starting the sim…"):
-                    state = _reset(
-                        session,
-                        SimReset(
-                            person=person_index,
-                            distance_m=distance_m,
-                            arc_deg=arc_deg,
-                            seed=int(rng.integers(1 << 31)),
-                        ),
+                    state = local.reset(
+                        person_index, distance_m, arc_deg, seed=int(rng.integers(1 << 31))
                     )
                 name = state.person
                 label = (
@@ -221,9 +182,7 @@ def run(settings: DemoSettings) -> int:
                     f"{state.pose.radius_m:.1f} m, {state.pose.arc_deg:.0f} deg…"
                 )
                 with console.status(label):
-                    missions.append(
-                        _fly(settings, policy, server.url, endpoint, name, state, logs, child_env)
-                    )
+                    missions.append(_fly(settings, policy, local, name, state, logs))
                 mission = missions[-1]
                 mark = "[green]ok[/green]" if mission.correct else "[red]MISSED[/red]"
                 console.print(
@@ -231,10 +190,10 @@ def run(settings: DemoSettings) -> int:
                     f"({mission.confidence:.2f}) in {mission.steps} steps, {mission.wall_s:.1f} s"
                 )
             latency = {
-                "frame_to_cmd_ms_p50": _telemetry_p50(server.url, "frame_to_cmd_ms"),
-                "recognition_ms_p50": _telemetry_p50(server.url, "recognition_ms"),
+                "frame_to_cmd_ms_p50": _telemetry_p50(local.server_url, "frame_to_cmd_ms"),
+                "recognition_ms_p50": _telemetry_p50(local.server_url, "recognition_ms"),
             }
-            dashboard_url = f"{server.url}/dashboard"
+            dashboard_url = f"{local.server_url}/dashboard"
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -258,26 +217,24 @@ def run(settings: DemoSettings) -> int:
 def _fly(
     settings: DemoSettings,
     policy: Path,
-    server_url: str,
-    endpoint: str,
+    local: LocalStack,
     person: str,
     start: DroneState,
     logs: Path,
-    env: dict[str, str],
 ) -> Mission:
     """One mission: an edge process looking for ``person`` until found or out of steps."""
     summary_path = logs / f"mission-{start.frame_id}.jsonl"
-    args = [
-        "edge", "--drone", DRONE, "--server", server_url, "--controller", settings.controller,
-        "--setup", str(settings.setup), "--target", person,
-        "--target-confidence", str(settings.target_confidence),
-        "--max-steps", str(settings.max_steps), "--missions", "1",
-        "--summary", str(summary_path), "--dashboard", "--zenoh-connect", endpoint,
-    ]  # fmt: skip
-    if settings.controller == "policy":
-        args += ["--policy", str(policy)]
+    args = local.edge_args(
+        controller=settings.controller,
+        target=person,
+        target_confidence=settings.target_confidence,
+        max_steps=settings.max_steps,
+        policy=policy if settings.controller == "policy" else None,
+        summary=summary_path,
+        dashboard=True,
+    )
     # Generous: a rule-based mission recognises on many frames at ~0.3-2 s each.
-    _run_to_end(args, logs / "edge.log", 60 + settings.max_steps * 3.0, env)
+    _run_to_end(args, logs / "edge.log", 60 + settings.max_steps * 3.0, local.child_env)
     summary = json.loads(summary_path.read_text().splitlines()[-1])
     return Mission(
         person=person,

@@ -377,6 +377,7 @@ class EdgeNode:
                 action_name=decision.action.label,
                 probs=decision.probs,
                 policy_ms=round(decision.policy_ms, 3),
+                recognise=decision.recognise,
             )
             payload = command.to_json_bytes()
             cmd.put(payload)

@@ -63,9 +63,17 @@ class LocalStack:
         if not options.people:
             raise StackError("a stack needs at least one person")
         self.options = options
+        # Checked before any process starts: the sim's people, whose indices resets name.
+        self._people_root = Path(os.path.commonpath([str(p) for p in options.people]))
+        try:
+            self._root_people = people_dirs(self._people_root)
+        except FileNotFoundError as error:
+            raise StackError(str(error)) from None
+        strays = [p for p in options.people if p not in self._root_people]
+        if strays:
+            raise StackError(f"{strays[0]} is not a person of the people root {self._people_root}")
         self.api_key = secrets.token_urlsafe(24)
         self._stack = ExitStack()
-        self._root_people: list[Path] = []
         self.logs = Path()
         self.endpoint = ""
         self.server: ServerProcess | None = None
@@ -118,15 +126,11 @@ class LocalStack:
             )
         )
         self._enroll()
-        root = Path(os.path.commonpath([str(p) for p in options.people]))
-        self._root_people = people_dirs(root)  # the sim's people, whose indices resets name
-        strays = [p for p in options.people if p not in self._root_people]
-        if strays:
-            raise StackError(f"{strays[0]} is not a person under the people root {root}")
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         sim_args = [
-            "sim", "--drone", options.drone, "--human", str(root), "--mode", options.sim_mode,
-            "--setup", str(options.setup), "--zenoh-listen", self.endpoint,
+            "sim", "--drone", options.drone, "--human", str(self._people_root),
+            "--mode", options.sim_mode, "--setup", str(options.setup),
+            "--zenoh-listen", self.endpoint,
         ]  # fmt: skip
         if options.fps is not None:
             sim_args += ["--fps", str(options.fps)]

@@ -1,9 +1,10 @@
 """``activeface bench pipeline``: simulated drone (lockstep) + edge + server, over Zenoh and HTTP.
 
-For each controller (policy, rule-based, static) and each episode (person x start distance, in
-front of the face), a :class:`DroneNode` and an :class:`EdgeNode` run in this process on their
-own Zenoh sessions (loopback TCP) and the edge calls a real ``activeface server --people
-simulated`` child process, whose gallery holds every person's frontal 1 m recognition frame.
+The local stack (:class:`~activeface.client.stack.LocalStack`) runs a real ``activeface server
+--people simulated`` (every person enrolled from their gallery image) and a real ``activeface
+sim`` in lockstep mode (640x480 recognition camera); for each controller (policy, rule-based,
+static) and each episode (person x start distance, in front of the face) the sim is reset and an
+:class:`EdgeNode` runs in this process on its own Zenoh session (loopback TCP).
 
 Reported: ``frame_to_cmd_ms`` (frame arrival at the edge to command published; p50/p99 over the
 policy controller's commands), ``policy_fps`` / ``rule_fps`` (1 / mean controller latency: the
@@ -13,64 +14,40 @@ ONNX policy, or the rule-based agent's per-frame face detection through ``/v1/de
 
 from __future__ import annotations
 
-import tempfile
-import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from activeface.client.controllers import OnnxPolicy
 from activeface.client.edge import EdgeNode, EdgeSettings, build_controller
 from activeface.client.http import RecognitionClient
+from activeface.client.stack import LocalStack, StackOptions
 from activeface.machine import describe_machine
-from activeface.process import ServerProcess, free_port
 from activeface.reporting import progress_console
-from activeface.sim.drone import DroneNode, DroneSettings
-from activeface.sim.person_scene import Light
-from activeface.sim.world import GridPose, Scene, World, WorldConfig
-from activeface.zenoh_session import ZenohSettings, open_session
+from activeface.zenoh_session import open_session
 
-API_KEY = "bench-pipeline-key"
+DRONE = "bench"
 #: The recognition camera of the benchmark's drone: smaller than the default 1024x768 so that
 #: the static baseline's stays (one recognition per frame) keep the run short.
 HIRES_PX = (640, 480)
 
 
-def _enroll(server: ServerProcess, people: list[Path]) -> None:
-    config = WorldConfig(hires_width_px=HIRES_PX[0], hires_height_px=HIRES_PX[1])
-    with World(config) as world, RecognitionClient(server.url, api_key=API_KEY) as client:
-        for person_dir in people:
-            world.set_scene(Scene(person_dir, 0.0, Light()))
-            client.enroll(person_dir.name, [world.render_hires(GridPose(10, 0))])
-
-
 def _episode(
-    controller_name: str, policy: Path, setup: int, person_dir: Path, distance_m: float,
-    server_url: str, max_steps: int,
+    local: LocalStack, controller_name: str, policy: Path, person: int, distance_m: float,
+    max_steps: int,
 ) -> dict[str, Any]:  # fmt: skip
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    drone_settings = DroneSettings(
-        drone="bench", human=person_dir, setup=setup, distance_m=distance_m, arc_deg=0.0,
-        hires_width_px=HIRES_PX[0], hires_height_px=HIRES_PX[1], zenoh_listen=[endpoint],
-    )  # fmt: skip
+    person_dir = local.options.people[person]
+    local.reset(person, distance_m)
     edge_settings = EdgeSettings(
-        drone="bench", controller=controller_name, policy=policy, setup=setup,
-        server_url=server_url, target=person_dir.name, target_confidence=0.3,
-        max_steps=max_steps, missions=1, zenoh_connect=[endpoint],
+        drone=DRONE, controller=controller_name, policy=policy, setup=local.options.setup,
+        server_url=local.server_url, target=person_dir.name, target_confidence=0.3,
+        max_steps=max_steps, missions=1, zenoh_connect=[local.endpoint],
     )  # fmt: skip
-    drone = DroneNode(drone_settings, person_dir)
-    client = RecognitionClient(server_url, timeout_s=30.0, retries=1)
-    edge = EdgeNode(edge_settings, build_controller(edge_settings, client), client)
-    with open_session(drone_settings) as drone_session:
-        thread = threading.Thread(target=drone.run, args=(drone_session,), daemon=True)
-        thread.start()
-        with open_session(ZenohSettings(zenoh_connect=[endpoint])) as edge_session:
+    with RecognitionClient(local.server_url, timeout_s=30.0, retries=1) as client:
+        edge = EdgeNode(edge_settings, build_controller(edge_settings, client), client)
+        with open_session(edge_settings) as edge_session:
             (summary,) = edge.run(edge_session)
-        drone.stop()
-        thread.join(timeout=30)
-    drone.close()
-    client.close()
     return {**summary.__dict__, "distance_m": distance_m, "person": person_dir.name}
 
 
@@ -82,21 +59,18 @@ def run_pipeline_benchmark(
     from activeface.sim.bench import bench_people
 
     people = bench_people(humans)
-    setup = OnnxPolicy(policy).setup
+    setup: Literal[1, 2] = 1 if OnnxPolicy(policy).setup == 1 else 2
     episodes: dict[str, list[dict[str, Any]]] = {"policy": [], "rule": [], "static": []}
-    with tempfile.TemporaryDirectory() as tmp, ServerProcess(
-        Path(tmp) / "server", extra_args=["--people", "simulated"],
-        env={"ACTIVEFACE_API_KEY": API_KEY},
-    ) as server:  # fmt: skip
-        _enroll(server, people)
-        jobs = [(c, p, d) for c in episodes for p in people for d in distances_m]
-        for controller_name, person_dir, distance_m in track(
+    hires = {"ACTIVEFACE_HIRES_WIDTH_PX": str(HIRES_PX[0]),
+             "ACTIVEFACE_HIRES_HEIGHT_PX": str(HIRES_PX[1])}  # fmt: skip
+    options = StackOptions(people=people, setup=setup, drone=DRONE, sim_env=hires)
+    with LocalStack(options) as local:
+        jobs = [(c, p, d) for c in episodes for p in range(len(people)) for d in distances_m]
+        for controller_name, person, distance_m in track(
             jobs, description="episodes", console=progress_console()
         ):
             episodes[controller_name].append(
-                _episode(
-                    controller_name, policy, setup, person_dir, distance_m, server.url, max_steps
-                )
+                _episode(local, controller_name, policy, person, distance_m, max_steps)
             )
     per_controller = {
         name: {

@@ -74,6 +74,79 @@ class ArgmaxController:
         pass
 
 
+class EpisodeTracker:
+    """The stop rules and the measures of one episode (module docstring), fed what happened
+    step by step: by :func:`run_episode` on an env, and by the evaluation's Zenoh harness from
+    the ``state``, ``cmd`` and ``recognition`` topics.
+
+    Poses are compared for equality only (an env's grid cell, or a :class:`Pose`)."""
+
+    def __init__(self, max_steps: int, stop_confidence: float | None = None) -> None:
+        self.max_steps = max_steps
+        self.stop_confidence = stop_confidence
+        self.steps = 0
+        self.recognizer_calls = 0
+        self.confidence = 0.0
+        self.first_correct: int | None = None
+        self.controller_ms: list[float] = []
+        self._last_stay: tuple[object, bool] | None = None  # (pose, recognise) of a stay
+        self._stayed_again = False
+        self._steps_at_pose = 0
+        self._awaiting_recognition = False
+        self._reached = False
+
+    def command(self, action: Action, recognise: bool, pose: object, controller_ms: float) -> None:
+        """A command, decided at ``pose``; ``recognise``: for a stay, whether a recognition
+        follows (False: a hover)."""
+        self.steps += 1
+        self.controller_ms.append(controller_ms)
+        if action is Action.STAY:
+            stay = (pose, recognise)
+            self._stayed_again = stay == self._last_stay
+            self._last_stay = stay
+            self._awaiting_recognition = recognise
+        else:
+            self._last_stay = None
+
+    def moved(self, before: object, after: object) -> None:
+        """Where a command (not a hover) left the drone."""
+        self._steps_at_pose = self._steps_at_pose + 1 if after == before else 0
+
+    def recognition(self, confidence: float) -> None:
+        """The confidence reached by the last stay's recognition (0 when it was wrong)."""
+        self.recognizer_calls += 1
+        self.confidence = confidence
+        self._awaiting_recognition = False
+        if confidence > 0 and self.first_correct is None:
+            self.first_correct = self.steps
+        if self.stop_confidence is not None and confidence >= self.stop_confidence > 0:
+            self._reached = True
+
+    @property
+    def done(self) -> bool:
+        """Whether the episode is over (never while a stay's recognition is outstanding)."""
+        if self._awaiting_recognition:
+            return False
+        return (
+            self.steps >= self.max_steps
+            or self._reached
+            or self._stayed_again
+            or self._steps_at_pose >= STUCK_STEPS
+        )
+
+    def outcome(self, final_distance_m: float, final_arc_deg: float) -> Outcome:
+        return Outcome(
+            confidence=self.confidence,
+            success=self.confidence > 0,
+            steps_to_first_correct=self.first_correct,
+            recognizer_calls=self.recognizer_calls,
+            steps=self.steps,
+            final_distance_m=final_distance_m,
+            final_arc_deg=final_arc_deg,
+            controller_ms_mean=float(np.mean(self.controller_ms)) if self.controller_ms else 0.0,
+        )
+
+
 def run_episode(
     env: Any,
     controller: Controller,
@@ -84,34 +157,18 @@ def run_episode(
     """One episode of ``controller`` in ``env`` (an ActiveFace env) reset with ``options``."""
     frame, info = env.reset(options=options)
     controller.reset()
-    last_confidence = 0.0
-    first_correct: int | None = None
-    calls = 0
-    step = 0
-    previous_stay_grid: tuple[int, int] | None = None
-    previous_hover_grid: tuple[int, int] | None = None
-    steps_at_pose = 0
-    controller_ms: list[float] = []
-    for step in range(1, max_steps + 1):
+    tracker = EpisodeTracker(max_steps, stop_confidence)
+    while not tracker.done:
         decision = controller.decide(frame)
-        controller_ms.append(decision.policy_ms)
         grid = info["grid"]
+        tracker.command(decision.action, decision.recognise, grid, decision.policy_ms)
         if not decision.recognise:
-            # A hover: nothing moves and nobody is asked, so the frame stays the same.
-            if previous_hover_grid == grid:
-                break
-            previous_hover_grid = grid
-            continue
-        previous_hover_grid = None
+            continue  # a hover: nothing moves and nobody is asked, so the frame stays the same
         frame, reward, _, _, info = env.step(env.actions.index(decision.action))
-        steps_at_pose = steps_at_pose + 1 if info["grid"] == grid else 0
+        tracker.moved(grid, info["grid"])
         if decision.action is not Action.STAY:
-            previous_stay_grid = None
-            if steps_at_pose >= STUCK_STEPS:
-                break
             continue
-        calls += 1
-        last_confidence = float(reward)
+        tracker.recognition(float(reward))
         recognition = info["recognition"]
         # The controller hears what the service would say: the nearest identity's confidence,
         # right or wrong (it cannot know the truth).
@@ -121,23 +178,7 @@ def run_episode(
             else confidence(recognition["distance"], env.cutoff_distance)
         )
         controller.recognised(heard)
-        if last_confidence > 0 and first_correct is None:
-            first_correct = step
-        if stop_confidence is not None and last_confidence >= stop_confidence > 0:
-            break
-        if previous_stay_grid == grid or steps_at_pose >= STUCK_STEPS:
-            break
-        previous_stay_grid = grid
-    return Outcome(
-        confidence=last_confidence,
-        success=last_confidence > 0,
-        steps_to_first_correct=first_correct,
-        recognizer_calls=calls,
-        steps=step,
-        final_distance_m=float(info["distance_m"]),
-        final_arc_deg=float(info["arc_deg"]),
-        controller_ms_mean=float(np.mean(controller_ms)) if controller_ms else 0.0,
-    )
+    return tracker.outcome(float(info["distance_m"]), float(info["arc_deg"]))
 
 
 def summarise_cells(

@@ -29,8 +29,6 @@ import json
 import multiprocessing
 import os
 import queue
-import secrets
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
@@ -48,14 +46,14 @@ from activeface.client.controllers import (
     StaticController,
 )
 from activeface.people import ensure_people, people_dirs
-from activeface.process import ChildProcess, ServerProcess, free_port
+from activeface.process import ChildProcess
 from activeface.reporting import progress_console
 from activeface.server.settings import DetectorName
 from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import person_digest
 from activeface.sim.world import Scene
-from activeface.training.episodes import STUCK_STEPS, Outcome, run_episode, summarise_cells
+from activeface.training.episodes import EpisodeTracker, Outcome, run_episode, summarise_cells
 from activeface.training.rows import ALIASES, EDGE_CONTROLLER, METHODS, PAPER_ROWS
 
 Transport = Literal["local", "zenoh"]
@@ -236,54 +234,30 @@ def _run_local(
 
 
 class _ZenohRunner:
-    """Server + sim node (lockstep) for the whole run; an edge process per episode."""
+    """The local stack (server, lockstep sim) for the whole run; an edge process per episode."""
 
     DRONE = "eval"
 
     def __init__(self, people: list[Path], options: EvalOptions, stack: ExitStack) -> None:
-        import zenoh
-
         from activeface import protocol
-        from activeface.client.http import RecognitionClient
-        from activeface.zenoh_session import ZenohSettings, open_session
+        from activeface.client.stack import LocalStack, StackOptions
 
         self.options = options
         self.people = people
-        self.tmp = options.log_dir or Path(
-            stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-eval-"))
-        )
-        self.tmp.mkdir(parents=True, exist_ok=True)
-        api_key = secrets.token_urlsafe(24)
-        self.server = stack.enter_context(
-            ServerProcess(
-                self.tmp / "data",
-                extra_args=["--people", "simulated"],
-                env={"ACTIVEFACE_API_KEY": api_key},
+        self.local = stack.enter_context(
+            LocalStack(
+                StackOptions(
+                    people=people,
+                    setup=options.grid.setup,
+                    sim_mode="lockstep",
+                    drone=self.DRONE,
+                    log_dir=options.log_dir,
+                )
             )
-        )
-        gallery = [p for p in people if not (p / "gallery.png").is_file()]
-        if gallery:
-            from activeface.sim.recognition import write_gallery_images
-            from activeface.sim.world import WorldConfig
-
-            write_gallery_images(gallery, WorldConfig())
-        with RecognitionClient(self.server.url, api_key=api_key, timeout_s=120.0) as client:
-            for person in people:
-                client.enroll(person.name, [person / "gallery.png"])
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        root = Path(os.path.commonpath([str(p) for p in people]))
-        sim_args = [
-            "sim", "--drone", self.DRONE, "--human", str(root), "--mode", "lockstep",
-            "--setup", str(options.grid.setup), "--zenoh-listen", self.endpoint,
-        ]  # fmt: skip
-        stack.enter_context(ChildProcess(sim_args, self.tmp / "sim.log"))
-        self._root_people = people_dirs(root)
-        self.session: zenoh.Session = stack.enter_context(
-            open_session(ZenohSettings(zenoh_connect=[self.endpoint]))
         )
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         for topic in (protocol.CMD, protocol.RECOGNITION, protocol.STATE):
-            subscriber = self.session.declare_subscriber(
+            subscriber = self.local.session.declare_subscriber(
                 protocol.key(self.DRONE, topic), self._observer(topic)
             )
             stack.callback(subscriber.undeclare)
@@ -294,102 +268,71 @@ class _ZenohRunner:
 
         return observe
 
-    def _reset(self, job: Job) -> Any:
-        from activeface import protocol
-        from activeface.protocol import DroneState, SimReset
-
-        request = SimReset(
-            person=self._root_people.index(self.people[job.person]),
-            distance_m=job.distance_m,
-            arc_deg=job.angle_deg,
-            seed=_scene_seed(self.options.seed, job.person, job.episode),
-        )
-        key = protocol.key(self.DRONE, protocol.SIM_RESET)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            for reply in self.session.get(key, payload=request.to_json_bytes(), timeout=30.0):
-                if reply.ok is None:
-                    raise RuntimeError(f"the sim refused a reset: {reply.err}")
-                return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
-            time.sleep(0.5)  # the sim node is still starting
-        raise TimeoutError("the sim node did not answer a reset")
-
     def run(self, job: Job) -> Outcome:
+        from activeface.actions import Action
         from activeface.protocol import Command, DroneState, RecognitionEvent, decode_json
 
         options = self.options
-        state = self._reset(job)
+        start = self.local.reset(
+            job.person, job.distance_m, job.angle_deg,
+            seed=_scene_seed(options.seed, job.person, job.episode),
+        )  # fmt: skip
         while not self.events.empty():
             self.events.get_nowait()  # the previous episode's stragglers
         person = self.people[job.person].name
-        args = [
-            "edge", "--drone", self.DRONE, "--server", self.server.url,
-            "--controller", EDGE_CONTROLLER[job.method], "--setup", str(options.grid.setup),
-            "--target", person, "--target-confidence", str(options.stop_confidence or 1.0),
-            "--max-steps", str(options.max_steps), "--missions", "1",
+        args = self.local.edge_args(
+            controller=EDGE_CONTROLLER[job.method],
+            target=person,
+            target_confidence=options.stop_confidence or 1.0,
+            max_steps=options.max_steps,
+            policy=options.policy if job.method == "proposed" else None,
             # Lossless: the service then sees the pixels the local transport recognises.
-            "--upload-encoding", "png", "--zenoh-connect", self.endpoint,
-        ]  # fmt: skip
-        if job.method == "proposed":
-            assert options.policy is not None
-            args += ["--policy", str(options.policy)]
-        steps = calls = 0
-        last_confidence = 0.0
-        first_correct: int | None = None
-        stayed_before = False  # the previous command was a stay too
-        controller_ms: list[float] = []
-        pose = state.pose
-        steps_at_pose = 0
-        last_frame_id = state.frame_id  # the lockstep sim re-sends a frame while it waits
+            upload_encoding="png",
+        )
+        tracker = EpisodeTracker(options.max_steps, options.stop_confidence)
+        # The lockstep sim re-sends a frame (and its state) while it waits, and the edge
+        # answers a repeat with its command again: each frame counts once.
+        poses = {start.frame_id: start.pose}
+        commands: dict[int, Command] = {}
+        moves_seen: set[int] = set()
+        last_pose = start.pose
         deadline = time.monotonic() + 60 + options.max_steps * 5.0
         # A loaded machine's recognizer can take seconds: an edge timeout would read as a miss.
-        env = {"ACTIVEFACE_HTTP_TIMEOUT_S": "120"}
-        with ChildProcess(args, self.tmp / "edge.log", env) as edge:
-            while edge.returncode is None and time.monotonic() < deadline:
+        env = {**self.local.child_env, "ACTIVEFACE_HTTP_TIMEOUT_S": "120"}
+        with ChildProcess(args, self.local.logs / "edge.log", env) as edge:
+            while not tracker.done and edge.returncode is None and time.monotonic() < deadline:
                 try:
                     topic, payload = self.events.get(timeout=0.5)
                 except queue.Empty:
                     continue
                 if topic == "state":
                     observed = decode_json(DroneState, payload)
-                    if observed.frame_id > last_frame_id:  # a new frame: after a command
-                        steps_at_pose = steps_at_pose + 1 if observed.pose == pose else 0
-                        pose, last_frame_id = observed.pose, observed.frame_id
-                    if steps_at_pose >= STUCK_STEPS:
-                        break  # not moved for a while: the rest would repeat (episodes.py)
-                    continue
-                if topic == "cmd":
+                    if observed.frame_id >= start.frame_id:
+                        poses.setdefault(observed.frame_id, observed.pose)
+                        last_pose = observed.pose
+                elif topic == "cmd":
                     command = decode_json(Command, payload)
-                    if command.frame_id < state.frame_id:
+                    if command.frame_id >= start.frame_id and command.frame_id not in commands:
+                        commands[command.frame_id] = command
+                        tracker.command(
+                            Action(command.action), command.recognise,
+                            poses.get(command.frame_id, last_pose), command.policy_ms,
+                        )  # fmt: skip
+                else:
+                    event = decode_json(RecognitionEvent, payload)
+                    if event.frame_id >= start.frame_id:
+                        tracker.recognition(event.confidence if event.identity == person else 0.0)
+                # A command (not a hover) moved the drone once the next frame's state is in.
+                for frame_id, command in commands.items():
+                    if frame_id in moves_seen or frame_id + 1 not in poses:
                         continue
-                    steps += 1
-                    controller_ms.append(command.policy_ms)
-                    if command.action_name != "stay":
-                        stayed_before = False
-                    continue
-                event = decode_json(RecognitionEvent, payload)
-                if event.frame_id < state.frame_id:
-                    continue
-                calls += 1
-                last_confidence = event.confidence if event.identity == person else 0.0
-                if last_confidence > 0 and first_correct is None:
-                    first_correct = steps
-                if stayed_before:
-                    break  # two stays at one pose: the rest of the budget would repeat it
-                stayed_before = True
+                    moves_seen.add(frame_id)
+                    if command.recognise or command.action != Action.STAY:
+                        tracker.moved(poses.get(frame_id, last_pose), poses[frame_id + 1])
             edge.stop()
         if edge.returncode not in (0, -15):  # -15: SIGTERM before its handler was installed
             raise RuntimeError(f"the edge failed ({edge.returncode}); see {edge.log_path}")
-        return Outcome(
-            confidence=last_confidence,
-            success=last_confidence > 0,
-            steps_to_first_correct=first_correct,
-            recognizer_calls=calls,
-            steps=steps,
-            final_distance_m=pose.radius_m,
-            final_arc_deg=pose.arc_deg,
-            controller_ms_mean=float(np.mean(controller_ms)) if controller_ms else 0.0,
-        )
+        return tracker.outcome(last_pose.radius_m, last_pose.arc_deg)
 
     def timed(self, job: Job) -> tuple[Job, Outcome, float]:
         start = time.perf_counter()
