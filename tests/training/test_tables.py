@@ -142,6 +142,8 @@ def test_bad_options_fail_in_one_line_before_anything_starts(
         (["--policy", str(tmp_path / "missing.onnx")], "no policy"),
         (["--policy", str(garbage)], "not an exported policy"),
         (["--distances-m", "-3"], "positive"),
+        (["--distances-m"], "expected at least one argument"),  # an empty grid
+        (["--angles-deg", "--quick"], "expected at least one argument"),
         (["--methods", "oracle-of-delphi"], "invalid choice"),
     ):
         with pytest.raises(SystemExit) as exit_info:
@@ -149,3 +151,18 @@ def test_bad_options_fail_in_one_line_before_anything_starts(
         err = capsys.readouterr().err.strip()
         assert exit_info.value.code == 2, args
         assert expected in err and "\n" not in err and "Traceback" not in err, err
+
+
+def test_the_papers_rule_fails_from_behind_in_setup_2(people: list[Path]) -> None:
+    """In front, within its detector's range (HOG on the 400x300 frame finds faces to ~1.5 m,
+    docs/results.md), it finds the face and recognises; from behind it sees no face and hovers
+    without asking (the paper's rule never searches), on both people."""
+    report = evaluate_table(
+        _options(
+            people, table="table2", policy=None, methods=("rule_paper",), distances_m=(1.0,),
+            angles_deg=(0.0, 180.0), max_steps=40,
+        )
+    )  # fmt: skip
+    cells = {c["angle_deg"]: c for c in report["rule_paper"]["cells"]}
+    assert cells[0.0]["success_rate"] == 1.0 and cells[0.0]["confidence"] > 0.3
+    assert cells[180.0]["confidence"] == 0.0 and cells[180.0]["recognizer_calls"] == 0
