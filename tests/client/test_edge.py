@@ -359,3 +359,11 @@ def test_an_edge_process_drops_bombs_without_memory_or_latency_cost(tmp_path: Pa
     assert summary["frames_malformed"] == 2 and summary["steps"] == 3
     assert summary["peak_rss_mb"] <= 500, summary
     assert summary["frame_to_cmd_ms_p99"] <= 10, summary
+
+
+def test_only_requests_the_service_refuses_are_request_errors() -> None:
+    """413 and 422 say "not this request": never an outage; 429 and 5xx say "not now"."""
+    from activeface.client.edge import _refused
+
+    assert all(_refused(status) for status in (400, 408, 413, 415, 422, 431))
+    assert not any(_refused(status) for status in (200, 429, 500, 502, 503, 504))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,10 @@ def test_people_outside_one_people_root_are_refused_before_anything_starts(
 def test_a_stack_enrols_everyone_resets_the_sim_and_flies_an_edge(
     people: list[Path], tmp_path: Path
 ) -> None:
-    with LocalStack(StackOptions(people=people, setup=2, log_dir=tmp_path)) as local:
+    # A copy: the stack writes each person's gallery image, and the shared people stay as built.
+    root = Path(shutil.copytree(people[0].parent, tmp_path / "people"))
+    people = [root / p.name for p in people]
+    with LocalStack(StackOptions(people=people, setup=2, log_dir=tmp_path / "logs")) as local:
         with RecognitionClient(local.server_url) as client:
             enrolled = sorted(identity.name for identity in client.list_identities())
         assert enrolled == sorted(p.name for p in people)
