@@ -119,7 +119,9 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
             default=2,
             help="people seed (never one the policies trained on)",
         )
-        parser.add_argument("--humans", type=int, default=4, help="people evaluated")
+        parser.add_argument(
+            "--humans", type=int, default=None, help="people evaluated (default 4; --quick: 2)"
+        )
         parser.add_argument(
             "--gallery", type=int, default=6, help="identities enrolled (>= humans)"
         )
@@ -146,7 +148,9 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         parser.add_argument("--transport", choices=["local", "zenoh"], default="local")
         parser.add_argument("--workers", type=int, default=2, help="processes (local transport)")
         parser.add_argument(
-            "--quick", action="store_true", help="fewer cells (2 people: --humans 2)"
+            "--quick",
+            action="store_true",
+            help="2 people and fewer starts: table1 1/4/7/15 m, table2 3/7 m x 0/120/240 deg",
         )
         parser.add_argument(
             "--methods",
@@ -297,9 +301,10 @@ def run_eval_table(args: argparse.Namespace) -> int:
         write_plot,
     )
 
+    humans = args.humans if args.humans is not None else (2 if args.quick else 4)
     options = EvalOptions(
-        table=args.table, policy=args.policy, humans_seed=args.humans_seed, humans=args.humans,
-        gallery=max(args.gallery, args.humans), episodes_per_cell=args.episodes_per_cell,
+        table=args.table, policy=args.policy, humans_seed=args.humans_seed, humans=humans,
+        gallery=max(args.gallery, humans), episodes_per_cell=args.episodes_per_cell,
         max_steps=args.max_steps, stop_confidence=args.stop_confidence, transport=args.transport,
         workers=args.workers, quick=args.quick, people_dir=args.people_dir, seed=args.seed,
         methods=tuple(args.methods), oracle_cache=args.oracle_cache,
