@@ -439,10 +439,12 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             "controller_ms_mean": float(np.mean([r["controller_ms_mean"] for r in runs[method]])),
             "episodes": runs[method],
         }
+    above_oracle = _cells_above_oracle(report)
     for alias, method in ALIASES.items():
         if method in report:
             report[alias] = report[method]
     report["meta"] = {
+        "above_oracle": above_oracle,
         **{k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
         "grid": asdict(grid),
         "people": [p.name for p in people[: options.humans]],
@@ -455,6 +457,30 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
         "metric": "confidence of the last recognition within the budget, 0 when wrong",
     }
     return report
+
+
+ABOVE_ORACLE_WHY = (
+    "the oracle's confidences come from the render cache's face-window recognitions, the "
+    "episodes' from live full-frame recognitions; at one pose the two differ by a median 0.022 "
+    "(docs/benchmarks.md, bench cache), so a row can pass the oracle by about that much"
+)
+
+
+def _cells_above_oracle(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every (row, cell) whose confidence is above the oracle's for that cell (see
+    :data:`ABOVE_ORACLE_WHY`); empty without an oracle row."""
+    if "oracle" not in report:
+        return []
+    best = {(c["distance_m"], c["angle_deg"]): c["confidence"] for c in report["oracle"]["cells"]}
+    return [
+        {"method": method, "distance_m": cell["distance_m"], "angle_deg": cell["angle_deg"],
+         "confidence": cell["confidence"],
+         "oracle": best[(cell["distance_m"], cell["angle_deg"])]}
+        for method, row in report.items()
+        if method != "oracle"
+        for cell in row["cells"]
+        if cell["confidence"] > best[(cell["distance_m"], cell["angle_deg"])]
+    ]  # fmt: skip
 
 
 def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
@@ -559,6 +585,15 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
     ):
         values = [form.format(report[m][field_name]) if m in episodic else "-" for m in methods]
         lines.append(f"| {label} | " + " | ".join(values) + " |" * (len(paper_rows) + 1))
+    above = meta.get("above_oracle", [])
+    if above:
+        cells = "; ".join(
+            f"{a['method']} at {a['distance_m']:g} m"
+            + (f", {a['angle_deg']:g}°" if setup == 2 else "")
+            + f": {a['confidence']:.3f} vs {a['oracle']:.3f}"
+            for a in above
+        )
+        lines += ["", f"Above the oracle: {cells}. Why: {ABOVE_ORACLE_WHY}."]
     lines += ["", f"Wall time: {meta['wall_s']:.0f} s."]
     path.write_text("\n".join(lines) + "\n")
 

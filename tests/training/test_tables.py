@@ -64,11 +64,15 @@ def test_every_method_has_its_cells_and_the_baselines_behave_as_the_paper_says(
     assert {c["distance_m"]: c for c in local_report["rule_search"]["cells"]}[1.0][
         "success_rate"
     ] == 1.0
-    # No row beats the best reachable confidence of its scenes (window vs full frame: 0.02).
+    # No row beats the best reachable confidence of its scenes (window vs full frame: 0.02),
+    # and the report names every cell where one passes it.
     oracle = {c["distance_m"]: c["confidence"] for c in local_report["oracle"]["cells"]}
+    above = {(a["method"], a["distance_m"]) for a in local_report["meta"]["above_oracle"]}
     for method in ("static", "rule_paper", "rule_search", "proposed"):
         for cell in local_report[method]["cells"]:
             assert cell["confidence"] <= oracle[cell["distance_m"]] + 0.02, method
+            passes = cell["confidence"] > oracle[cell["distance_m"]]
+            assert passes == ((method, cell["distance_m"]) in above), (method, cell)
     assert oracle[1.0] > 0.3
 
 
