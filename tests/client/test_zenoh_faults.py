@@ -622,11 +622,11 @@ class _EdgeTarget:
                 break
         assert command.frame_id == frame_id, f"a command for frame {command.frame_id}"
 
-    def malformed(self) -> float:
-        """The edge's own count, from its Prometheus endpoint."""
+    def frames(self, outcome: str) -> float:
+        """The edge's own count of frames by outcome, from its Prometheus endpoint."""
         text = httpx.get(self._metrics_url, timeout=5).text
         found = re.search(
-            r'^activeface_edge_frames_total\{outcome="malformed"\} (\S+)$', text, re.M
+            rf'^activeface_edge_frames_total\{{outcome="{outcome}"\}} (\S+)$', text, re.M
         )
         return float(found.group(1)) if found else 0.0
 
@@ -662,12 +662,15 @@ def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
         payload, attachment, frame_id = valid
         info = {**json.loads(attachment), "run_id": runs}
         edge_target.command_for(payload, json.dumps(info).encode(), frame_id)
-        assert edge_target.malformed() == sent
+        # A frame whose only fault is in its pixels is found malformed when the edge loop
+        # decodes it; one that a newer frame replaced first was never decoded: it counts as
+        # dropped. Every malformed frame is one or the other, and no valid frame is either.
+        assert edge_target.frames("malformed") + edge_target.frames("dropped") == sent
 
     fire()
     assert sent > 0
     summary = _stop_edge(edge_target.edge)
-    assert summary["frames_malformed"] == sent
+    assert summary["frames_malformed"] + summary["frames_dropped"] == sent
 
 
 class _DroneTarget:
