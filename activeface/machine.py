@@ -25,23 +25,32 @@ def _memory_gib() -> float | None:
     return None
 
 
+def process_memory_mb(field: str = "VmRSS", pid: int | str = "self") -> float | None:
+    """A memory figure of a process from ``/proc/<pid>/status``, in MiB: ``VmRSS`` (resident
+    now) or ``VmHWM`` (the peak of its address space). None where there is no /proc."""
+    status = Path(f"/proc/{pid}/status")
+    if not status.is_file():
+        return None
+    for line in status.read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1]) / 1024
+    return None
+
+
 def peak_rss_mb() -> float:
     """This process's peak resident memory so far, in MiB (0.0 where the OS does not say).
 
-    Linux: ``VmHWM``, the peak of this program's own address space. ``getrusage``'s
-    ``ru_maxrss`` is not used there: it survives fork and exec, so a child started by a large
-    parent reports the parent's peak."""
-    status = Path("/proc/self/status")
-    if status.is_file():
-        for line in status.read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
+    Linux: ``VmHWM``. ``getrusage``'s ``ru_maxrss`` is not used there: it survives fork and
+    exec, so a child started by a large parent reports the parent's peak."""
+    peak = process_memory_mb("VmHWM")
+    if peak is not None:
+        return peak
     try:
         import resource
     except ImportError:  # Windows
         return 0.0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 1024 / 1024 if platform.system() == "Darwin" else peak / 1024  # bytes / KiB
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return maxrss / 1024 / 1024 if platform.system() == "Darwin" else maxrss / 1024  # B / KiB
 
 
 def describe_machine() -> str:

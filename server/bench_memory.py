@@ -19,7 +19,7 @@ from pathlib import Path
 
 import httpx
 
-from activeface.machine import describe_machine
+from activeface.machine import describe_machine, process_memory_mb
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg
 
@@ -51,10 +51,10 @@ def large_image() -> bytes:
 
 
 def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for process {pid}")
+    rss = process_memory_mb("VmRSS", pid)
+    if rss is None:
+        raise RuntimeError(f"no VmRSS for process {pid}: bench memory needs Linux's /proc")
+    return rss
 
 
 class _RssSampler:

@@ -648,15 +648,16 @@ def edge_target(tmp_path: Path) -> Iterator[_EdgeTarget]:
 def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
     edge_target: _EdgeTarget,
 ) -> None:
-    sent = runs = 0
+    sent = runs = checkable = 0
 
     @given(st.lists(malformed_frames, min_size=1, max_size=6), valid_frames())
     @FUZZ
     def fire(batch: list[tuple[bytes, bytes | None]], valid: tuple[bytes, bytes, int]) -> None:
-        nonlocal sent, runs
+        nonlocal sent, runs, checkable
         for payload, attachment in batch:
             edge_target.rgb.put(payload, attachment=attachment)
         sent += len(batch)
+        checkable += sum(1 for frame in batch if _fails_its_check(*frame))
         # Each valid frame as a new drone run: the same frame id again would be a repeat.
         runs += 1
         payload, attachment, frame_id = valid
@@ -666,11 +667,22 @@ def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
         # decodes it; one that a newer frame replaced first was never decoded: it counts as
         # dropped. Every malformed frame is one or the other, and no valid frame is either.
         assert edge_target.frames("malformed") + edge_target.frames("dropped") == sent
+        # Faults the callback's check sees (info, sizes, JPEG header) are never just drops.
+        assert edge_target.frames("malformed") >= checkable
 
     fire()
     assert sent > 0
     summary = _stop_edge(edge_target.edge)
     assert summary["frames_malformed"] + summary["frames_dropped"] == sent
+
+
+def _fails_its_check(payload: bytes, attachment: bytes | None) -> bool:
+    """Whether :func:`protocol.check_frame` (what the edge's callback runs) refuses the frame."""
+    try:
+        protocol.check_frame(payload, attachment, 3840 * 2160)
+    except protocol.MessageError:
+        return True
+    return False
 
 
 class _DroneTarget:
