@@ -64,7 +64,9 @@ class LocalStack:
             raise StackError("a stack needs at least one person")
         self.options = options
         # Checked before any process starts: the sim's people, whose indices resets name.
-        self._people_root = Path(os.path.commonpath([str(p) for p in options.people]))
+        # The parents' common folder: with one person, that person's own folder would make the
+        # sim a one-person node that takes no person index.
+        self._people_root = Path(os.path.commonpath([str(p.parent) for p in options.people]))
         try:
             self._root_people = people_dirs(self._people_root)
         except FileNotFoundError as error:
@@ -169,7 +171,9 @@ class LocalStack:
         while time.monotonic() < deadline:
             for reply in self.session.get(key, payload=request.to_json_bytes(), timeout=30.0):
                 if reply.ok is None:
-                    raise StackError(f"the sim refused a reset: {reply.err}")
+                    error = reply.err
+                    reason = error.payload.to_bytes().decode(errors="replace") if error else "?"
+                    raise StackError(f"the sim refused a reset: {reason}")
                 return protocol.decode_json(DroneState, reply.ok.payload.to_bytes())
             time.sleep(0.5)
         raise StackError(f"the sim did not answer a reset within {timeout_s:g} s")

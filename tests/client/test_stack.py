@@ -24,23 +24,26 @@ def test_people_outside_one_people_root_are_refused_before_anything_starts(
         LocalStack(StackOptions(people=[people[0], people[1] / "meshes"], setup=1))
 
 
+@pytest.mark.parametrize("count", [1, 3])
 def test_a_stack_enrols_everyone_resets_the_sim_and_flies_an_edge(
-    people: list[Path], tmp_path: Path
+    people: list[Path], tmp_path: Path, count: int
 ) -> None:
+    """One person (the pipeline benchmark's default) or several; the last one is flown."""
     # A copy: the stack writes each person's gallery image, and the shared people stay as built.
     root = Path(shutil.copytree(people[0].parent, tmp_path / "people"))
-    people = [root / p.name for p in people]
+    people = [root / p.name for p in people[:count]]
+    last = count - 1
     with LocalStack(StackOptions(people=people, setup=2, log_dir=tmp_path / "logs")) as local:
         with RecognitionClient(local.server_url) as client:
             enrolled = sorted(identity.name for identity in client.list_identities())
         assert enrolled == sorted(p.name for p in people)
-        state = local.reset(1, distance_m=2.0, arc_deg=60.0, seed=3)
-        assert state.person == people[1].name
+        state = local.reset(last, distance_m=2.0, arc_deg=60.0, seed=3)
+        assert state.person == people[last].name
         assert state.pose.radius_m == pytest.approx(2.0, abs=0.05)
         assert state.pose.arc_deg == pytest.approx(60.0, abs=2.5)
         summary = tmp_path / "summary.jsonl"
         args = local.edge_args(
-            controller="static", target=people[1].name, target_confidence=1.0, max_steps=2,
+            controller="static", target=people[last].name, target_confidence=1.0, max_steps=2,
             summary=summary,
         )  # fmt: skip
         with ChildProcess(args, tmp_path / "edge.log", local.child_env) as edge:
