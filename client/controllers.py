@@ -51,6 +51,11 @@ class Controller(Protocol):
         """A new mission starts."""
         ...
 
+    def memory(self) -> object:
+        """What the controller carries from one frame to the next, hashable: the same memory
+        and the same frame give the same decision (() for a controller without memory)."""
+        ...
+
 
 class OnnxPolicy:
     """An exported policy (``.onnx`` + model card ``.json`` beside it) run by ONNX Runtime.
@@ -109,6 +114,9 @@ class PolicyController:
     def reset(self) -> None:
         pass
 
+    def memory(self) -> object:
+        return ()
+
 
 class StaticController:
     name = "static"
@@ -124,6 +132,9 @@ class StaticController:
 
     def reset(self) -> None:
         pass
+
+    def memory(self) -> object:
+        return ()
 
 
 FaceBoxes = Callable[[NDArray[np.uint8]], list[tuple[int, int, int, int]]]
@@ -148,6 +159,9 @@ class RuleController:
         self._holding = False
         self._step_back = False
         self._recognise_next = True
+
+    def memory(self) -> object:
+        return (self._best, self._holding, self._step_back, self._recognise_next)
 
     def decide(self, frame: NDArray[np.uint8]) -> Decision:
         start = time.perf_counter()

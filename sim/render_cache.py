@@ -75,6 +75,9 @@ class CacheSpec:
     arcs: list[int]
     """Arc steps cached: every position, or [0] (setup 1)."""
     recognition: RecognitionMode = "window"
+    observations: bool = True
+    """False: no policy frames are rendered or kept (an oracle's cache reads only the
+    recognitions; it saves the 400x300 render, about a third of a pose's time)."""
 
     @property
     def radius_steps(self) -> range:
@@ -104,6 +107,9 @@ class CacheSpec:
                 ],
                 "arcs": self.arcs,
                 "recognition": self.recognition,
+                # Only when False, so that the manifests and content digests of caches with
+                # frames stay what they were before the field existed.
+                **({} if self.observations else {"observations": False}),
             },
             indent=1,
         )
@@ -135,6 +141,7 @@ class CacheSpec:
             scene_person=scene_person,
             arcs=[int(a) for a in data["arcs"]],
             recognition=_recognition_mode(data["recognition"]),
+            observations=data.get("observations", True) is not False,
         )
 
     def differences(self, other: CacheSpec) -> list[str]:
@@ -144,7 +151,10 @@ class CacheSpec:
             for name, value in asdict(self.config).items()
             if asdict(other.config)[name] != value
         ]
-        for name in ("recognition", "people", "people_sha256", "scenes", "scene_person", "arcs"):
+        for name in (
+            "recognition", "people", "people_sha256", "scenes", "scene_person", "arcs",
+            "observations",
+        ):  # fmt: skip
             if getattr(self, name) != getattr(other, name):
                 fields.append(name)
         return fields
@@ -156,6 +166,8 @@ class CacheSpec:
     @property
     def scene_bytes_in_memory(self) -> int:
         """Bytes one scene's observations take in memory (the rest of a row is ~7 B a pose)."""
+        if not self.observations:
+            return 0
         width_px, height_px = self.config.observation_size
         return self.poses_per_scene * width_px * height_px * 3
 
@@ -274,14 +286,15 @@ def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
     world.set_scene(spec.scenes[scene_index])
     config = spec.config
     count = len(spec.arcs)
-    width_px, height_px = config.observation_size
+    width_px, height_px = config.observation_size if spec.observations else (0, 0)
     obs = np.empty((count, height_px, width_px, 3), np.uint8)
     faces = np.zeros(count, np.uint8)
     nearest = np.full(count, -1, np.int16)
     distance = np.full(count, np.nan, np.float32)
     for k, arc in enumerate(spec.arcs):
         grid = GridPose(radius_steps, arc)
-        obs[k] = world.render_observation(grid)
+        if spec.observations:
+            obs[k] = world.render_observation(grid)
         result = recognize_at(world, recognizer, grid, spec.recognition)
         faces[k] = min(result.faces, 255)
         if result.nearest is not None and result.distance is not None:
@@ -427,6 +440,8 @@ class RenderCache:
 
     def observation(self, scene: int, grid: GridPose) -> NDArray[np.uint8]:
         """The policy frame (read-only view), uint8 (H, W, 3)."""
+        if not self.spec.observations:
+            raise ValueError("this render cache holds no observations (built without frames)")
         row, slot = self._index(grid)
         frame: NDArray[np.uint8] = self._observations[scene][row, slot]
         return frame

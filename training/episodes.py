@@ -9,9 +9,12 @@ An episode ends at the step budget, at the first correct recognition reaching ``
 (when given, as an edge mission does), when the controller stays (or hovers without recognising,
 :attr:`Decision.recognise`) twice in a row at one pose, or when the pose has not changed for
 :data:`STUCK_STEPS` steps (e.g. *forward* against the minimum
-distance between stays): the simulator and the controllers are deterministic, so the rest of the
-budget would only repeat the same frames and recognitions (the reported confidence is the same; the
-recognizer's time is saved).
+distance between stays), or when the drone is back at a pose with the controller's memory as it
+was there and no recognition since (e.g. the search arc of ``rule_search`` round a person it cannot
+see: 72 steps instead of 400): the simulator and the controllers are deterministic, so the rest of
+the budget would only repeat the same frames and recognitions (the reported confidence is the same;
+the renderer's and recognizer's time is saved). The last rule needs the controller's
+:meth:`~activeface.client.controllers.Controller.memory`, which only a local episode sees.
 """
 
 from __future__ import annotations
@@ -73,6 +76,9 @@ class ArgmaxController:
     def reset(self) -> None:
         pass
 
+    def memory(self) -> object:
+        return ()
+
 
 class EpisodeTracker:
     """The stop rules and the measures of one episode (module docstring), fed what happened
@@ -94,12 +100,26 @@ class EpisodeTracker:
         self._steps_at_pose = 0
         self._awaiting_recognition = False
         self._reached = False
+        self._seen: set[tuple[object, object]] = set()  # (pose, memory) since the last recognition
+        self._cycled = False
 
-    def command(self, action: Action, recognise: bool, pose: object, controller_ms: float) -> None:
+    def command(
+        self,
+        action: Action,
+        recognise: bool,
+        pose: object,
+        controller_ms: float,
+        memory: object | None = None,
+    ) -> None:
         """A command, decided at ``pose``; ``recognise``: for a stay, whether a recognition
-        follows (False: a hover)."""
+        follows (False: a hover); ``memory``: the controller's memory when it decided (None:
+        unknown, so no cycle is detected)."""
         self.steps += 1
         self.controller_ms.append(controller_ms)
+        if memory is not None:
+            seen = (pose, memory)
+            self._cycled = self._cycled or seen in self._seen
+            self._seen.add(seen)
         if action is Action.STAY:
             stay = (pose, recognise)
             self._stayed_again = stay == self._last_stay
@@ -116,6 +136,7 @@ class EpisodeTracker:
         """The confidence reached by the last stay's recognition (0 when it was wrong)."""
         self.recognizer_calls += 1
         self.confidence = confidence
+        self._seen.clear()
         self._awaiting_recognition = False
         if confidence > 0 and self.first_correct is None:
             self.first_correct = self.steps
@@ -132,6 +153,7 @@ class EpisodeTracker:
             or self._reached
             or self._stayed_again
             or self._steps_at_pose >= STUCK_STEPS
+            or self._cycled
         )
 
     def outcome(self, final_distance_m: float, final_arc_deg: float) -> Outcome:
@@ -159,9 +181,10 @@ def run_episode(
     controller.reset()
     tracker = EpisodeTracker(max_steps, stop_confidence)
     while not tracker.done:
+        memory = controller.memory()
         decision = controller.decide(frame)
         grid = info["grid"]
-        tracker.command(decision.action, decision.recognise, grid, decision.policy_ms)
+        tracker.command(decision.action, decision.recognise, grid, decision.policy_ms, memory)
         if not decision.recognise:
             continue  # a hover: nothing moves and nobody is asked, so the frame stays the same
         frame, reward, _, _, info = env.step(env.actions.index(decision.action))

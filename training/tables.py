@@ -489,7 +489,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     training caches), built once per scene digest under the user's cache dir and reused.
 
     It covers starts to the farthest start + 1 m (capped at the world's 20 m): farther poses
-    only shrink the face. Its observations are 80x60 (the oracle reads no frames)."""
+    only shrink the face. It holds no policy frames (the oracle reads none)."""
     from activeface.paths import default_cache_dir
     from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
     from activeface.sim.oracle import oracle_cells, oracle_grids
@@ -498,11 +498,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
 
     grid = options.grid
     world = WorldConfig()
-    config = WorldConfig(
-        max_distance_m=min(world.max_distance_m, max(grid.distances_m) + 1.0),
-        observation_width_px=80,
-        observation_height_px=60,
-    )
+    config = WorldConfig(max_distance_m=min(world.max_distance_m, max(grid.distances_m) + 1.0))
     scenes, owners = [], []
     for episode in range(options.episodes_per_cell):
         for person in range(options.humans):
@@ -512,7 +508,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     spec = CacheSpec(
         config=config, people=people, people_sha256=[person_digest(p) for p in people],
         scenes=scenes, scene_person=owners,
-        arcs=[0] if grid.setup == 1 else list(range(config.arc_positions)),
+        arcs=[0] if grid.setup == 1 else list(range(config.arc_positions)), observations=False,
     )  # fmt: skip
     key = hashlib.sha256(spec.portable_json().encode()).hexdigest()
     root = (options.oracle_cache or default_cache_dir() / "oracle") / key[:16]

@@ -32,8 +32,10 @@ def _digests(root: Path) -> dict[str, str]:
 
 def test_same_seed_gives_the_same_files(people: list[Path], tmp_path: Path) -> None:
     again = build_people(seed=SEED, count=3, out_root=tmp_path)
-    first_root = people[0].parent
-    assert _digests(first_root) == _digests(again[0].parent)
+    built = _digests(again[0].parent)
+    # The fixture's folders may also hold what later commands add (a stack's gallery.png).
+    first = _digests(people[0].parent)
+    assert len(built) >= 9 and {name: first.get(name) for name in built} == built
 
 
 def test_other_seeds_give_other_people(people: list[Path], tmp_path: Path) -> None:

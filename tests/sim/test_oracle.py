@@ -232,3 +232,83 @@ def test_cache_commands_refuse_a_foreign_directory_in_one_line(
     )
     assert "no people" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_a_cache_without_frames_has_the_same_recognitions_and_refuses_frames(
+    cache_dir: Path, tmp_path: Path
+) -> None:
+    spec = RenderCache.load(cache_dir).spec
+    # Two scenes' nearest rows only: enough to compare, a fraction of the build.
+    near = WorldConfig(**{**spec.config.__dict__, "max_distance_m": 0.7})
+    frameless = CacheSpec(**{**spec.__dict__, "config": near, "observations": False})
+    root = tmp_path / "frameless"
+    assert sum(build(root, frameless, workers=2)) == 2 * 3 * 12
+    assert json.loads((root / "manifest.json").read_text())["observations"] is False
+    with_frames, without = RenderCache.load(cache_dir), RenderCache.load(root)
+    assert without.spec.observations is False and without.nbytes == 0
+    assert frameless.scene_bytes_in_memory == 0 < spec.scene_bytes_in_memory
+    for scene in range(2):
+        for radius in frameless.radius_steps:
+            for arc in spec.arcs:
+                grid = GridPose(radius, arc)
+                got, expected = without.recognition(scene, grid), with_frames.recognition(scene, grid)
+                assert (got.faces, got.nearest) == (expected.faces, expected.nearest)
+                if expected.distance is None:
+                    assert got.distance is None
+                else:
+                    assert got.distance == pytest.approx(expected.distance, abs=1e-5)
+    with pytest.raises(ValueError, match="no observations"):
+        without.observation(0, GridPose(5, 0))
+    # A cache with frames is another spec: its directory refuses the frameless build.
+    with pytest.raises(ValueError, match="observations"):
+        list(build(cache_dir, CacheSpec(**{**spec.__dict__, "observations": False})))
+    # The manifest of a cache with frames does not name the field (its digests are unchanged).
+    assert "observations" not in json.loads((cache_dir / "manifest.json").read_text())
+
+
+def test_a_search_that_comes_round_again_unchanged_ends_the_episode(cache_dir: Path) -> None:
+    """``rule_search`` with no face in sight arcs: once it is back where it started with the same
+    memory, every later frame would repeat, so the episode ends after one revolution (12 arcs
+    here) instead of the budget. A controller whose memory is unknown runs the whole budget, to
+    the same confidence."""
+    from activeface.client.controllers import RuleController
+    from activeface.training.episodes import run_episode
+
+    cache = RenderCache.load(cache_dir)
+    env = CachedActiveFaceEnv(cache, setup=2, episode_steps=400)
+
+    def fake_detector_that_sees_nobody(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
+        return []
+
+    rule = RuleController(fake_detector_that_sees_nobody, setup=2)
+    start = {"scene_index": 0, "distance_m": 2.0, "arc_deg": 90.0}
+    outcome = run_episode(env, rule, 400, **start)
+    assert outcome.steps == cache.config.arc_positions + 1
+    assert outcome.recognizer_calls == 0 and outcome.confidence == 0.0
+
+    class UnknownMemory(RuleController):
+        def memory(self) -> object:
+            return None
+
+    full = run_episode(env, UnknownMemory(fake_detector_that_sees_nobody, setup=2), 400, **start)
+    assert full.steps == 400 and full.confidence == outcome.confidence
+
+
+def test_the_cycle_rule_waits_for_a_recognition_free_cycle() -> None:
+    from activeface.training.episodes import EpisodeTracker
+
+    tracker = EpisodeTracker(max_steps=100)
+    tracker.command(Action.RIGHT, True, "a", 0.0, memory=())
+    tracker.command(Action.STAY, True, "b", 0.0, memory=())
+    tracker.recognition(0.5)  # a recognition: what was seen before it may not repeat
+    tracker.command(Action.LEFT, True, "b", 0.0, memory=())
+    tracker.command(Action.RIGHT, True, "a", 0.0, memory=())
+    assert not tracker.done
+    tracker.command(Action.LEFT, True, "b", 0.0, memory=(0.5,))
+    assert not tracker.done  # the same pose with another memory
+    tracker.command(Action.RIGHT, True, "a", 0.0, memory=())
+    assert tracker.done and tracker.confidence == 0.5
+    unknown = EpisodeTracker(max_steps=100)
+    for pose in "abab":
+        unknown.command(Action.RIGHT, True, pose, 0.0)
+    assert not unknown.done
