@@ -251,7 +251,8 @@ def test_a_cache_without_frames_has_the_same_recognitions_and_refuses_frames(
         for radius in frameless.radius_steps:
             for arc in spec.arcs:
                 grid = GridPose(radius, arc)
-                got, expected = without.recognition(scene, grid), with_frames.recognition(scene, grid)
+                got = without.recognition(scene, grid)
+                expected = with_frames.recognition(scene, grid)
                 assert (got.faces, got.nearest) == (expected.faces, expected.nearest)
                 if expected.distance is None:
                     assert got.distance is None
