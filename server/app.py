@@ -167,7 +167,9 @@ async def _read_uploads(images: list[UploadFile]) -> list[UploadedImage]:
     ]
 
 
-def create_app(
+# C901: the routes are small closures over this app's service, and mccabe adds them all to
+# the function that defines them (each handler alone is simple).
+def create_app(  # noqa: C901
     settings: ServerSettings, backend_factory: Callable[[], FaceBackend] | None = None
 ) -> FastAPI:
     """The service app. Models load in the background at start; ``/readyz`` says when they are.

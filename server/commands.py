@@ -268,7 +268,7 @@ def run_convert(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from activeface.paths import default_cache_dir
-    from activeface.server.model_cache import ensure_models, read_manifest
+    from activeface.server.onnx.model_cache import ensure_models, read_manifest
 
     cache_dir = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     ensure_models(cache_dir, force=args.force)

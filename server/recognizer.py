@@ -22,7 +22,7 @@ from PIL import Image
 
 from activeface.server import model_files
 from activeface.server.imaging import RgbImage, detection_copy
-from activeface.server.mmod_pyramid import levels_below_face_size
+from activeface.server.onnx.pyramid import levels_below_face_size
 from activeface.server.settings import DetectorName, ServerSettings
 
 #: Side of the aligned face chip in pixels and dlib's padding around the landmarks' face box.
@@ -243,7 +243,7 @@ class OnnxBackend:
         min_face_px: int = 0,
         max_face_px: int = 0,
     ) -> None:
-        from activeface.server.onnx_runtime import MmodDetector, ResnetEmbedder
+        from activeface.server.onnx.runtime import MmodDetector, ResnetEmbedder
 
         self.detector: str = detector
         self._upsample = upsample
@@ -386,7 +386,7 @@ def create_backend(settings: ServerSettings) -> FaceBackend:
     """The backend the settings name, with its models loaded (converted first if needed)."""
     if settings.backend == "dlib":
         return DlibBackend(detector=settings.detector, upsample=settings.upsample)
-    from activeface.server.model_cache import ensure_models
+    from activeface.server.onnx.model_cache import ensure_models
 
     return OnnxBackend(
         ensure_models(settings.cache_dir),

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from activeface.paths import default_cache_dir
 from activeface.recognition import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE, confidence
-from activeface.server.model_cache import ensure_models
+from activeface.server.onnx.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light

@@ -292,13 +292,11 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
 
 def run_eval_table(args: argparse.Namespace) -> int:
     from activeface.errors import CommandError
+    from activeface.training.table_report import write_json, write_markdown, write_plot
     from activeface.training.tables import (
         EvalOptions,
         check_options,
         evaluate_table,
-        write_json,
-        write_markdown,
-        write_plot,
     )
 
     humans = args.humans if args.humans is not None else (2 if args.quick else 4)

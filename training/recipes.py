@@ -144,12 +144,10 @@ def run_recipe(
         plan_cache,
     )
     from activeface.training.export import export_policy
+    from activeface.training.table_report import write_json, write_markdown, write_plot
     from activeface.training.tables import (
         EvalOptions,
         evaluate_table,
-        write_json,
-        write_markdown,
-        write_plot,
     )
     from activeface.training.train import TrainOptions, train
 

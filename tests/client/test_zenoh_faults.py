@@ -16,7 +16,6 @@ each restart 20 times and sends 1,000 hypothesis batches at each process (defaul
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import queue
@@ -25,7 +24,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack
-from functools import cache
 from pathlib import Path
 
 import httpx
@@ -34,25 +32,28 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from PIL import Image
+from zenoh_messages import (
+    BOMB_WARNINGS,
+    malformed_frames,
+    rejected_commands,
+    stale_commands,
+    valid_frames,
+)
 
 from activeface import protocol
 from activeface.client.edge import FrameSlot
 from activeface.process import ChildProcess, free_port
-from activeface.protocol import Command, DroneState, MessageError
+from activeface.protocol import Command, DroneState
 from activeface.zenoh_session import CLIENT_CONNECT_TIMEOUT_MS, ZenohSettings, open_session
 
 DRONE = "zf1"
-SETUP_1_ACTIONS = 3  # stay, forward, backward
-INT64_MAX = 2**63 - 1
 # A drone process start (PyBullet, the person's mesh) takes 2-8 s here, more under load.
 START_S = 90.0
 SOAK_CYCLES = int(os.environ.get("ACTIVEFACE_SOAK_CYCLES", "1"))
 RESUME_S = 20.0  # zenoh retries a lost link every <= 2 s (zenoh_session.CONNECT_RETRY)
 
-# The codec tests are cheap: many examples. A process-level run drives long-lived processes: no
-# deadline per example. Neither writes an example database into the working tree.
-CODEC = settings(max_examples=300, deadline=None, database=None)
+# A process-level run drives long-lived processes: no deadline per example, and no example
+# database written into the working tree.
 FUZZ = settings(
     max_examples=int(os.environ.get("ACTIVEFACE_FUZZ_EXAMPLES", "40")),
     deadline=None,
@@ -304,277 +305,6 @@ def test_a_client_started_before_its_router_waits_for_it() -> None:
             session.close()
 
 
-# -- malformed input: strategies ------------------------------------------------------------------
-#
-# Each strategy below makes only messages that break the contract in a known way (so each must
-# be counted exactly once); the decode-level tests check that they do, and the process-level
-# tests send them at the real processes.
-
-_VALID_INFO: dict[str, object] = {
-    "frame_id": 1, "width": 4, "height": 3, "encoding": "rgb8", "stamp_ns": 0,
-}  # fmt: skip
-_REQUIRED_INFO = ("frame_id", "width", "height", "stamp_ns")
-_RGB8_4X3 = bytes(4 * 3 * 3)
-_VALID_COMMAND: dict[str, object] = {"frame_id": 0, "action": 0}
-
-
-def _json(value: object) -> bytes:
-    return json.dumps(value).encode()
-
-
-def _not_a_json_object(data: bytes) -> bool:
-    try:
-        return not isinstance(json.loads(data), dict)
-    except (ValueError, UnicodeDecodeError):
-        return True
-
-
-_json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
-    lambda children: (
-        st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=4), children, max_size=3)
-    ),
-    max_leaves=8,
-)
-_not_json_objects = st.one_of(
-    st.binary(max_size=48).filter(_not_a_json_object),
-    _json_values.filter(lambda value: not isinstance(value, dict)).map(_json),
-)
-# Never an integer to pydantic (its lax mode takes "12" and 12.0, and true as 1: none of those).
-_not_an_int = st.one_of(
-    st.none(),
-    st.lists(st.integers(), max_size=2),
-    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
-    st.text(alphabet="abcdxyz_- ", max_size=8),
-    st.floats(-1e9, 1e9).filter(lambda x: not x.is_integer()),
-)
-_huge = st.integers(min_value=INT64_MAX + 1) | st.just(10**400)
-_below_zero = st.integers(max_value=-1)
-_dims = st.tuples(st.integers(1, 24), st.integers(1, 24))
-
-
-@cache
-def _jpeg(width: int, height: int) -> bytes:
-    rng = np.random.default_rng(width * 100 + height)
-    buffer = io.BytesIO()
-    Image.fromarray(rng.integers(0, 256, (height, width, 3), dtype=np.uint8)).save(buffer, "JPEG")
-    return buffer.getvalue()
-
-
-def _jpeg_claiming(width: int, height: int, claimed: tuple[int, int]) -> bytes:
-    """A small JPEG whose header (SOF0) claims ``claimed`` pixels: a decompression bomb."""
-    data = bytearray(_jpeg(width, height))
-    sof = data.index(b"\xff\xc0")
-    # SOF0 of an 8-bit, 3-component baseline JPEG: length 17, precision 8, then height, width
-    assert data[sof + 2 : sof + 5] == b"\x00\x11\x08"
-    assert data[sof + 5 : sof + 9] == height.to_bytes(2, "big") + width.to_bytes(2, "big")
-    data[sof + 5 : sof + 7] = claimed[1].to_bytes(2, "big")
-    data[sof + 7 : sof + 9] = claimed[0].to_bytes(2, "big")
-    return bytes(data)
-
-
-def _png(width: int, height: int) -> bytes:
-    buffer = io.BytesIO()
-    Image.new("RGB", (width, height)).save(buffer, "PNG")
-    return buffer.getvalue()
-
-
-def _info(width: int, height: int, encoding: str = "rgb8", **fields: object) -> bytes:
-    return _json({**_VALID_INFO, "width": width, "height": height, "encoding": encoding, **fields})
-
-
-_out_of_range_info = {
-    "frame_id": _below_zero | _huge,
-    "width": st.integers(max_value=0) | st.integers(min_value=16385),
-    "height": st.integers(max_value=0) | st.integers(min_value=16385),
-    "stamp_ns": _below_zero | _huge,
-}
-
-malformed_frames: st.SearchStrategy[tuple[bytes, bytes | None]] = st.one_of(
-    # attachment: missing, not JSON, cut short, not an object
-    st.binary(max_size=48).map(lambda payload: (payload, None)),
-    _not_json_objects.map(lambda attachment: (_RGB8_4X3, attachment)),
-    st.integers(0, len(_json(_VALID_INFO)) - 1).map(lambda n: (_RGB8_4X3, _json(_VALID_INFO)[:n])),
-    # fields: missing, of the wrong type, out of range; an unknown encoding
-    st.sampled_from(_REQUIRED_INFO).map(
-        lambda field: (_RGB8_4X3, _json({k: v for k, v in _VALID_INFO.items() if k != field}))
-    ),
-    st.tuples(st.sampled_from(_REQUIRED_INFO), _not_an_int).map(
-        lambda fv: (_RGB8_4X3, _json({**_VALID_INFO, fv[0]: fv[1]}))
-    ),
-    st.sampled_from(_REQUIRED_INFO).flatmap(
-        lambda field: _out_of_range_info[field].map(
-            lambda value: (_RGB8_4X3, _json({**_VALID_INFO, field: value}))
-        )
-    ),
-    st.one_of(st.none(), st.integers(), st.text(max_size=8))
-    .filter(lambda encoding: encoding not in ("rgb8", "jpeg"))
-    .map(lambda encoding: (_RGB8_4X3, _json({**_VALID_INFO, "encoding": encoding}))),
-    # rgb8: the wrong number of bytes; huge declared dimensions with a small payload
-    _dims.flatmap(
-        lambda wh: (
-            st.integers(0, 6 * wh[0] * wh[1])
-            .filter(lambda n: n != 3 * wh[0] * wh[1])
-            .map(lambda n: (bytes(n), _info(*wh)))
-        )
-    ),
-    st.tuples(st.integers(1000, 16384), st.integers(1000, 16384), st.binary(max_size=64)).map(
-        lambda whp: (whp[2], _info(whp[0], whp[1]))
-    ),
-    # jpeg: not a JPEG at all, cut short, another size than declared, a bomb header, a PNG
-    st.tuples(_dims, st.binary(max_size=64).filter(lambda b: not b.startswith(b"\xff\xd8"))).map(
-        lambda dp: (dp[1], _info(*dp[0], encoding="jpeg"))
-    ),
-    st.tuples(_dims, st.floats(0.0, 0.99)).map(
-        lambda df: (_jpeg(*df[0])[: int(len(_jpeg(*df[0])) * df[1])], _info(*df[0], "jpeg"))
-    ),
-    st.tuples(_dims, _dims)
-    .filter(lambda dd: dd[0] != dd[1])
-    .map(lambda dd: (_jpeg(*dd[0]), _info(*dd[1], encoding="jpeg"))),
-    st.tuples(_dims, st.tuples(st.integers(1, 65535), st.integers(1, 65535)))
-    .filter(lambda dc: dc[0] != dc[1])
-    .map(lambda dc: (_jpeg_claiming(*dc[0], claimed=dc[1]), _info(*dc[0], encoding="jpeg"))),
-    _dims.map(lambda wh: (_png(*wh), _info(*wh, encoding="jpeg"))),
-)
-
-
-@st.composite
-def valid_frames(draw: st.DrawFn) -> tuple[bytes, bytes, int]:
-    """(payload, attachment, frame_id) of a frame that follows the contract, extremes included."""
-    width, height = draw(_dims)
-    frame_id = draw(st.integers(1, INT64_MAX))  # 0 is the edge tests' warm-up frame
-    stamp_ns = draw(st.integers(0, INT64_MAX))
-    encoding = draw(st.sampled_from(["rgb8", "jpeg"]))
-    payload = _jpeg(width, height) if encoding == "jpeg" else bytes(width * height * 3)
-    return payload, _info(width, height, encoding, frame_id=frame_id, stamp_ns=stamp_ns), frame_id
-
-
-_command_fields = ("frame_id", "action")
-rejected_commands: st.SearchStrategy[bytes] = st.one_of(
-    _not_json_objects,
-    st.integers(0, len(_json(_VALID_COMMAND)) - 1).map(lambda n: _json(_VALID_COMMAND)[:n]),
-    st.sampled_from(_command_fields).map(
-        lambda field: _json({k: v for k, v in _VALID_COMMAND.items() if k != field})
-    ),
-    st.tuples(st.sampled_from(_command_fields), _not_an_int).map(
-        lambda fv: _json({**_VALID_COMMAND, fv[0]: fv[1]})
-    ),
-    st.one_of(
-        st.tuples(st.just("action_name"), st.none() | st.integers() | st.lists(st.text())),
-        st.tuples(
-            st.just("probs"),
-            st.text(max_size=4)
-            | st.integers()
-            | st.lists(st.text(min_size=1, alphabet="xyz"), min_size=1),
-        ),
-        st.tuples(st.just("policy_ms"), st.none() | st.text(alphabet="xyz", max_size=4)),
-    ).map(lambda fv: _json({**_VALID_COMMAND, fv[0]: fv[1]})),
-    # a frame id outside [0, 2^63)
-    (_below_zero | _huge).map(lambda frame_id: _json({"frame_id": frame_id, "action": 0})),
-    # an action outside setup 1's three, for any frame
-    st.tuples(st.integers(0, INT64_MAX), _below_zero | st.integers(min_value=SETUP_1_ACTIONS)).map(
-        lambda fa: _json({"frame_id": fa[0], "action": fa[1]})
-    ),
-)
-
-
-@st.composite
-def stale_commands(draw: st.DrawFn, current: int) -> bytes:
-    """A valid command, extremes in its optional fields, for any frame but ``current``."""
-    frame_id = (current + draw(st.integers(1, INT64_MAX))) % (INT64_MAX + 1)
-    action = draw(st.integers(0, SETUP_1_ACTIONS - 1))
-    if draw(st.booleans()):  # numbers no float holds, and the NaN that Python's json writes
-        return (
-            b'{"frame_id": %d, "action": %d, "probs": [1e400, -1e400, NaN], "policy_ms": 1e400}'
-            % (
-                frame_id,
-                action,
-            )
-        )
-    return _json({
-        "frame_id": frame_id,
-        "action": action,
-        "action_name": draw(st.text(max_size=16)),
-        "probs": draw(st.lists(st.floats(allow_nan=False, allow_infinity=False), max_size=5)),
-        "policy_ms": draw(st.floats(allow_nan=False, allow_infinity=False)),
-    })  # fmt: skip
-
-
-# -- malformed input: the codecs ------------------------------------------------------------------
-
-
-# Bomb headers make Pillow warn (and refuse the largest) before the size check rejects them.
-_BOMB_WARNINGS = pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")
-
-
-@_BOMB_WARNINGS
-@given(malformed_frames)
-@CODEC
-def test_every_malformed_frame_is_a_message_error(frame: tuple[bytes, bytes | None]) -> None:
-    with pytest.raises(MessageError):
-        protocol.decode_frame(*frame)
-
-
-@given(valid_frames())
-@CODEC
-def test_valid_frames_decode_to_their_declared_size(frame: tuple[bytes, bytes, int]) -> None:
-    payload, attachment, frame_id = frame
-    image, info = protocol.decode_frame(payload, attachment)
-    assert image.shape == (info.height, info.width, 3) and image.dtype == np.uint8
-    assert info.frame_id == frame_id
-
-
-@given(
-    st.binary(max_size=256),
-    st.none()
-    | st.binary(max_size=128)
-    | _json_values.map(_json)
-    | valid_frames().map(lambda f: f[1]),
-)
-@CODEC
-def test_only_message_errors_escape_decode_frame(payload: bytes, attachment: bytes | None) -> None:
-    """Anything at all: a frame whose numbers fit the int64 every receiver uses, or a
-    MessageError (nothing else: an exception in a Zenoh callback or the edge loop is a crash)."""
-    try:
-        image, info = protocol.decode_frame(payload, attachment)
-    except MessageError:
-        return
-    assert image.shape == (info.height, info.width, 3)
-    assert 0 <= info.frame_id <= INT64_MAX and 0 <= info.stamp_ns <= INT64_MAX
-
-
-@given(rejected_commands)
-@CODEC
-def test_every_rejected_command_is_malformed_or_an_unknown_action(data: bytes) -> None:
-    try:
-        command = protocol.decode_json(Command, data)
-    except MessageError:
-        return
-    assert not 0 <= command.action < SETUP_1_ACTIONS, command
-
-
-@given(
-    st.integers(0, INT64_MAX).flatmap(
-        lambda current: stale_commands(current).map(lambda c: (current, c))
-    )
-)
-@CODEC
-def test_stale_commands_decode(current_and_command: tuple[int, bytes]) -> None:
-    current, data = current_and_command
-    command = protocol.decode_json(Command, data)
-    assert command.frame_id != current and 0 <= command.action < SETUP_1_ACTIONS
-
-
-@given(st.binary(max_size=256) | _json_values.map(_json))
-@CODEC
-def test_only_message_errors_escape_decode_json(data: bytes) -> None:
-    try:
-        command = protocol.decode_json(Command, data)
-    except MessageError:
-        return
-    assert 0 <= command.frame_id <= INT64_MAX
-
-
 # -- malformed input: the real processes ----------------------------------------------------------
 
 
@@ -644,7 +374,7 @@ def edge_target(tmp_path: Path) -> Iterator[_EdgeTarget]:
             yield target
 
 
-@_BOMB_WARNINGS
+@BOMB_WARNINGS
 def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
     edge_target: _EdgeTarget,
 ) -> None:

@@ -18,9 +18,10 @@ from activeface.digests import sha256_file
 from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 from activeface.samples import load_photo, to_array
 from activeface.server import model_files
-from activeface.server.dlib_format import DlibFormatError, read_mmod, read_resnet
-from activeface.server.model_cache import ensure_models, read_manifest
-from activeface.server.onnx_runtime import MmodDetector
+from activeface.server.onnx.dlib_format import read_mmod, read_resnet
+from activeface.server.onnx.dlib_layers import DlibFormatError
+from activeface.server.onnx.model_cache import ensure_models, read_manifest
+from activeface.server.onnx.runtime import MmodDetector
 from activeface.server.recognizer import (
     DlibBackend,
     Landmarks,

@@ -107,7 +107,7 @@ def test_a_minimum_face_size_still_finds_a_face_above_it(backend: str) -> None:
     """The speed hint: levels that only find smaller faces are skipped, the face stays (its
     cost is measured by `bench cache`, not here)."""
     from activeface.paths import default_cache_dir
-    from activeface.server.model_cache import ensure_models
+    from activeface.server.onnx.model_cache import ensure_models
     from activeface.server.recognizer import OnnxBackend
 
     upsampled: DlibBackend | OnnxBackend = (
@@ -129,8 +129,8 @@ def test_a_minimum_face_size_still_finds_a_face_above_it(backend: str) -> None:
 
 def test_mmod_on_onnx_skips_levels_below_a_per_call_minimum() -> None:
     from activeface.paths import default_cache_dir
-    from activeface.server.model_cache import ensure_models
-    from activeface.server.onnx_runtime import MmodDetector
+    from activeface.server.onnx.model_cache import ensure_models
+    from activeface.server.onnx.runtime import MmodDetector
 
     detector = MmodDetector(ensure_models(default_cache_dir())["mmod"], 1)
     assert detector.level_range(10) == (0, 9)

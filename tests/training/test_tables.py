@@ -7,13 +7,11 @@ from pathlib import Path
 
 import pytest
 
+from activeface.training.table_report import write_json, write_markdown, write_plot
 from activeface.training.tables import (
     METHODS,
     EvalOptions,
     evaluate_table,
-    write_json,
-    write_markdown,
-    write_plot,
 )
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"

@@ -53,8 +53,8 @@ class ModelRecord:
 
 
 def _sources() -> list[ModelSource]:
-    from activeface.server.dlib_format import read_mmod, read_resnet
-    from activeface.server.onnx_export import build_detector_model, build_embedding_model
+    from activeface.server.onnx.dlib_format import read_mmod, read_resnet
+    from activeface.server.onnx.export import build_detector_model, build_embedding_model
 
     return [
         ModelSource(

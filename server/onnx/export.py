@@ -10,7 +10,7 @@
 * :func:`build_pyramid_model` -- dlib's tiled image pyramid for one fixed image size, to be
   merged in front of the detector graph.
 
-Everything the runners (:mod:`activeface.server.onnx_runtime`) need -- mean colours,
+Everything the runners (:mod:`activeface.server.onnx.runtime`) need -- mean colours,
 detector windows, NMS thresholds, pyramid settings, output->input coordinate mapping -- is
 stored as JSON in the model's ``metadata_props`` under :data:`META_KEY`, so an exported
 ``.onnx`` file is self contained.
@@ -29,7 +29,7 @@ import onnx
 from numpy.typing import NDArray
 from onnx import TensorProto, helper, numpy_helper
 
-from activeface.server.dlib_format import (
+from activeface.server.onnx.dlib_layers import (
     AddPrevLayer,
     AffineLayer,
     ConvLayer,
@@ -44,7 +44,7 @@ from activeface.server.dlib_format import (
     SkipLayer,
     TagLayer,
 )
-from activeface.server.mmod_pyramid import (
+from activeface.server.onnx.pyramid import (
     Rect,
     clamp_level_range,
     pyramid_layout,
@@ -198,6 +198,67 @@ def _static(shape: _Shape) -> tuple[int, int, int]:
     return c, h, w
 
 
+def _emit_conv(
+    g: _GraphBuilder, x: str, shape: _Shape, layer: ConvLayer, affine: AffineLayer | None
+) -> tuple[str, _Shape]:
+    """A ``con_`` (and its ReLU), with ``affine`` (the per-channel ``affine_`` after it, when
+    folded) merged into its filters and bias."""
+    w = layer.weights
+    b = layer.bias if layer.bias is not None else np.zeros(layer.num_filters, np.float32)
+    if affine is not None:
+        w = (w * affine.gamma[:, None, None, None]).astype(np.float32)
+        b = (b * affine.gamma + affine.beta).astype(np.float32)
+    x = g.op(
+        "Conv",
+        [x, g.const(w, "W"), g.const(b, "B")],
+        kernel_shape=[layer.nr, layer.nc],
+        strides=[layer.stride_y, layer.stride_x],
+        pads=[layer.padding_y, layer.padding_x, layer.padding_y, layer.padding_x],
+    )
+    if layer.use_relu:
+        x = g.op("Relu", [x])
+    return x, (
+        layer.num_filters,
+        _conv_out(shape[1], layer.nr, layer.stride_y, layer.padding_y),
+        _conv_out(shape[2], layer.nc, layer.stride_x, layer.padding_x),
+    )
+
+
+def _emit_pool(g: _GraphBuilder, x: str, shape: _Shape, layer: PoolLayer) -> tuple[str, _Shape]:
+    if layer.is_global:
+        x = g.op("GlobalAveragePool" if layer.kind == "avg" else "GlobalMaxPool", [x])
+        return x, (shape[0], 1, 1)
+    x = g.op(
+        "AveragePool" if layer.kind == "avg" else "MaxPool",
+        [x],
+        kernel_shape=[layer.nr, layer.nc],
+        strides=[layer.stride_y, layer.stride_x],
+        pads=[layer.padding_y, layer.padding_x, layer.padding_y, layer.padding_x],
+    )
+    return x, (
+        shape[0],
+        _conv_out(shape[1], layer.nr, layer.stride_y, layer.padding_y),
+        _conv_out(shape[2], layer.nc, layer.stride_x, layer.padding_x),
+    )
+
+
+def _emit_add(
+    g: _GraphBuilder, x: str, shape: _Shape, y: str, yshape: _Shape
+) -> tuple[str, _Shape]:
+    """``add_prev``: x + y. With different shapes, as dlib's tt::add: the output has the max of
+    both shapes, missing values are 0 (the strided shortcut of the ResNet is smaller than the
+    block output)."""
+    if shape != yshape:
+        a, b = _static(shape), _static(yshape)
+        out = (max(a[0], b[0]), max(a[1], b[1]), max(a[2], b[2]))
+        if a != out:
+            x = g.pad(x, [0, 0, 0, 0, 0, out[0] - a[0], out[1] - a[1], out[2] - a[2]])
+        if b != out:
+            y = g.pad(y, [0, 0, 0, 0, 0, out[0] - b[0], out[1] - b[1], out[2] - b[2]])
+        shape = out
+    return g.op("Add", [x, y]), shape
+
+
 def _emit_layers(
     g: _GraphBuilder, x: str, shape: _Shape, layers: Sequence[Layer], fold_affine: bool
 ) -> tuple[str, _Shape]:
@@ -215,83 +276,40 @@ def _emit_layers(
     while i < len(layers):
         layer = layers[i]
         if isinstance(layer, ConvLayer):
-            w = layer.weights
-            b = layer.bias if layer.bias is not None else np.zeros(layer.num_filters, np.float32)
             nxt = layers[i + 1] if i + 1 < len(layers) else None
-            if (
-                fold_affine
+            affine = (
+                nxt
+                if fold_affine
                 and isinstance(nxt, AffineLayer)
                 and nxt.mode == "conv"
                 and not nxt.disabled
-            ):
-                # conv followed by a per-channel affine == conv with scaled filters/bias.
-                w = (w * nxt.gamma[:, None, None, None]).astype(np.float32)
-                b = (b * nxt.gamma + nxt.beta).astype(np.float32)
+                else None
+            )
+            x, shape = _emit_conv(g, x, shape, layer, affine)
+            if affine is not None:
                 i += 1
-            x = g.op(
-                "Conv",
-                [x, g.const(w, "W"), g.const(b, "B")],
-                kernel_shape=[layer.nr, layer.nc],
-                strides=[layer.stride_y, layer.stride_x],
-                pads=[layer.padding_y, layer.padding_x, layer.padding_y, layer.padding_x],
-            )
-            if layer.use_relu:
-                x = g.op("Relu", [x])
-            shape = (
-                layer.num_filters,
-                _conv_out(shape[1], layer.nr, layer.stride_y, layer.padding_y),
-                _conv_out(shape[2], layer.nc, layer.stride_x, layer.padding_x),
-            )
-        elif isinstance(layer, AffineLayer):
-            if not layer.disabled:
-                if layer.mode != "conv":
-                    raise NotImplementedError("affine_ in FC mode")
-                x = g.op("Mul", [x, g.const(layer.gamma.reshape(1, -1, 1, 1), "gamma")])
-                x = g.op("Add", [x, g.const(layer.beta.reshape(1, -1, 1, 1), "beta")])
-        elif isinstance(layer, ReluLayer):
-            if not layer.disabled:
-                x = g.op("Relu", [x])
+        elif isinstance(layer, AffineLayer) and not layer.disabled:
+            if layer.mode != "conv":
+                raise NotImplementedError("affine_ in FC mode")
+            x = g.op("Mul", [x, g.const(layer.gamma.reshape(1, -1, 1, 1), "gamma")])
+            x = g.op("Add", [x, g.const(layer.beta.reshape(1, -1, 1, 1), "beta")])
+        elif isinstance(layer, ReluLayer) and not layer.disabled:
+            x = g.op("Relu", [x])
         elif isinstance(layer, PoolLayer):
-            if layer.is_global:
-                x = g.op("GlobalAveragePool" if layer.kind == "avg" else "GlobalMaxPool", [x])
-                shape = (shape[0], 1, 1)
-            else:
-                x = g.op(
-                    "AveragePool" if layer.kind == "avg" else "MaxPool",
-                    [x],
-                    kernel_shape=[layer.nr, layer.nc],
-                    strides=[layer.stride_y, layer.stride_x],
-                    pads=[layer.padding_y, layer.padding_x, layer.padding_y, layer.padding_x],
-                )
-                shape = (
-                    shape[0],
-                    _conv_out(shape[1], layer.nr, layer.stride_y, layer.padding_y),
-                    _conv_out(shape[2], layer.nc, layer.stride_x, layer.padding_x),
-                )
+            x, shape = _emit_pool(g, x, shape, layer)
         elif isinstance(layer, TagLayer):
             tags[layer.id] = (x, shape)
         elif isinstance(layer, SkipLayer):
             x, shape = tags[layer.id]
         elif isinstance(layer, AddPrevLayer):
-            y, yshape = tags[layer.tag]
-            if shape != yshape:
-                # dlib's tt::add: the output has the max of both shapes, missing values are 0
-                # (the strided shortcut of the ResNet is smaller than the block output).
-                a, b_ = _static(shape), _static(yshape)
-                out = (max(a[0], b_[0]), max(a[1], b_[1]), max(a[2], b_[2]))
-                if a != out:
-                    x = g.pad(x, [0, 0, 0, 0, 0, out[0] - a[0], out[1] - a[1], out[2] - a[2]])
-                if b_ != out:
-                    y = g.pad(y, [0, 0, 0, 0, 0, out[0] - b_[0], out[1] - b_[1], out[2] - b_[2]])
-                shape = out
-            x = g.op("Add", [x, y])
+            x, shape = _emit_add(g, x, shape, *tags[layer.tag])
         elif isinstance(layer, FcLayer):
             x = g.op("Flatten", [x], axis=1)
             x = g.op("MatMul", [x, g.const(layer.weights, "fcW")])
             if layer.bias is not None:
                 x = g.op("Add", [x, g.const(layer.bias, "fcB")])
             shape = (layer.num_outputs, None, None)
-        else:
+        elif not isinstance(layer, AffineLayer | ReluLayer):  # disabled ones emit nothing
             raise NotImplementedError(type(layer).__name__)
         i += 1
     return x, shape
@@ -327,7 +345,7 @@ def build_embedding_model(parsed: DlibNet, fold_affine: bool = True) -> onnx.Mod
     (the raw fc output; dlib does not L2-normalise it either).  Batch size is dynamic.
 
     Args:
-        parsed: result of :func:`activeface.server.dlib_format.read_resnet`.
+        parsed: result of :func:`activeface.server.onnx.dlib_format.read_resnet`.
         fold_affine: fold every ``affine_`` that follows a ``con_`` into the conv weights
             (faster; changes float rounding only, ~1e-6).
     """
@@ -383,7 +401,7 @@ def build_detector_model(parsed: DlibNet, fold_affine: bool = True) -> onnx.Mode
     point ``(8c+14, 8r+14)`` (see :class:`MmodMetadata`, stored in the model).
 
     Args:
-        parsed: result of :func:`activeface.server.dlib_format.read_mmod`.
+        parsed: result of :func:`activeface.server.onnx.dlib_format.read_mmod`.
         fold_affine: as in :func:`build_embedding_model`.
     """
     if not isinstance(parsed.input, InputRgbImagePyramid) or not isinstance(parsed.loss, LossMmod):
@@ -427,7 +445,7 @@ def build_pyramid_model(
     """ONNX graph (static shapes, one per image size) building the tiled pyramid canvas.
 
     Input ``rgb`` uint8 [rows, cols, 3]; output ``canvas`` float32 [1,3,R,C] laid out like
-    :func:`activeface.server.onnx_runtime.tiled_pyramid`.  Levels are chained ``Resize``
+    :func:`activeface.server.onnx.runtime.tiled_pyramid`.  Levels are chained ``Resize``
     ops (linear, align_corners: the same sampling grid as dlib) so only float rounding
     differs from dlib (~1e-7).  Tiles are assembled per column with Pad/Concat and the two
     columns summed (they don't overlap), which is much cheaper than numpy.

@@ -2,12 +2,10 @@
 
 * :class:`ResnetEmbedder` -- 128-D face embeddings from aligned 150x150 chips.
 * :class:`MmodDetector` -- dlib's CNN face detector (``cnn_face_detection_model_v1``).
-* :func:`tiled_pyramid`, :func:`dlib_resize_bilinear`, :func:`scores_to_detections`,
-  :func:`nms` -- numpy re-implementations of what dlib does around the detector network
-  (public so they can be tested on their own); :func:`pyramid_layout` and
-  :func:`pyramid_level_sizes` are re-exported from :mod:`activeface.server.mmod_pyramid`.
+* what dlib does around the detector network, in numpy: :mod:`.preprocess` (resizing, the tiled
+  pyramid) and :mod:`.decode` (boxes, NMS).
 
-The runners take ONNX models made by :mod:`activeface.server.onnx_export` (converting
+The runners take ONNX models made by :mod:`activeface.server.onnx.export` (converting
 dlib's ``.dat`` files is the model cache's job) and read everything else they need from the
 models' metadata.
 """
@@ -30,34 +28,25 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.server.heap import LARGE_REQUEST_PIXELS
-from activeface.server.mmod_pyramid import (
-    Rect,
-    clamp_level_range,
-    levels_below_face_size,
-    pyramid_layout,
-    pyramid_level_sizes,
-)
-from activeface.server.onnx_export import (
+from activeface.server.onnx.decode import MmodDetection, scores_to_detections
+from activeface.server.onnx.export import (
     EMBEDDING_KIND,
     MmodMetadata,
     build_pyramid_model,
     read_metadata,
 )
+from activeface.server.onnx.preprocess import tiled_pyramid
+from activeface.server.onnx.pyramid import (
+    Rect,
+    levels_below_face_size,
+    pyramid_level_sizes,
+)
 
 __all__ = [
-    "MmodDetection",
     "MmodDetector",
     "OnnxModelSource",
     "ResnetEmbedder",
-    "TiledPyramid",
     "create_session",
-    "dlib_resize_bilinear",
-    "nms",
-    "normalize_rgb",
-    "pyramid_layout",
-    "pyramid_level_sizes",
-    "scores_to_detections",
-    "tiled_pyramid",
 ]
 
 #: An ONNX model: a path to a ``.onnx`` file, its bytes, or the model itself.
@@ -114,7 +103,7 @@ class ResnetEmbedder:
     ~1e-6.  Thread-safe (ONNX Runtime sessions may be run concurrently).
 
     Args:
-        model: a model from :func:`activeface.server.onnx_export.build_embedding_model`.
+        model: a model from :func:`activeface.server.onnx.export.build_embedding_model`.
         intra_op_num_threads, providers: see :func:`create_session`.
     """
 
@@ -139,299 +128,6 @@ class ResnetEmbedder:
             return np.zeros((0, 128), np.float32)
         out = self.session.run(["embeddings"], {"chips": np.ascontiguousarray(chips)})[0]
         return np.asarray(out, dtype=np.float32)
-
-
-# ----------------------------------------------------------------------------------------
-# dlib image pyramid (numpy re-implementation)
-# ----------------------------------------------------------------------------------------
-
-
-def _f32(x: Any) -> NDArray[np.float32]:
-    return np.asarray(x, dtype=np.float32)
-
-
-def dlib_resize_bilinear(
-    src: NDArray[np.float32], out_rows: int, out_cols: int
-) -> NDArray[np.float32]:
-    """Bit-exact replica of dlib's float ``resize_image`` (bilinear, SSE path).
-
-    dlib maps output pixel c to input x = c*(in-1)/(out-1) ("align corners").  Its SIMD
-    loop accumulates x in float32 4 columns at a time and blends with float32 weights
-    ``(1-ty)(1-tx)`` etc.; the last few columns (where x+1 would leave the image) take a
-    scalar path mixing double and float.  Reproducing that keeps pyramid values identical.
-
-    Args:
-        src: float32 [C, rows, cols].
-    Returns:
-        float32 [C, out_rows, out_cols].
-    """
-    c_, in_r, in_c = src.shape
-    out = np.empty((c_, out_rows, out_cols), np.float32)
-    if out.size == 0 or src.size == 0:
-        return out
-    xs = (in_c - 1) / max(out_cols - 1, 1)
-    ys = (in_r - 1) / max(out_rows - 1, 1)
-    # rows: y accumulated in double
-    y = np.add.accumulate(np.concatenate([[-ys], np.full(out_rows, ys)]))[1:]
-    top = np.floor(y).astype(np.int64)
-    bottom = np.minimum(top + 1, in_r - 1)
-    tb = y - top
-    tb32 = _f32(tb)[:, None]
-    itb32 = _f32(1 - tb)[:, None]
-    # SIMD columns: lane l starts at float32(-4*xs + l*xs), then += float32(4*xs) per group
-    x0 = -4 * xs
-    lanes = _f32([x0, x0 + xs, x0 + 2 * xs, x0 + 3 * xs])
-    n_groups = (out_cols + 3) // 4 + 1
-    step = np.full((n_groups, 4), np.float32(4 * xs), np.float32)
-    step[0] = lanes + np.float32(4 * xs)
-    gx = np.add.accumulate(step, axis=0, dtype=np.float32)  # sequential float32 sums
-    gleft = gx.astype(np.int32)  # truncation (_mm_cvttps_epi32)
-    gright = gleft + 1
-    ok = gright[:, 3] < in_c
-    n_simd = int(np.argmin(ok)) if not ok.all() else n_groups
-    # dlib's loop only stops on the x test; for every pyramid_down<6> size up to 8000 px
-    # it stops within the row (checked offline), so never more than out_cols columns.
-    n_simd = min(n_simd, out_cols // 4)
-    cs = n_simd * 4
-    if cs:
-        sx = gx[:n_simd].reshape(-1)
-        left = gleft[:n_simd].reshape(-1)
-        right = left + 1
-        lr = (sx - left.astype(np.float32)).astype(np.float32)
-        ilr = (np.float32(1) - lr).astype(np.float32)
-        tl = src[:, top[:, None], left[None, :]]
-        tr = src[:, top[:, None], right[None, :]]
-        bl = src[:, bottom[:, None], left[None, :]]
-        br = src[:, bottom[:, None], right[None, :]]
-        acc = (itb32 * ilr) * tl
-        acc += (itb32 * lr) * tr
-        acc += (tb32 * ilr) * bl
-        acc += (tb32 * lr) * br
-        out[:, :, :cs] = acc
-    if cs < out_cols:
-        # scalar tail: x restarts from double arithmetic
-        n_t = out_cols - cs
-        xt = np.add.accumulate(np.concatenate([[-xs + cs * xs], np.full(n_t, xs)]))[1:]
-        left_t = np.floor(xt).astype(np.int64)
-        right_t = np.minimum(left_t + 1, in_c - 1)
-        lr_t = _f32(xt - left_t)
-        ilr_t = np.float32(1) - lr_t
-        tl = src[:, top[:, None], left_t[None, :]]
-        tr = src[:, top[:, None], right_t[None, :]]
-        bl = src[:, bottom[:, None], left_t[None, :]]
-        br = src[:, bottom[:, None], right_t[None, :]]
-        upper = (ilr_t * tl + lr_t * tr).astype(np.float32).astype(np.float64)
-        lower = (ilr_t * bl + lr_t * br).astype(np.float32).astype(np.float64)
-        out[:, :, cs:] = ((1 - tb)[:, None] * upper + tb[:, None] * lower).astype(np.float32)
-    return out
-
-
-def normalize_rgb(image: NDArray[np.uint8], mean_rgb: Sequence[float]) -> NDArray[np.float32]:
-    """uint8 [H,W,3] RGB (or [H,W] gray) -> float32 [3,H,W] = (pixel - mean)/256, like dlib."""
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    img = image.astype(np.float32)
-    out = (img - np.asarray(mean_rgb, np.float32)) / np.float32(256.0)
-    return np.ascontiguousarray(out.transpose(2, 0, 1))
-
-
-@dataclass
-class TiledPyramid:
-    """A tiled pyramid canvas and where each level lives.
-
-    Attributes:
-        canvas: float32 [3, rows, cols] normalised values, 0 outside the tiles.
-        rects: (left, top, right, bottom) inclusive per tile, in canvas pixels.
-        levels: pyramid level index of each tile (0 = the input image).
-    """
-
-    canvas: NDArray[np.float32]
-    rects: list[Rect]
-    levels: list[int]
-
-
-def tiled_pyramid(
-    image_rgb: NDArray[np.uint8],
-    mean_rgb: Sequence[float],
-    n: int = 6,
-    padding: int = 10,
-    outer_padding: int = 11,
-    first_level: int = 0,
-    last_level: int | None = None,
-) -> TiledPyramid:
-    """dlib's ``input_rgb_image_pyramid::to_tensor`` for one image.
-
-    Levels are computed from each other (level i from level i-1) in the normalised float
-    domain by bilinear resizing, exactly like dlib.  ``first_level``/``last_level`` restrict
-    the tiles to a sub-range of levels (speed option): the layout is then dlib's algorithm
-    applied to the kept levels only, so results are identical to dlib except for faces whose
-    receptive field reaches a neighbouring tile.
-
-    Args:
-        image_rgb: uint8 [H,W,3] RGB.
-        mean_rgb: per-channel mean subtracted before dividing by 256.
-        n: N of ``pyramid_down<N>``.
-        padding, outer_padding: tiled-pyramid gaps, in pixels.
-    """
-    h, w = image_rgb.shape[:2]
-    sizes = pyramid_level_sizes(h, w, n)
-    first, last = clamp_level_range(len(sizes), first_level, last_level)
-    rects, nr, nc = pyramid_layout(sizes[first : last + 1], padding, outer_padding)
-    canvas = np.zeros((3, nr, nc), np.float32)
-    level_img = normalize_rgb(image_rgb, mean_rgb)
-    for i in range(1, first + 1):  # skipped levels are still chained, like dlib
-        level_img = dlib_resize_bilinear(level_img, *sizes[i])
-    for t, (left, top, right, bottom) in enumerate(rects):
-        if t > 0:
-            level_img = dlib_resize_bilinear(level_img, *sizes[first + t])
-        canvas[:, top : bottom + 1, left : right + 1] = level_img
-    return TiledPyramid(canvas, rects, [first + t for t in range(len(rects))])
-
-
-# ----------------------------------------------------------------------------------------
-# Output decoding and NMS (loss_mmod_::to_label)
-# ----------------------------------------------------------------------------------------
-
-
-@dataclass
-class MmodDetection:
-    """A detection in dlib's convention: integer *inclusive* corners (left, top, right,
-    bottom) in image pixels, like ``dlib.rectangle``; ``score`` is the raw network output
-    (dlib's confidence); ``window`` indexes the detector window that fired."""
-
-    left: int
-    top: int
-    right: int
-    bottom: int
-    score: float
-    window: int = 0
-
-    def as_tuple(self) -> tuple[int, int, int, int, float]:
-        return (self.left, self.top, self.right, self.bottom, self.score)
-
-
-def _lround(v: NDArray[np.float64]) -> NDArray[np.int64]:
-    # std::lround: halves away from zero
-    return (np.sign(v) * np.floor(np.abs(v) + 0.5)).astype(np.int64)
-
-
-def _overlaps(a: NDArray[np.int64], b: NDArray[np.int64], iou: float, pcov: float) -> bool:
-    """dlib ``test_box_overlap`` on integer inclusive rectangles (left, top, right, bottom)."""
-    il, it = max(a[0], b[0]), max(a[1], b[1])
-    ir, ib = min(a[2], b[2]), min(a[3], b[3])
-    if ir < il or ib < it:
-        return False
-    inner = float((ir - il + 1) * (ib - it + 1))
-    # (a+b) in dlib is the bounding rectangle of both, not the set union
-    outer = float((max(a[2], b[2]) - min(a[0], b[0]) + 1) * (max(a[3], b[3]) - min(a[1], b[1]) + 1))
-    area_a = float((a[2] - a[0] + 1) * (a[3] - a[1] + 1))
-    area_b = float((b[2] - b[0] + 1) * (b[3] - b[1] + 1))
-    return inner / outer > iou or inner / area_a > pcov or inner / area_b > pcov
-
-
-def nms(
-    boxes: NDArray[np.int64],
-    scores: NDArray[np.float64],
-    iou_thresh: float,
-    percent_covered_thresh: float,
-) -> list[int]:
-    """dlib's greedy NMS.
-
-    Visits boxes by descending score and keeps one unless it overlaps (dlib's
-    ``test_box_overlap``) any box kept so far.
-
-    Args:
-        boxes: int64 [K,4] inclusive (left, top, right, bottom).
-        scores: [K].
-    Returns:
-        Indices of the kept boxes, by descending score.
-    """
-    order = np.argsort(-scores, kind="stable")
-    kept: list[int] = []
-    for i in order:
-        if not any(_overlaps(boxes[k], boxes[i], iou_thresh, percent_covered_thresh) for k in kept):
-            kept.append(int(i))
-    return kept
-
-
-def scores_to_detections(
-    scores: NDArray[np.float32],
-    rects: Sequence[Rect],
-    levels: Sequence[int],
-    meta: MmodMetadata,
-    adjust_threshold: float = 0.0,
-) -> list[MmodDetection]:
-    """``loss_mmod_::to_label`` for one sample.
-
-    Each output location with ``score > adjust_threshold`` becomes the window centred on
-    its input-tensor point; the tile (pyramid level) is the one containing the rounded
-    centre (else the nearest tile), and the box is mapped to image space with
-    ``pyramid_down<N>::point_up`` applied ``level`` times (``p*N/(N-1) + 0.3`` per level),
-    then rounded with ``lround``.  Finally dlib's NMS.
-
-    Args:
-        scores: float32 [n_windows, H', W'], the detector output for one canvas.
-        rects, levels: canvas rectangle and pyramid level of each tile.
-        meta: the detector model's metadata.
-        adjust_threshold: minimum score (exclusive).
-    Returns:
-        Detections in image pixels, by descending score.
-    """
-    n = meta.pyramid_down
-    sx, sy = meta.out_to_in_scale
-    ox, oy = meta.out_to_in_offset
-    rect_arr = np.asarray(rects, np.float64)
-    all_boxes: list[NDArray[np.int64]] = []
-    all_scores: list[NDArray[np.float64]] = []
-    all_win: list[NDArray[np.int64]] = []
-    for k, (ww, wh, _label) in enumerate(meta.windows):
-        rr, cc = np.nonzero(scores[k] > adjust_threshold)
-        if rr.size == 0:
-            continue
-        px = cc * sx + ox
-        py = rr * sy + oy
-        hw, hh = (ww - 1) / 2.0, (wh - 1) / 2.0  # centered_drect(p, w, h)
-        left, top, right, bottom = px - hw, py - hh, px + hw, py + hh
-        # dpoint -> point rounding of the centre
-        cx, cy = np.floor((left + right) / 2 + 0.5), np.floor((top + bottom) / 2 + 0.5)
-        # nearest_rect: first tile containing the point, else the closest one
-        nx = np.clip(cx[:, None], rect_arr[None, :, 0], rect_arr[None, :, 2])
-        ny = np.clip(cy[:, None], rect_arr[None, :, 1], rect_arr[None, :, 3])
-        dist = np.hypot(nx - cx[:, None], ny - cy[:, None])
-        tile = np.argmin(dist, axis=1)  # contained => dist 0; argmin returns the first
-        lv = np.asarray(levels)[tile]
-        left, right = left - rect_arr[tile, 0], right - rect_arr[tile, 0]
-        top, bottom = top - rect_arr[tile, 1], bottom - rect_arr[tile, 1]
-        ratio = n / (n - 1.0)
-        for _ in range(int(lv.max()) if lv.size else 0):
-            m = lv > 0
-            left = np.where(m, left * ratio + 0.3, left)
-            top = np.where(m, top * ratio + 0.3, top)
-            right = np.where(m, right * ratio + 0.3, right)
-            bottom = np.where(m, bottom * ratio + 0.3, bottom)
-            lv = lv - m
-        all_boxes.append(
-            np.stack([_lround(left), _lround(top), _lround(right), _lround(bottom)], axis=1)
-        )
-        all_scores.append(scores[k][rr, cc].astype(np.float64))
-        all_win.append(np.full(rr.size, k, dtype=np.int64))
-    if not all_boxes:
-        return []
-    boxes = np.concatenate(all_boxes)
-    sc = np.concatenate(all_scores)
-    win = np.concatenate(all_win)
-    keep = nms(boxes, sc, meta.nms_iou_thresh, meta.nms_percent_covered_thresh)
-    return [
-        MmodDetection(
-            int(boxes[i, 0]),
-            int(boxes[i, 1]),
-            int(boxes[i, 2]),
-            int(boxes[i, 3]),
-            float(sc[i]),
-            int(win[i]),
-        )
-        for i in keep
-    ]
 
 
 # ----------------------------------------------------------------------------------------
@@ -467,7 +163,7 @@ class MmodDetector:
     """dlib's CNN face detector on ONNX Runtime.  Thread-safe.
 
     Args:
-        model: a model from :func:`activeface.server.onnx_export.build_detector_model`.
+        model: a model from :func:`activeface.server.onnx.export.build_detector_model`.
         intra_op_num_threads, providers: see :func:`create_session`.
         min_face_size: speed option, in image pixels.  Level k of the pyramid reports boxes
             of about ``window * (N/(N-1))**k`` px (80, 96, 115, 138, 166, 199, ... for the

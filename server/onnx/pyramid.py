@@ -1,7 +1,7 @@
 """Geometry of dlib's tiled image pyramid (``input_rgb_image_pyramid``).
 
-Shared by the ONNX pyramid graph (:mod:`activeface.server.onnx_export`) and the numpy
-replica (:mod:`activeface.server.onnx_runtime`), so both lay the levels out identically.
+Shared by the ONNX pyramid graph (:mod:`activeface.server.onnx.export`) and the numpy
+replica (:mod:`activeface.server.onnx.runtime`), so both lay the levels out identically.
 All sizes are in pixels; rectangles are dlib-style ``(left, top, right, bottom)`` with
 inclusive corners.
 """
