@@ -25,7 +25,7 @@ from typing import Literal, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError
 
 PREFIX = "activeface"
 # Frame ids and stamps are int64 on the wire: what C, Rust and numpy receivers hold, and what
@@ -84,8 +84,10 @@ class Command(_Message):
     action_name: str = ""
     probs: list[float] = Field(default_factory=list)
     policy_ms: float = 0.0
-    recognise: bool = Field(
+    recognize: bool = Field(
         default=True,
+        # "recognise": the spelling of the release that added the field, still read.
+        validation_alias=AliasChoices("recognize", "recognise"),
         description="For a stay: whether the edge runs recognition on it (false: a hover).",
     )
 

@@ -1,4 +1,4 @@
-"""Opening Zenoh sessions the same way in every process (DESIGN.md: shared Zenoh flags).
+"""Opening Zenoh sessions the same way in every process (the flags of docs/protocol.md).
 
 Default: peer mode, multicast scouting off, explicit endpoints, and the reconnection settings
 below. ``--zenoh-config FILE`` loads a zenoh JSON5 config instead (it then decides reconnection

@@ -31,7 +31,7 @@ class Decision:
     action: Action
     probs: list[float] = field(default_factory=list)
     policy_ms: float = 0.0
-    recognise: bool = True
+    recognize: bool = True
     """False: a *stay* that only hovers, without calling the recognizer."""
 
 
@@ -43,7 +43,7 @@ class Controller(Protocol):
         """The action for ``frame`` (H, W, 3) uint8, any size."""
         ...
 
-    def recognised(self, confidence: float) -> None:
+    def recognized(self, confidence: float) -> None:
         """Feedback after a *stay*: the confidence reached (0 when not recognised)."""
         ...
 
@@ -108,7 +108,7 @@ class PolicyController:
         action = self.policy.actions[int(np.argmax(probs))]
         return Decision(action, [round(float(p), 6) for p in probs], policy_ms)
 
-    def recognised(self, confidence: float) -> None:
+    def recognized(self, confidence: float) -> None:
         pass
 
     def reset(self) -> None:
@@ -127,7 +127,7 @@ class StaticController:
     def decide(self, frame: NDArray[np.uint8]) -> Decision:
         return Decision(Action.STAY)
 
-    def recognised(self, confidence: float) -> None:
+    def recognized(self, confidence: float) -> None:
         pass
 
     def reset(self) -> None:
@@ -145,7 +145,7 @@ class RuleController:
     """A rule-based agent (see the module docstring)."""
 
     #: A face whose centre is more than this fraction of the width off-centre is re-centred.
-    CENTRE_TOLERANCE = 0.04
+    CENTER_TOLERANCE = 0.04
 
     def __init__(self, detect: FaceBoxes, setup: int = 2, search: bool = True) -> None:
         self.setup = setup
@@ -158,10 +158,10 @@ class RuleController:
         self._best = -1.0
         self._holding = False
         self._step_back = False
-        self._recognise_next = True
+        self._recognize_next = True
 
     def memory(self) -> object:
-        return (self._best, self._holding, self._step_back, self._recognise_next)
+        return (self._best, self._holding, self._step_back, self._recognize_next)
 
     def decide(self, frame: NDArray[np.uint8]) -> Decision:
         start = time.perf_counter()
@@ -171,7 +171,7 @@ class RuleController:
             Action.STAY if action is None else action,
             [],
             (time.perf_counter() - start) * 1000,
-            recognise=not hover,
+            recognize=not hover,
         )
 
     def _choose(self, frame: NDArray[np.uint8]) -> Action | None:
@@ -188,16 +188,16 @@ class RuleController:
             return Action.RIGHT if self.setup == 2 else Action.FORWARD
         x1, _, x2, _ = boxes[0]
         offset = ((x1 + x2) / 2 - frame.shape[1] / 2) / frame.shape[1]
-        if self.setup == 2 and abs(offset) > self.CENTRE_TOLERANCE:
+        if self.setup == 2 and abs(offset) > self.CENTER_TOLERANCE:
             # A face right of centre is seen from the person's left: move to the drone's left.
             return Action.LEFT if offset > 0 else Action.RIGHT
-        if self._recognise_next:
-            self._recognise_next = False
+        if self._recognize_next:
+            self._recognize_next = False
             return Action.STAY
-        self._recognise_next = True
+        self._recognize_next = True
         return Action.FORWARD
 
-    def recognised(self, confidence: float) -> None:
+    def recognized(self, confidence: float) -> None:
         if self._holding:
             return
         if confidence > self._best:

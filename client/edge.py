@@ -377,7 +377,7 @@ class EdgeNode:
                 action_name=decision.action.label,
                 probs=decision.probs,
                 policy_ms=round(decision.policy_ms, 3),
-                recognise=decision.recognise,
+                recognize=decision.recognize,
             )
             payload = command.to_json_bytes()
             cmd.put(payload)
@@ -393,9 +393,9 @@ class EdgeNode:
                     info.frame_id, decision.action.label, decision.policy_ms, latency_ms, frame
                 )
             summary.steps += 1
-            if decision.action is not Action.STAY or not decision.recognise:
+            if decision.action is not Action.STAY or not decision.recognize:
                 continue
-            event = self._recognise(session, frame, info, summary)
+            event = self._recognize(session, frame, info, summary)
             if event is None:
                 continue
             events.put(event.to_json_bytes())
@@ -403,7 +403,7 @@ class EdgeNode:
                 self.telemetry.recognition(event)
             if event.error is None:
                 recognition_ms.append(event.latency_ms)
-            self.controller.recognised(event.confidence)
+            self.controller.recognized(event.confidence)
             if event.confidence > summary.best_confidence:
                 summary.best_confidence = event.confidence
                 summary.identity = event.identity
@@ -444,7 +444,7 @@ class EdgeNode:
             log.warning("bad hires reply, using the policy frame: %s", error)
         return frame
 
-    def _recognise(
+    def _recognize(
         self,
         session: zenoh.Session,
         frame: NDArray[np.uint8],

@@ -146,7 +146,7 @@ class LocalStack:
     def _enroll(self) -> None:
         missing = [p for p in self.options.people if not (p / "gallery.png").is_file()]
         if missing:
-            from activeface.sim.recognition import write_gallery_images
+            from activeface.sim.reward import write_gallery_images
             from activeface.sim.world import WorldConfig
 
             write_gallery_images(missing, WorldConfig())

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from activeface.recognition import confidence
+from activeface.decision import confidence
 from activeface.server import schemas
 from activeface.server.errors import ApiError, EnrollmentRejected
 from activeface.server.gallery import Gallery, IdentityRecord, validate_name

@@ -8,13 +8,13 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from activeface.paths import default_cache_dir, default_data_dir
-from activeface.recognition import (
+from activeface.decision import (
     DEFAULT_CUTOFF_DISTANCE,
     SIMULATED_CUTOFF_DISTANCE,
     SIMULATED_DETECTOR,
     SIMULATED_UPSAMPLE,
 )
+from activeface.paths import default_cache_dir, default_data_dir
 
 BackendName = Literal["onnx", "dlib"]
 DetectorName = Literal["mmod", "hog", "hog+mmod"]

@@ -36,12 +36,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.machine import describe_machine
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.reporting import progress_console
 from activeface.sim.person_scene import Light, random_light
-from activeface.sim.recognition import Recognition, recognize_at
-from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, WorldConfig, centred_crop
+from activeface.sim.reward import Recognition, recognize_at
+from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, WorldConfig, centered_crop
 
 #: The parity poses' distance range (m): where setup 2 flies and faces are found.
 PARITY_DISTANCE_M = (0.5, 8.0)
@@ -64,7 +64,7 @@ _worker: dict[str, Any] = {}
 
 
 def _init_worker(people: list[Path], config: WorldConfig, workers: int) -> None:
-    from activeface.sim.recognition import (
+    from activeface.sim.reward import (
         SimulatedRecognizer,
         gallery_embeddings,
         simulated_recognizer,
@@ -103,7 +103,7 @@ def _check_pose(job: tuple[int, Scene, GridPose]) -> PoseCheck:
     full = world.render_hires(grid)
     window = world.render_hires_window(grid)
     crop = np.ascontiguousarray(full[:, 1:])
-    expected = centred_crop(full, window.shape[1], window.shape[0])
+    expected = centered_crop(full, window.shape[1], window.shape[0])
     return PoseCheck(
         distance_m=grid.distance_m,
         reward_full=reward_full,

@@ -29,7 +29,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         parser.add_argument("--seed", type=int, default=0, help="seed of the query poses/lights")
         parser.add_argument(
             "--cutoff-distance", dest="cutoff_distance", type=float, default=None,
-            help="cut-off (default: the simulator's, activeface.recognition)",
+            help="cut-off (default: the simulator's, activeface.decision)",
         )  # fmt: skip
         if name == "check":
             parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -147,7 +147,7 @@ def _register_sim(subparsers: Any) -> None:
     oracle.add_argument("--budget", type=int, default=400, help="steps, the final stay included")
     oracle.add_argument(
         "--cutoff-distance", dest="cutoff_distance", type=float, default=None,
-        help="cut-off (default: the simulator's, activeface.recognition)",
+        help="cut-off (default: the simulator's, activeface.decision)",
     )  # fmt: skip
     oracle.add_argument(
         "--json", dest="json_path", nargs="?", const="-", metavar="PATH",
@@ -289,8 +289,8 @@ def run_cache_info(args: argparse.Namespace) -> int:
 def run_cache_oracle(args: argparse.Namespace) -> int:
     import sys
 
+    from activeface.decision import SIMULATED_CUTOFF_DISTANCE
     from activeface.errors import CommandError
-    from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
     from activeface.sim.oracle import oracle_markdown, oracle_report, write_oracle_plot
     from activeface.sim.render_cache import RenderCache
 
@@ -361,7 +361,7 @@ def run_build(args: argparse.Namespace) -> int:
 
 def run_gallery_images(args: argparse.Namespace) -> int:
     from activeface.people import people_dirs
-    from activeface.sim.recognition import write_gallery_images
+    from activeface.sim.reward import write_gallery_images
     from activeface.sim.world import WorldConfig
 
     width, height = args.size
@@ -372,8 +372,8 @@ def run_gallery_images(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> Any:
+    from activeface.decision import SIMULATED_CUTOFF_DISTANCE
     from activeface.people import people_dirs
-    from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
     from activeface.sim.humans_check import check_people
 
     dirs = people_dirs(args.dir)

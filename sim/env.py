@@ -30,10 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activeface.actions import Action, actions_for
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.person_scene import random_light
-from activeface.sim.recognition import Recognition
 from activeface.sim.render_cache import RenderCache
+from activeface.sim.reward import Recognition
 from activeface.sim.world import (
     RADIUS_STEP_M,
     GridPose,
@@ -202,7 +202,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         recognizer_threads: int = 0,
     ) -> None:
         from activeface.people import people_dirs
-        from activeface.sim.recognition import (
+        from activeface.sim.reward import (
             SimulatedRecognizer,
             gallery_embeddings,
             simulated_recognizer,
@@ -243,7 +243,7 @@ class ActiveFaceEnv(_ActiveFaceBase):
         return self.world.render_observation(grid)
 
     def _recognize(self, grid: GridPose) -> Recognition:
-        from activeface.sim.recognition import recognize_at
+        from activeface.sim.reward import recognize_at
 
         return recognize_at(self.world, self.recognizer, grid, self.recognition)
 

@@ -23,11 +23,11 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.progress import track
 
-from activeface.recognition import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE
+from activeface.decision import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE
 from activeface.reporting import progress_console
 from activeface.server.recognizer import Recognizer
 from activeface.sim.person_scene import Light, PersonScene, random_light
-from activeface.sim.recognition import simulated_recognizer
+from activeface.sim.reward import simulated_recognizer
 
 GALLERY_DISTANCE_M = 1.0
 QUERY_DISTANCE_M = (0.7, 2.0)

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from activeface.digests import sha256_file
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
-from activeface.sim.recognition import Recognition
+from activeface.sim.reward import Recognition
 from activeface.sim.world import (
     GridPose,
     RecognitionMode,
@@ -262,7 +262,7 @@ _worker: dict[str, Any] = {}
 
 
 def _init_worker(spec_json: str, gallery: NDArray[np.float32], workers: int) -> None:
-    from activeface.sim.recognition import (
+    from activeface.sim.reward import (
         SimulatedRecognizer,
         simulated_recognizer,
         threads_per_worker,
@@ -278,7 +278,7 @@ def _init_worker(spec_json: str, gallery: NDArray[np.float32], workers: int) -> 
 
 
 def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
-    from activeface.sim.recognition import recognize_at
+    from activeface.sim.reward import recognize_at
 
     spec: CacheSpec = _worker["spec"]
     world = _worker["world"]
@@ -333,7 +333,7 @@ def prepare(root: Path, spec: CacheSpec) -> NDArray[np.float32]:
     gallery_path = root / "gallery.npy"
     if gallery_path.exists():
         return np.asarray(np.load(gallery_path), dtype=np.float32)
-    from activeface.sim.recognition import gallery_embeddings, simulated_recognizer
+    from activeface.sim.reward import gallery_embeddings, simulated_recognizer
     from activeface.sim.world import World
 
     with World(spec.config) as world:

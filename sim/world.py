@@ -138,7 +138,7 @@ def recognition_window_px(config: WorldConfig, distance_m: float) -> tuple[int, 
     return fit(config.hires_width_px), fit(config.hires_height_px)
 
 
-def centred_crop(frame: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
+def centered_crop(frame: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
     """The centred ``width_px`` x ``height_px`` crop of ``frame`` (H, W, 3): what the recognition
     window shows of the full frame."""
     top = (frame.shape[0] - height_px) // 2

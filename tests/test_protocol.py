@@ -64,6 +64,15 @@ def test_commands_decode_and_reject_garbage() -> None:
             protocol.decode_json(Command, bad)
 
 
+def test_a_hover_is_written_recognize_and_read_in_either_spelling() -> None:
+    hover = Command(frame_id=1, action=0, recognize=False)
+    assert json.loads(hover.to_json_bytes())["recognize"] is False
+    for key in ("recognize", "recognise"):  # the second: the release that added the field
+        data = json.dumps({"frame_id": 1, "action": 0, key: False}).encode()
+        assert protocol.decode_json(Command, data).recognize is False
+    assert protocol.decode_json(Command, b'{"frame_id": 1, "action": 0}').recognize is True
+
+
 def test_keys_follow_the_contract_and_refuse_wildcards() -> None:
     assert protocol.key("d1", protocol.CAMERA_RGB) == "activeface/d1/camera/rgb"
     for bad in ("", "a/b", "*", "x$y"):

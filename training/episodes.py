@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from activeface.actions import Action
 from activeface.client.controllers import Controller, Decision
-from activeface.recognition import confidence
+from activeface.decision import confidence
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.oracle import PAPER_GRID, oracle_cells, oracle_grids
 from activeface.sim.render_cache import RenderCache
@@ -70,7 +70,7 @@ class ArgmaxController:
         action = self._actions[self._choose(frame)]
         return Decision(action, [], (time.perf_counter() - start) * 1000)
 
-    def recognised(self, confidence: float) -> None:
+    def recognized(self, confidence: float) -> None:
         pass
 
     def reset(self) -> None:
@@ -106,7 +106,7 @@ class EpisodeTracker:
     def command(
         self,
         action: Action,
-        recognise: bool,
+        recognize: bool,
         pose: object,
         controller_ms: float,
         memory: object | None = None,
@@ -121,10 +121,10 @@ class EpisodeTracker:
             self._cycled = self._cycled or seen in self._seen
             self._seen.add(seen)
         if action is Action.STAY:
-            stay = (pose, recognise)
+            stay = (pose, recognize)
             self._stayed_again = stay == self._last_stay
             self._last_stay = stay
-            self._awaiting_recognition = recognise
+            self._awaiting_recognition = recognize
         else:
             self._last_stay = None
 
@@ -184,8 +184,8 @@ def run_episode(
         memory = controller.memory()
         decision = controller.decide(frame)
         grid = info["grid"]
-        tracker.command(decision.action, decision.recognise, grid, decision.policy_ms, memory)
-        if not decision.recognise:
+        tracker.command(decision.action, decision.recognize, grid, decision.policy_ms, memory)
+        if not decision.recognize:
             continue  # a hover: nothing moves and nobody is asked, so the frame stays the same
         frame, reward, _, _, info = env.step(env.actions.index(decision.action))
         tracker.moved(grid, info["grid"])
@@ -200,11 +200,11 @@ def run_episode(
             if recognition["distance"] is None
             else confidence(recognition["distance"], env.cutoff_distance)
         )
-        controller.recognised(heard)
+        controller.recognized(heard)
     return tracker.outcome(float(info["distance_m"]), float(info["arc_deg"]))
 
 
-def summarise_cells(
+def summarize_cells(
     runs: list[dict[str, Any]], distances_m: list[float], angles_deg: list[float], max_steps: int
 ) -> list[dict[str, Any]]:
     """Per (start distance, start angle) means of :class:`Outcome` dicts that carry their
@@ -268,7 +268,7 @@ def evaluate_on_cache(
         for angle_deg in angles_deg
         for scene in scenes
     ]
-    cells = summarise_cells(runs, starts_m, angles_deg, max_steps)
+    cells = summarize_cells(runs, starts_m, angles_deg, max_steps)
     grids = oracle_grids(cache, max_steps, env.cutoff_distance, scenes)
     oracle = {
         (c["distance_m"], c["angle_deg"]): c["confidence"]

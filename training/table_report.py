@@ -105,7 +105,7 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
     meta = report["meta"]
     methods = _rows(report)
     paper = paper_cells(meta["table"])
-    colours = {m: f"C{i}" for i, m in enumerate(METHODS)}
+    colors = {m: f"C{i}" for i, m in enumerate(METHODS)}
 
     def published(method: str, cells: list[dict[str, Any]]) -> list[float] | None:
         values = [paper.get((float(c["distance_m"]), float(c["angle_deg"]))) for c in cells]
@@ -119,10 +119,10 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
             cells = report[method]["cells"]
             distances = [c["distance_m"] for c in cells]
             ax.plot(distances, [c["confidence"] for c in cells], marker="o", label=method,
-                    color=colours[method])  # fmt: skip
+                    color=colors[method])  # fmt: skip
             values = published(method, cells)
             if values is not None:
-                ax.plot(distances, values, linestyle="--", color=colours[method], alpha=0.6,
+                ax.plot(distances, values, linestyle="--", color=colors[method], alpha=0.6,
                         label=f"{method} (paper)")  # fmt: skip
         ax.set_xlabel("start distance (m)")
         ax.set_ylabel("confidence reached")
@@ -140,11 +140,11 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
                 cells = [c for c in report[method]["cells"] if c["distance_m"] == distance_m]
                 angles = np.radians([c["angle_deg"] for c in cells] + [cells[0]["angle_deg"]])
                 values = [c["confidence"] for c in cells] + [cells[0]["confidence"]]
-                ax.plot(angles, values, marker="o", label=method, color=colours[method])
+                ax.plot(angles, values, marker="o", label=method, color=colors[method])
                 paper_values = published(method, cells)
                 if paper_values is not None:
                     ax.plot(angles, paper_values + paper_values[:1], linestyle="--",
-                            color=colours[method], alpha=0.6)  # fmt: skip
+                            color=colors[method], alpha=0.6)  # fmt: skip
             ax.set_ylim(0, 1)
             ax.set_title(f"start {distance_m:g} m")
         np.atleast_1d(axes)[-1].legend(loc="lower right", bbox_to_anchor=(1.3, -0.1))

@@ -52,7 +52,7 @@ from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import person_digest
 from activeface.sim.world import Scene
-from activeface.training.episodes import EpisodeTracker, Outcome, run_episode, summarise_cells
+from activeface.training.episodes import EpisodeTracker, Outcome, run_episode, summarize_cells
 from activeface.training.rows import ALIASES, EDGE_CONTROLLER, METHODS, PAPER_ROWS
 from activeface.training.table_report import write_json
 
@@ -155,7 +155,7 @@ class _LocalRunner:
 
     def __init__(self, people: list[Path], options: EvalOptions) -> None:
         from activeface.sim.env import ActiveFaceEnv
-        from activeface.sim.recognition import simulated_recognizer, threads_per_worker
+        from activeface.sim.reward import simulated_recognizer, threads_per_worker
         from activeface.sim.world import WorldConfig
 
         self.options = options
@@ -301,7 +301,7 @@ class _ZenohRunner:
                     if command.frame_id >= start.frame_id and command.frame_id not in commands:
                         commands[command.frame_id] = command
                         tracker.command(
-                            Action(command.action), command.recognise,
+                            Action(command.action), command.recognize,
                             poses.get(command.frame_id, last_pose), command.policy_ms,
                         )  # fmt: skip
                 else:
@@ -313,7 +313,7 @@ class _ZenohRunner:
                     if frame_id in moves_seen or frame_id + 1 not in poses:
                         continue
                     moves_seen.add(frame_id)
-                    if command.recognise or command.action != Action.STAY:
+                    if command.recognize or command.action != Action.STAY:
                         tracker.moved(poses.get(frame_id, last_pose), poses[frame_id + 1])
             edge.stop()
         if edge.returncode not in (0, -15):  # -15: SIGTERM before its handler was installed
@@ -410,7 +410,7 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             write_partial()
     write_partial(force=True)
     for method in methods:
-        cells = summarise_cells(
+        cells = summarize_cells(
             runs[method], [float(d) for d in grid.distances_m],
             [float(a) for a in grid.angles_deg], options.max_steps,
         )  # fmt: skip
@@ -469,8 +469,8 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
 
     It covers starts to the farthest start + 1 m (capped at the world's 20 m): farther poses
     only shrink the face. It holds no policy frames (the oracle reads none)."""
+    from activeface.decision import SIMULATED_CUTOFF_DISTANCE
     from activeface.paths import default_cache_dir
-    from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
     from activeface.sim.oracle import oracle_cells, oracle_grids
     from activeface.sim.render_cache import CacheSpec, RenderCache, build_with_progress
     from activeface.sim.world import WorldConfig

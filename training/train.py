@@ -29,8 +29,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.machine import code_commit, describe_machine
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.render_cache import RenderCache
@@ -174,10 +174,10 @@ def train(options: TrainOptions) -> dict[str, Any]:
 
     venv = DummyVecEnv([make_env(rank) for rank in range(options.envs)])
     checkpoint = latest_checkpoint(out) if options.resume else None
-    normaliser_path = out / "checkpoints" / "ppo_vecnormalize_{}_steps.pkl"
+    normalizer_path = out / "checkpoints" / "ppo_vecnormalize_{}_steps.pkl"
     if checkpoint is not None:
         steps_done = int(re.findall(r"_(\d+)_steps", checkpoint.name)[0])
-        env = VecNormalize.load(str(normaliser_path).format(steps_done), venv)
+        env = VecNormalize.load(str(normalizer_path).format(steps_done), venv)
         model = PPO.load(checkpoint, env=env, device="cpu")
     else:
         env = VecNormalize(

@@ -34,7 +34,7 @@ from activeface.sim.world import GridPose
 ACCURACY_POSES = 4096
 
 
-def _neighbour_values(values: NDArray[np.float64], action: Action) -> NDArray[np.float64]:
+def _neighbor_values(values: NDArray[np.float64], action: Action) -> NDArray[np.float64]:
     """The value of the pose each grid pose reaches with ``action`` (rows: radius steps from the
     nearest; columns: every arc position in order). A move past the radius limits stays put."""
     if action is Action.FORWARD:
@@ -75,13 +75,13 @@ def optimal_actions(
     values = rewards.copy()
     # Values only grow and are bounded by max(rewards): at most rows + cols sweeps are needed.
     for _ in range(sum(rewards.shape) + 1):
-        moved = np.max([_neighbour_values(values, a) for a in actions[1:]], axis=0)
+        moved = np.max([_neighbor_values(values, a) for a in actions[1:]], axis=0)
         updated = np.maximum(rewards, gamma * moved)
         if np.array_equal(updated, values):
             break
         values = updated
     q = np.stack(
-        [rewards if a is Action.STAY else gamma * _neighbour_values(values, a) for a in actions],
+        [rewards if a is Action.STAY else gamma * _neighbor_values(values, a) for a in actions],
         axis=-1,
     )
     # A move against a radius limit leaves the pose as it is: never the way to anywhere.

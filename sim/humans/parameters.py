@@ -27,7 +27,7 @@ SKIN_SWATCHES = np.array(
         [0.27, 0.17, 0.11],
     ]
 )
-HAIR_COLOURS = {
+HAIR_COLORS = {
     "black": (0.05, 0.04, 0.04),
     "dark_brown": (0.17, 0.10, 0.06),
     "brown": (0.33, 0.21, 0.12),
@@ -38,7 +38,7 @@ HAIR_COLOURS = {
     "grey": (0.55, 0.54, 0.52),
     "white": (0.85, 0.84, 0.82),
 }
-IRIS_COLOURS = {
+IRIS_COLORS = {
     "dark_brown": (0.20, 0.11, 0.06),
     "brown": (0.36, 0.21, 0.09),
     "hazel": (0.45, 0.38, 0.18),
@@ -142,7 +142,7 @@ def sample_params(seed: int, index: int, lib: TargetLibrary, attempt: int = 0) -
         hair_colour = ["grey", "white"][int(rng.random() < 0.3)]
     else:
         dark = race["african"] + race["asian"]
-        opts = list(HAIR_COLOURS)[:7]
+        opts = list(HAIR_COLORS)[:7]
         probs = np.array(
             [
                 1.0 + 4 * dark,
@@ -156,7 +156,7 @@ def sample_params(seed: int, index: int, lib: TargetLibrary, attempt: int = 0) -
         )
         hair_colour = opts[int(rng.choice(len(opts), p=probs / probs.sum()))]
     hair_rgb = _rgb(
-        np.array(HAIR_COLOURS[hair_colour]) * rng.uniform(0.85, 1.15) * (1 + rng.normal(0, 0.02, 3))
+        np.array(HAIR_COLORS[hair_colour]) * rng.uniform(0.85, 1.15) * (1 + rng.normal(0, 0.02, 3))
     )
     if male:
         styles, p_style = HAIR_STYLES, [0.1, 0.2, 0.3, 0.15, 0.15 + 0.2 * old, 0.02, 0.08]
@@ -168,7 +168,7 @@ def sample_params(seed: int, index: int, lib: TargetLibrary, attempt: int = 0) -
     if male:
         pb = np.array([0.35, 0.2, 0.1, 0.12, 0.15, 0.08])
         beard = BEARD_STYLES[int(rng.choice(len(BEARD_STYLES), p=pb / pb.sum()))]
-    iris_opts = list(IRIS_COLOURS)
+    iris_opts = list(IRIS_COLORS)
     light_eyes = race["caucasian"]
     pi = (
         np.array(
@@ -187,7 +187,7 @@ def sample_params(seed: int, index: int, lib: TargetLibrary, attempt: int = 0) -
     brow_base = (
         np.array(hair_rgb)
         if hair_colour not in ("grey", "white")
-        else np.array(HAIR_COLOURS["grey"]) * 0.7
+        else np.array(HAIR_COLORS["grey"]) * 0.7
     )
     brow_rgb = _rgb(brow_base * rng.uniform(0.6, 1.0))
     lip = skin * np.array([0.93, 0.62, 0.62]) * rng.uniform(0.85, 1.05)
@@ -230,7 +230,7 @@ def sample_params(seed: int, index: int, lib: TargetLibrary, attempt: int = 0) -
         },
         beard_style=beard,
         iris_colour=iris_colour,
-        iris_rgb=_rgb(np.array(IRIS_COLOURS[iris_colour]) * (1 + rng.normal(0, 0.08, 3))),
+        iris_rgb=_rgb(np.array(IRIS_COLORS[iris_colour]) * (1 + rng.normal(0, 0.08, 3))),
         shirt_rgb=_rgb(rng.uniform(0.05, 0.9, 3)),
         trousers_rgb=_rgb(rng.uniform(0.05, 0.5, 3)),
         neckline=["crew", "vneck", "open"][int(rng.integers(3))],

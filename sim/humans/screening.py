@@ -115,7 +115,7 @@ class _Screen:
     """The recognizer and one PyBullet client used by :func:`build_people` to screen candidates."""
 
     def __init__(self) -> None:
-        from activeface.sim.recognition import simulated_recognizer
+        from activeface.sim.reward import simulated_recognizer
 
         self.scene = PersonScene()
         # HOG alone must find the face: a margin under the simulated detector, whose MMOD

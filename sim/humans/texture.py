@@ -273,12 +273,12 @@ def paint_texture(params: PersonParams, verts: NDArray[np.float64] | None = None
     # Eyebrows: a curved band above each eye.
     b = params.brow
     t = (ax - 0.08) / b["length"]  # 0 at the inner end, 1 at the outer end
-    centre_y = 7.47 + b["lift"] + b["arch"] * np.sin(np.pi * np.clip(t, 0, 1) * 0.8) + b["tilt"] * t
+    center_y = 7.47 + b["lift"] + b["arch"] * np.sin(np.pi * np.clip(t, 0, 1) * 0.8) + b["tilt"] * t
     half_th = b["thickness"] * (1 - 0.55 * np.clip(t, 0, 1)) / 2
     brow = (
         smoothstep(-0.05, 0.05, t)
         * smoothstep(1.05, 0.9, t)
-        * smoothstep(half_th + 0.015, half_th - 0.01, np.abs(y - centre_y))
+        * smoothstep(half_th + 0.015, half_th - 0.01, np.abs(y - center_y))
         * face_front
     )
     hairs = head_noise(300)

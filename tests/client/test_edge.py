@@ -206,7 +206,7 @@ def test_the_edge_refuses_a_policy_that_is_not_its_cards(tmp_path: Path) -> None
     assert "Traceback" not in result.stderr
 
 
-def test_a_repeated_frame_id_is_answered_again_but_not_recognised_again(
+def test_a_repeated_frame_id_is_answered_again_but_not_recognized_again(
     edge_and_drone: tuple[EdgeNode, _Drone],
 ) -> None:
     node, drone = edge_and_drone
@@ -286,7 +286,7 @@ def test_a_frame_declaring_too_many_pixels_is_dropped_before_decoding(
     assert node.slot.malformed == 1
 
 
-def test_a_4k_hires_frame_is_fitted_to_the_service_limits_and_recognised(
+def test_a_4k_hires_frame_is_fitted_to_the_service_limits_and_recognized(
     tmp_path: Path, api_key: str
 ) -> None:
     """A 3840x2160 hires frame (25 MB of RGB8, 8.3 MP) against a service accepting 4 MP and

@@ -212,7 +212,7 @@ CREATE INDEX embeddings_by_identity ON embeddings(identity_id);
 """
 
 
-def test_a_gallery_written_before_name_keys_opens_and_compares_normalised(
+def test_a_gallery_written_before_name_keys_opens_and_compares_normalized(
     tmp_path: Path,
 ) -> None:
     """Rows of the old schema (no name_key, names as the client sent them, even two that only

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw, ImageEnhance, ImageOps
 
+from activeface.decision import DEFAULT_CUTOFF_DISTANCE
 from activeface.digests import sha256_file
-from activeface.recognition import DEFAULT_CUTOFF_DISTANCE
 from activeface.samples import load_photo, to_array
 from activeface.server import model_files
 from activeface.server.onnx.dlib_format import read_mmod, read_resnet

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from activeface.recognition import (
+from activeface.decision import (
     DEFAULT_CUTOFF_DISTANCE,
     SIMULATED_CUTOFF_DISTANCE,
     SIMULATED_DETECTOR,

@@ -17,7 +17,7 @@ from activeface import protocol
 from activeface.process import free_port
 from activeface.protocol import Command, DroneState, SimReset
 from activeface.sim.drone import DroneNode, DroneSettings
-from activeface.sim.world import centred_crop, recognition_window_px
+from activeface.sim.world import centered_crop, recognition_window_px
 from activeface.zenoh_session import ZenohSettings, open_session
 
 DRONE = "t1"
@@ -149,7 +149,7 @@ def test_hires_queryable_returns_the_recognition_camera_frame(
     window, info = hires()
     width_px, height_px = recognition_window_px(node.world.config, 2.0)
     assert (info.width, info.height) == (width_px, height_px) == (96, 96)
-    crop = centred_crop(image, width_px, height_px)
+    crop = centered_crop(image, width_px, height_px)
     assert np.all(window == crop, axis=2).mean() >= 0.995
 
 

@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import activeface.sim  # noqa: F401  (registers the envs)
 from activeface.actions import Action
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE, confidence
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE, confidence
 from activeface.sim.env import ActiveFaceEnv, CachedActiveFaceEnv
 from activeface.sim.person_scene import Light
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, missing_rows, plan_cache

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.people import people_dirs
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.humans import build_people
 from activeface.sim.humans_check import check_people
 

@@ -13,7 +13,7 @@ import pytest
 
 from activeface.actions import Action, actions_for
 from activeface.cli import main
-from activeface.recognition import SIMULATED_CUTOFF_DISTANCE
+from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.env import CachedActiveFaceEnv
 from activeface.sim.oracle import (
     oracle_cells,

@@ -17,7 +17,7 @@ from activeface.sim.world import (
     Scene,
     World,
     WorldConfig,
-    centred_crop,
+    centered_crop,
     face_height_px,
     recognition_window_px,
 )
@@ -46,7 +46,7 @@ def test_the_window_is_sized_from_the_distance_within_the_frame() -> None:
 @pytest.mark.parametrize(
     "grid", [GridPose(6, 0), GridPose(13, 3), GridPose(31, 70), GridPose(80, 36)]
 )
-def test_window_pixels_equal_the_full_renders_centred_crop(
+def test_window_pixels_equal_the_full_renders_centered_crop(
     people: list[Path], grid: GridPose
 ) -> None:
     with World(CONFIG) as world:
@@ -54,13 +54,13 @@ def test_window_pixels_equal_the_full_renders_centred_crop(
         full = world.render_hires(grid)
         window = world.render_hires_window(grid)
     assert window.shape[:2][::-1] == recognition_window_px(CONFIG, grid.distance_m)
-    crop = centred_crop(full, window.shape[1], window.shape[0])
+    crop = centered_crop(full, window.shape[1], window.shape[0])
     assert np.all(window == crop, axis=2).mean() >= 0.995
     # Not trivially equal: the window shows the person, not an empty wall.
     assert window.std() > 10
 
 
-def test_window_and_full_frame_recognise_alike_on_a_sample_of_poses(people: list[Path]) -> None:
+def test_window_and_full_frame_recognize_alike_on_a_sample_of_poses(people: list[Path]) -> None:
     """A small sample of `activeface bench cache`'s parity check (docs/benchmarks.md has
     the 400-pose run): poses within 60 degrees of the face, 0.5-8 m."""
     checks = list(check_poses(people, CONFIG, poses=16, seed=3, workers=2, max_arc_deg=60.0))

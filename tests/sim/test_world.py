@@ -62,7 +62,7 @@ def test_camera_stays_on_the_circle_aimed_at_the_eyes(people: list[Path]) -> Non
         assert left.arc_deg == pytest.approx(-5.0)
 
 
-def test_the_policy_frame_shows_the_person_centred_and_changes_with_distance(
+def test_the_policy_frame_shows_the_person_centered_and_changes_with_distance(
     people: list[Path],
 ) -> None:
     with World(CONFIG) as world:
@@ -72,8 +72,8 @@ def test_the_policy_frame_shows_the_person_centred_and_changes_with_distance(
         assert near.shape == (300, 400, 3)
         assert world.render_hires(GridPose(10, 0)).shape == (768, 1024, 3)
         # Near, the person fills the centre: it differs from the far view there.
-        centre = (slice(100, 200), slice(150, 250))
-        assert abs(float(near[centre].mean()) - float(far[centre].mean())) > 5
+        center = (slice(100, 200), slice(150, 250))
+        assert abs(float(near[center].mean()) - float(far[center].mean())) > 5
 
 
 def test_invalid_world_configs_are_refused() -> None:

@@ -50,7 +50,7 @@ def test_setup2_arcs_wrap_around_and_ties_keep_both_ways() -> None:
     assert values[1, 1] == pytest.approx(0.8 * 0.81)
 
 
-def test_a_scene_never_recognised_teaches_nothing() -> None:
+def test_a_scene_never_recognized_teaches_nothing() -> None:
     mask, values = optimal_actions(np.zeros((4, 6)), setup=2, gamma=0.99)
     assert mask.all() and not values.any()
 

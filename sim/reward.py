@@ -1,7 +1,7 @@
 """The real recognizer on simulated frames: the gallery of simulated people and eq. 3's reward.
 
 The pipeline is the service's (``hog+mmod`` detector upsampled once, dlib's ResNet by ONNX
-Runtime; see :mod:`activeface.recognition` for the simulated-people settings). The gallery is one
+Runtime; see :mod:`activeface.decision` for the simulated-people settings). The gallery is one
 frontal recognition-camera frame per person at 1 m in the default light, as in ``humans check``.
 """
 
@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.decision import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE, confidence
 from activeface.paths import default_cache_dir
-from activeface.recognition import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE, confidence
 from activeface.server.onnx.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName

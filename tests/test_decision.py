@@ -1,6 +1,6 @@
 import pytest
 
-from activeface.recognition import DEFAULT_CUTOFF_DISTANCE, confidence
+from activeface.decision import DEFAULT_CUTOFF_DISTANCE, confidence
 
 
 def test_confidence_is_one_minus_d_over_a_below_cutoff() -> None:
