@@ -100,3 +100,9 @@ policy-setup1 policy-setup2: $(VENV)/.deps-dev
 	$(BIN)/activeface train --recipe $(patsubst policy-%,%,$@)
 
 policies: policy-setup1 policy-setup2
+
+# docs/architecture.md's picture, from its text source (Graphviz, installed here when missing).
+.PHONY: architecture
+architecture:
+	@command -v dot >/dev/null || ($(SUDO) apt-get update -q >/dev/null && $(APT_INSTALL) graphviz >/dev/null)
+	dot -Tpng -Gdpi=100 docs/architecture/architecture.dot -o docs/architecture/architecture.png

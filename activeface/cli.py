@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from activeface import __version__
-from activeface.errors import USAGE_EXIT_CODE, CommandError
+from activeface.errors import USAGE_EXIT_CODE, ActivefaceError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is noise here
     try:
         result: int = args.run(args)
-    except CommandError as error:
+    except ActivefaceError as error:  # expected trouble: one line (activeface.errors)
         print(f"activeface: error: {error}", file=sys.stderr)
         return USAGE_EXIT_CODE
     return result

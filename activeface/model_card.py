@@ -15,11 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from activeface.digests import sha256_file
+from activeface.errors import ActivefaceError
 
 MAX_CARD_BYTES = 1 << 20
 
 
-class PolicyCardError(ValueError):
+class PolicyCardError(ActivefaceError, ValueError):
     """A policy without a card, or one that does not match its card."""
 
 

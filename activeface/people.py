@@ -8,12 +8,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from activeface.errors import ActivefaceError
+
+
+class PeopleNotFound(ActivefaceError, FileNotFoundError):
+    """No exported person where people were expected."""
+
 
 def people_dirs(root: Path) -> list[Path]:
     """The exported people under ``root`` (folders holding an identity.json), sorted."""
     found = sorted(card.parent for card in root.rglob("identity.json"))
     if not found:
-        raise FileNotFoundError(f"no people (identity.json files) under {root}")
+        raise PeopleNotFound(
+            f"no people (identity.json files) under {root} (see `activeface humans build`)"
+        )
     return found
 
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -104,12 +102,12 @@ def run_edge(args: argparse.Namespace) -> int:
 
     from activeface.client.edge import EdgeSettings, serve
     from activeface.config import settings_from_args
+    from activeface.errors import CommandError
 
     try:
         summaries = serve(settings_from_args(EdgeSettings, args))
     except ValueError as error:  # a setting that cannot work (no policy, no key, …)
-        print(f"activeface edge: {error}", file=sys.stderr)
-        return 2
+        raise CommandError(str(error)) from None
     print(json.dumps({"missions": summaries}))
     return 0
 
@@ -125,23 +123,19 @@ def _client(args: argparse.Namespace) -> Any:
     )
 
 
-def _report_failures(command: Callable[[argparse.Namespace], int]) -> Callable[..., int]:
-    """Print the service's typed error (or that it is unreachable) instead of a traceback."""
+def _readable(images: list[Path]) -> list[Path]:
+    """``images``, each a readable file, checked before the service is asked."""
+    from activeface.errors import CommandError
 
-    def wrapped(args: argparse.Namespace) -> int:
-        from activeface.client.http import ServiceError, ServiceUnavailable
-
-        try:
-            return command(args)
-        except (ServiceError, ServiceUnavailable) as error:
-            print(f"activeface: {error}", file=sys.stderr)
-            return 1
-
-    return wrapped
+    for image in images:
+        if not image.is_file():
+            raise CommandError(f"cannot read {image}: no such file")
+    return images
 
 
-@_report_failures
 def run_gallery(args: argparse.Namespace) -> int:
+    if args.gallery_action == "enroll":
+        _readable(args.images)
     with _client(args) as client:
         if args.gallery_action == "enroll":
             identity = client.enroll(args.name, args.images)
@@ -154,21 +148,15 @@ def run_gallery(args: argparse.Namespace) -> int:
     return 0
 
 
-@_report_failures
 def run_identify(args: argparse.Namespace) -> int:
+    _readable([args.image])
     with _client(args) as client:
         print(client.identify(args.image).model_dump_json())
     return 0
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from activeface.client.demo import DemoError, DemoSettings, run
-    from activeface.client.http import ServiceError, ServiceUnavailable
-    from activeface.client.stack import StackError
+    from activeface.client.demo import DemoSettings, run
     from activeface.config import settings_from_args
 
-    try:
-        return run(settings_from_args(DemoSettings, args))
-    except (DemoError, StackError, ServiceError, ServiceUnavailable) as error:
-        print(f"activeface demo: {error}", file=sys.stderr)
-        return 1
+    return run(settings_from_args(DemoSettings, args))

@@ -34,6 +34,7 @@ from rich.console import Console
 from rich.table import Table
 
 from activeface.client.stack import LocalStack, StackOptions
+from activeface.errors import ActivefaceError
 from activeface.people import cached_people_root, people_dirs
 from activeface.process import ChildProcess
 from activeface.protocol import DroneState
@@ -83,7 +84,7 @@ class Mission:
     recognition_ms_p50: float | None
 
 
-class DemoError(RuntimeError):
+class DemoError(ActivefaceError, RuntimeError):
     """The demo could not set itself up (a child failed to start, no policy, …)."""
 
 

@@ -68,7 +68,7 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
     )
     policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
     setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
-    server_url: str = "http://127.0.0.1:8000"
+    server_url: str = Field(default="http://127.0.0.1:8000", pattern=r"^https?://[^\s/]+")
     onnx_threads: int = Field(default=1, ge=0)
     onnx_providers: list[str] = Field(default_factory=list)
     target: str | None = Field(default=None, description="Identity the mission looks for.")

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from activeface.errors import ActivefaceError
 from activeface.server.imaging import size_within
 from activeface.server.schemas import (
     DetectResponse,
@@ -42,7 +43,7 @@ ImageInput = bytes | Path | NDArray[np.uint8]
 """Encoded JPEG/PNG/WebP bytes, a path to such a file, or an RGB uint8 array (H, W, 3)."""
 
 
-class ServiceError(Exception):
+class ServiceError(ActivefaceError):
     """The service answered with an error: ``status`` (HTTP), ``code`` and ``message``."""
 
     def __init__(self, status: int, code: str, message: str) -> None:
@@ -52,7 +53,7 @@ class ServiceError(Exception):
         self.message = message
 
 
-class ServiceUnavailable(Exception):
+class ServiceUnavailable(ActivefaceError):
     """No answer from the service after all retries (down, unreachable or overloaded)."""
 
 

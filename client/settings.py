@@ -34,5 +34,5 @@ class ApiKeySettings(BaseSettings):
 class ClientSettings(ApiKeySettings):
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    server_url: str = "http://127.0.0.1:8000"
+    server_url: str = Field(default="http://127.0.0.1:8000", pattern=r"^https?://[^\s/]+")
     timeout_s: float = Field(default=30.0, gt=0)

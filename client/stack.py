@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Literal
 
 from activeface import protocol
 from activeface.client.http import RecognitionClient
+from activeface.errors import ActivefaceError
 from activeface.people import people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.protocol import DroneState, SimReset
@@ -35,7 +36,7 @@ if TYPE_CHECKING:
     import zenoh
 
 
-class StackError(RuntimeError):
+class StackError(ActivefaceError, RuntimeError):
     """The stack could not start, or the sim refused or did not answer a reset."""
 
 

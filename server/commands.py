@@ -199,6 +199,7 @@ def run_bench_load(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
+    from activeface.errors import CommandError
     from activeface.reporting import print_report
     from activeface.server.bench_load import LoadOptions, run_load_benchmark
 
@@ -206,9 +207,9 @@ def run_bench_load(args: argparse.Namespace) -> int:
     if args.api_key_file:
         api_key = Path(args.api_key_file).read_text().strip()
     if args.url and not api_key:
-        print("--url needs the server's gallery key: ACTIVEFACE_API_KEY or --api-key-file",
-              file=sys.stderr)  # fmt: skip
-        return 2
+        raise CommandError(
+            "--url needs the server's gallery key: ACTIVEFACE_API_KEY or --api-key-file"
+        )
     options = LoadOptions(
         clients=args.clients,
         seconds=args.seconds,
@@ -267,11 +268,15 @@ def run_convert(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from activeface.errors import CommandError
     from activeface.paths import default_cache_dir
     from activeface.server.onnx.model_cache import ensure_models, read_manifest
 
     cache_dir = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    ensure_models(cache_dir, force=args.force)
+    try:
+        ensure_models(cache_dir, force=args.force)
+    except OSError as error:  # a cache dir that cannot be written
+        raise CommandError(f"cannot write the model cache {cache_dir}: {error}") from None
     manifest = {name: vars(record) for name, record in read_manifest(cache_dir).items()}
     print(json.dumps({"cache_dir": str(cache_dir), "models": manifest}, indent=2))
     return 0

@@ -15,10 +15,12 @@ import time
 from pathlib import Path
 from types import TracebackType
 
+from activeface.errors import ActivefaceError
+
 LOCK_FILE_NAME = "server.lock"
 
 
-class DataDirLocked(Exception):
+class DataDirLocked(ActivefaceError):
     """Another process holds the data dir's lock; ``pid`` is the one its lock file names."""
 
     def __init__(self, data_dir: Path, lock_path: Path, pid: int | None) -> None:

@@ -165,10 +165,11 @@ def run_drone(args: argparse.Namespace) -> int:
     import logging
 
     from activeface.config import settings_from_args
+    from activeface.errors import CommandError
     from activeface.sim.drone import DroneSettings, serve
 
     if args.drone is None:
-        raise SystemExit("activeface sim: give --drone ID (or an action such as `cache build`)")
+        raise CommandError("sim: give --drone ID (or an action such as `cache build`)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     serve(settings_from_args(DroneSettings, args))
     return 0

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activeface.digests import sha256_file
+from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reward import Recognition
@@ -51,7 +52,15 @@ VERSION = 3
 Pillow's bilinear filter)."""
 
 
-class CacheMismatch(ValueError):
+class CacheMissing(ActivefaceError, FileNotFoundError):
+    """No render cache (or no complete one) where one was expected."""
+
+
+class CacheIncomplete(ActivefaceError, ValueError):
+    """A render cache with rows missing or corrupt (an interrupted build, a damaged file)."""
+
+
+class CacheMismatch(ActivefaceError, ValueError):
     """A cache directory that is not the cache asked for, or whose inputs changed."""
 
 
@@ -414,12 +423,12 @@ class RenderCache:
         """Load every row, checking sha256 sidecars; a missing or bad row is an error."""
         manifest = root / MANIFEST
         if not manifest.exists():
-            raise FileNotFoundError(f"no render cache at {root} (run `activeface sim cache build`)")
+            raise CacheMissing(f"no render cache at {root} (run `activeface sim cache build`)")
         spec = CacheSpec.from_json(manifest.read_text())
         check_people(spec)
         missing = missing_rows(root, spec)
         if missing:
-            raise ValueError(
+            raise CacheIncomplete(
                 f"render cache {root} is incomplete ({len(missing)} rows missing or corrupt): "
                 "rerun `activeface sim cache build` with the same arguments to finish it"
             )

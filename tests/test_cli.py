@@ -67,6 +67,6 @@ def test_service_errors_are_reported_without_a_traceback(server: ServerProcess) 
         "gallery", "delete", "no-such-id",
         env={"ACTIVEFACE_SERVER_URL": server.url, "ACTIVEFACE_API_KEY": "wrong"},
     )  # fmt: skip
-    assert result.returncode == 1
-    assert "403 wrong_api_key" in result.stderr
+    assert result.returncode == 2
+    assert "403 wrong_api_key" in result.stderr and result.stderr.count("\n") == 1
     assert "Traceback" not in result.stderr

@@ -29,6 +29,7 @@ from torch import nn
 
 from activeface.actions import actions_for
 from activeface.digests import sha256_file
+from activeface.errors import CommandError
 from activeface.model_card import card_digest
 from activeface.sim.render_cache import RenderCache
 
@@ -202,6 +203,8 @@ def export_policy(
     recipe exports, evaluates, then exports again with it: same weights, new card)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    if not (run / "summary.json").is_file():
+        raise CommandError(f"{run} is not a training run (no summary.json; see `activeface train`)")
     summary = json.loads((run / "summary.json").read_text())
     model = PPO.load(run / summary.get("model", "final.zip"), device="cpu")
     width_px, height_px = summary["observation_px"]

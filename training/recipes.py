@@ -26,12 +26,13 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from activeface.errors import ActivefaceError
 from activeface.sim.world import WorldConfig
 
 STAGES = ("people", "cache", "train", "export", "evaluate")
 
 
-class RecipeMismatch(ValueError):
+class RecipeMismatch(ActivefaceError, ValueError):
     """A recipe run directory that holds another recipe's or other options' work."""
 
 

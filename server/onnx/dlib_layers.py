@@ -9,8 +9,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.errors import ActivefaceError
 
-class DlibFormatError(ValueError):
+
+class DlibFormatError(ActivefaceError, ValueError):
     """Raised when a file does not match dlib's format or the expected architecture."""
 
 

@@ -1,0 +1,82 @@
+"""Every ``activeface`` subcommand, given a bad value: one line on stderr, exit status 2, no
+traceback, and nothing started (each case fails in the parser or the command's own checks)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from activeface.cli import build_parser, main
+
+
+def _leaf_commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> set[str]:
+    subparsers = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subparsers:
+        return {" ".join(path)}
+    leaves = set() if parser.get_default("run") is None else {" ".join(path)}
+    for name, child in subparsers[0].choices.items():
+        leaves |= _leaf_commands(child, (*path, name))
+    return leaves
+
+
+def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
+    """Subcommand -> (a bad invocation, a word its error names)."""
+    missing = str(tmp / "missing")
+    a_file = tmp / "a_file"  # written by the test: not a directory
+    return {
+        "bench server": (["bench", "server", "--requests", "many"], "invalid int"),
+        "bench load": (["bench", "load", "--clients", "many"], "invalid int"),
+        "bench memory": (["bench", "memory", "--settle-s", "soon"], "invalid float"),
+        "bench recognizer": (["bench", "recognizer", "--runs", "1.5"], "invalid int"),
+        "bench sim": (["bench", "sim", "--steps", "many"], "invalid int"),
+        "bench cache": (["bench", "cache", "--humans-seed", "2", "--humans", "1"], "humans"),
+        "bench pipeline": (["bench", "pipeline", "--distances-m", "near"], "invalid float"),
+        "server": (["server", "--port", "70000", "--data-dir", missing], "port"),
+        "models convert": (["models", "convert", "--cache-dir", str(a_file / "x")], "cache"),
+        "gallery enroll": (["gallery", "enroll", "someone", missing], "cannot read"),
+        "gallery list": (["gallery", "list", "--server", "ftp://example"], "server_url"),
+        "gallery delete": (["gallery", "delete", "x", "--server", "nowhere"], "server_url"),
+        "identify": (["identify", missing], "cannot read"),
+        "demo": (["demo", "--setup", "3"], "invalid choice"),
+        "edge": (["edge", "--controller", "oracle"], "invalid choice"),
+        "humans build": (["humans", "build", "--seed", "x", "--out", missing], "invalid int"),
+        "humans check": (["humans", "check", missing], "no people"),
+        "humans preview": (["humans", "preview", missing, "--out", str(tmp / "p.png")],
+                           "no people"),
+        "humans gallery": (["humans", "gallery", missing, "--size", "big"], "WIDTHxHEIGHT"),
+        "sim": (["sim"], "--drone"),
+        "sim cache build": (["sim", "cache", "build", "--humans", missing, "--out", missing],
+                            "no people"),
+        "sim cache info": (["sim", "cache", "info", missing], "no render cache"),
+        "sim cache oracle": (["sim", "cache", "oracle", missing, "--budget", "0"], "budget"),
+        "train": (["train", "--setup", "1", "--steps", "10", "--out", missing, "--cache", missing],
+                  "no render cache"),
+        "export": (["export", missing, "--out", str(tmp / "p.onnx")], "not a training run"),
+        "eval table1": (["eval", "table1", "--distances-m", "-1"], "positive"),
+        "eval table2": (["eval", "table2", "--methods", "oracle-of-delphi"], "invalid choice"),
+    }  # fmt: skip
+
+
+def test_every_subcommand_has_a_case(tmp_path: Path) -> None:
+    assert _leaf_commands(build_parser()) == set(_cases(tmp_path))
+
+
+@pytest.mark.parametrize("command", sorted(_cases(Path("/cases"))))
+def test_a_bad_invocation_is_one_line_and_exit_code_2(
+    command: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    for name in ("ACTIVEFACE_SERVER_URL", "ACTIVEFACE_DRONE"):
+        monkeypatch.delenv(name, raising=False)
+    (tmp_path / "a_file").write_text("not a directory")
+    argv, named = _cases(tmp_path)[command]
+    with pytest.raises(SystemExit) as exit_info:
+        raise SystemExit(main(argv))
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2, (argv, err)
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert named in err, err
