@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # folders to activeface.<component>, which mypy can follow (the default import hook it cannot).
 EDITABLE := --no-deps -e . --config-settings editable_mode=strict
 
-.PHONY: demo test lint typecheck bench-server clean
+.PHONY: demo test test-fast lint typecheck bench-server clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -49,6 +49,12 @@ test: $(VENV)/.deps-dev $(VENV)/.debian-tools
 	$(BIN)/ruff format --check .
 	cd build/__editable__.activeface-*/ && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p activeface
 	$(BIN)/pytest
+
+# The unit tests alone (no processes, servers, browsers or renders): a quick check while working.
+# `make test` runs them and every other test.
+test-fast: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/pytest -m "not integration and not slow" -q
 
 lint: $(VENV)/.deps-dev
 	$(BIN)/ruff check .

@@ -22,7 +22,7 @@ import pytest
 import yaml
 from pydantic_settings import BaseSettings
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 COMPOSE = DEPLOY / "compose.yaml"
 DOCKERFILES = sorted((DEPLOY / "docker").glob("*.Dockerfile"))

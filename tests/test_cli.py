@@ -8,8 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, variant
+
+pytestmark = pytest.mark.integration
 
 
 def _cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:

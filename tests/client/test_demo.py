@@ -18,6 +18,8 @@ from selenium.webdriver.chrome.service import Service
 
 from activeface.process import ChildProcess, free_port
 
+pytestmark = pytest.mark.integration
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ARTIFACTS = Path(__file__).resolve().parents[2] / "build" / "test-artifacts"

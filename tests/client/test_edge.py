@@ -21,6 +21,8 @@ from activeface.protocol import Command, RecognitionEvent
 from activeface.samples import framed, load_photo, to_array
 from activeface.zenoh_session import ZenohSettings, open_session
 
+pytestmark = pytest.mark.integration
+
 DRONE = "e1"
 
 

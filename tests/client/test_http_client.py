@@ -9,6 +9,8 @@ from activeface.client.http import RecognitionClient, ServiceError, ServiceUnava
 from activeface.process import ServerProcess, free_port
 from activeface.samples import load_photo, to_array, variant
 
+pytestmark = pytest.mark.integration
+
 
 def test_client_round_trip_against_the_real_server(server: ServerProcess, api_key: str) -> None:
     with RecognitionClient(server.url, api_key=api_key, timeout_s=60) as client:

@@ -12,6 +12,8 @@ from activeface.client.http import RecognitionClient
 from activeface.client.stack import LocalStack, StackError, StackOptions
 from activeface.process import ChildProcess
 
+pytestmark = pytest.mark.integration
+
 
 def test_people_outside_one_people_root_are_refused_before_anything_starts(
     people: list[Path], tmp_path: Path

@@ -46,6 +46,8 @@ from activeface.process import ChildProcess, free_port
 from activeface.protocol import Command, DroneState
 from activeface.zenoh_session import CLIENT_CONNECT_TIMEOUT_MS, ZenohSettings, open_session
 
+pytestmark = pytest.mark.integration
+
 DRONE = "zf1"
 # A drone process start (PyBullet, the person's mesh) takes 2-8 s here, more under load.
 START_S = 90.0

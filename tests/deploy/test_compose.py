@@ -17,6 +17,8 @@ from deploy_files import (
     run_tool,
 )
 
+pytestmark = pytest.mark.integration
+
 
 def _compose_validator() -> list[str] | None:
     docker = find_tool("docker")

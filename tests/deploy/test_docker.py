@@ -20,6 +20,8 @@ from deploy_files import (
     run_tool,
 )
 
+pytestmark = pytest.mark.integration
+
 
 def test_dockerfiles_exist() -> None:
     assert {p.name for p in DOCKERFILES} == {

@@ -33,6 +33,8 @@ from deploy_files import (
 from activeface import protocol
 from activeface.process import free_port
 
+pytestmark = pytest.mark.integration
+
 
 def _healthcheck_module() -> ModuleType:
     spec = importlib.util.spec_from_file_location("activeface_deploy_healthcheck", HEALTHCHECK)

@@ -22,6 +22,8 @@ from deploy_files import (
     run_tool,
 )
 
+pytestmark = pytest.mark.integration
+
 
 def _promtool() -> str:
     promtool = find_tool("promtool")

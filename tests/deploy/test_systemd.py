@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from deploy_files import UNITS, find_tool, run_tool, systemd_values, unit_env_file
 
+pytestmark = pytest.mark.integration
+
 
 def _systemd_analyze() -> str:
     tool = find_tool("systemd-analyze")

@@ -10,6 +10,8 @@ import httpx
 import pytest
 from PIL import Image
 
+pytestmark = pytest.mark.integration
+
 
 def _png(width: int, height: int, color: tuple[int, int, int] = (120, 120, 120)) -> bytes:
     buffer = io.BytesIO()

@@ -25,6 +25,8 @@ from PIL import Image
 from activeface.process import ServerProcess
 from activeface.samples import load_photo
 
+pytestmark = pytest.mark.integration
+
 # Server round trips vary with the shared CPU: no per-example deadline; no example database
 # written into the working tree.
 FUZZ = settings(

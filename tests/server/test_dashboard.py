@@ -14,7 +14,10 @@ from PIL import Image
 
 from activeface.process import ServerProcess
 
-pytestmark = pytest.mark.parametrize("server", [("onnx", "mmod")], indirect=True)
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.parametrize("server", [("onnx", "mmod")], indirect=True),
+]
 
 
 def _jpeg_b64(width: int = 40, height: int = 30) -> str:

@@ -29,6 +29,8 @@ import pytest
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
 
+pytestmark = pytest.mark.integration
+
 ROUNDS = int(os.environ.get("ACTIVEFACE_SOAK_ROUNDS", "2"))
 WRITERS = 4
 ACKS_BEFORE_KILL = 6

@@ -19,6 +19,8 @@ import pytest
 from activeface.process import ServerProcess, free_port
 from activeface.samples import framed, load_photo, to_jpeg
 
+pytestmark = pytest.mark.integration
+
 TIMEOUT_S = 1.0
 
 

@@ -30,6 +30,8 @@ from activeface.server.recognizer import (
     align_chip,
 )
 
+pytestmark = pytest.mark.slow
+
 PEOPLE = ("grace_hopper", "eileen_collins")
 
 

@@ -14,6 +14,8 @@ import pytest
 from activeface.process import ServerProcess, free_port
 from activeface.server.data_dir_lock import DataDirLock, DataDirLocked
 
+pytestmark = pytest.mark.integration
+
 
 def _server(data_dir: Path, api_key: str) -> ServerProcess:
     return ServerProcess(

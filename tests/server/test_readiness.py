@@ -12,6 +12,8 @@ from activeface.server.app import create_app
 from activeface.server.recognizer import DlibBackend, FaceBackend
 from activeface.server.settings import ServerSettings
 
+pytestmark = pytest.mark.slow
+
 
 def _settings(tmp_path: Path) -> ServerSettings:
     return ServerSettings(data_dir=tmp_path, api_key="k")

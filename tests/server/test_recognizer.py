@@ -8,6 +8,8 @@ import pytest
 from activeface.samples import framed, load_photo, to_array, variant
 from activeface.server.recognizer import Detection, DlibBackend, Recognizer, hog_levels_skipped
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def hog() -> Recognizer:

@@ -18,6 +18,8 @@ import pytest
 from activeface.process import ServerProcess
 from activeface.samples import photo_path
 
+pytestmark = pytest.mark.integration
+
 SAFE_METHODS = {"get", "head", "options"}
 READ_ONLY_TAGS = {"recognition"}
 """Non-GET operations that only compute (identify, detect) and store nothing."""

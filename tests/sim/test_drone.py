@@ -20,6 +20,8 @@ from activeface.sim.drone import DroneNode, DroneSettings
 from activeface.sim.world import centered_crop, recognition_window_px
 from activeface.zenoh_session import ZenohSettings, open_session
 
+pytestmark = pytest.mark.integration
+
 DRONE = "t1"
 
 

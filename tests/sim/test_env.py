@@ -18,6 +18,8 @@ from activeface.sim.person_scene import Light
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, missing_rows, plan_cache
 from activeface.sim.world import Scene, WorldConfig
 
+pytestmark = pytest.mark.slow
+
 STAY, FORWARD, BACKWARD, LEFT, RIGHT = (int(a) for a in Action)
 
 

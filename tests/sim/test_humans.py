@@ -14,6 +14,8 @@ from activeface.people import people_dirs
 from activeface.sim.humans import build_people
 from activeface.sim.humans_check import check_people
 
+pytestmark = pytest.mark.slow
+
 SEED = 7  # the seed of the ``people`` fixture (conftest.py)
 
 

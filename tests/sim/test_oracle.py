@@ -25,6 +25,8 @@ from activeface.sim.oracle import (
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, plan_cache
 from activeface.sim.world import GridPose, WorldConfig, apply_action
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def cache_dir(people: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:

@@ -22,6 +22,8 @@ from activeface.sim.world import (
     recognition_window_px,
 )
 
+pytestmark = pytest.mark.slow
+
 CONFIG = WorldConfig()
 
 

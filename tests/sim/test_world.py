@@ -11,6 +11,8 @@ from activeface.actions import Action, actions_for
 from activeface.sim.person_scene import Light
 from activeface.sim.world import GridPose, Scene, World, WorldConfig, apply_action
 
+pytestmark = pytest.mark.slow
+
 CONFIG = WorldConfig()
 
 

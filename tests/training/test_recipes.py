@@ -19,6 +19,8 @@ from activeface.training.recipes import (
     run_recipe,
 )
 
+pytestmark = pytest.mark.integration
+
 
 def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
     people: list[Path], small_world: WorldConfig, tmp_path: Path

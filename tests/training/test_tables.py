@@ -14,6 +14,8 @@ from activeface.training.tables import (
     evaluate_table,
 )
 
+pytestmark = pytest.mark.integration
+
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy-setup1.onnx"
 CELL_KEYS = {"distance_m", "angle_deg", "confidence", "success_rate", "steps"}
 EPISODE_KEYS = CELL_KEYS | {"recognizer_calls"}

@@ -17,6 +17,8 @@ from activeface.training.export import export_policy, onnx_probs, sample_frames,
 from activeface.training.policy import PaperCnn
 from activeface.training.train import TrainOptions, train
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def setup1_cache(
