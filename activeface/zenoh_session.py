@@ -10,12 +10,13 @@ a peer to its ``connect`` endpoints and a client to its router, retrying with ex
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, Field
+
+from activeface.config import cli
 
 if TYPE_CHECKING:
     import zenoh
@@ -38,27 +39,20 @@ class ZenohSettings(BaseModel):
         default=None, description="peer (default without a config file), client or router."
     )
     zenoh_listen: list[str] = Field(
-        default_factory=list, description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447."
+        default_factory=list,
+        description="Endpoints to listen on (repeat the flag), e.g. tcp/127.0.0.1:7447.",
+        json_schema_extra=cli(repeat=True, metavar="ENDPOINT"),
     )
     zenoh_connect: list[str] = Field(
-        default_factory=list, description="Endpoints to connect to, e.g. tcp/127.0.0.1:7447."
+        default_factory=list,
+        description="Endpoints to connect to (repeat the flag), e.g. tcp/127.0.0.1:7447.",
+        json_schema_extra=cli(repeat=True, metavar="ENDPOINT"),
     )
-    zenoh_config: Path | None = Field(default=None, description="A zenoh JSON5 config file.")
-
-
-def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
-    """The shared flags; dests match :class:`ZenohSettings` fields (defaults None)."""
-    group = parser.add_argument_group("zenoh")
-    group.add_argument("--zenoh-mode", dest="zenoh_mode", choices=["peer", "client", "router"])
-    group.add_argument(
-        "--zenoh-listen", dest="zenoh_listen", action="append", metavar="ENDPOINT",
-        help="listen endpoint (repeatable), e.g. tcp/127.0.0.1:7447",
-    )  # fmt: skip
-    group.add_argument(
-        "--zenoh-connect", dest="zenoh_connect", action="append", metavar="ENDPOINT",
-        help="connect endpoint (repeatable), e.g. tcp/127.0.0.1:7447",
-    )  # fmt: skip
-    group.add_argument("--zenoh-config", dest="zenoh_config", type=Path, metavar="FILE")
+    zenoh_config: Path | None = Field(
+        default=None,
+        description="A zenoh JSON5 config file.",
+        json_schema_extra=cli(metavar="FILE"),
+    )
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:

@@ -25,14 +25,12 @@ from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 from rich.console import Console
 from rich.table import Table
 
+from activeface.client.settings import DemoSettings
 from activeface.client.stack import LocalStack, StackOptions
 from activeface.errors import ActivefaceError
 from activeface.people import cached_people_root, people_dirs
@@ -40,33 +38,6 @@ from activeface.process import ChildProcess
 from activeface.protocol import DroneState
 
 DRONE = "demo"
-
-
-class DemoSettings(BaseSettings):
-    """Settings of ``activeface demo``; fields are also ``ACTIVEFACE_DEMO_<FIELD>``."""
-
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_DEMO_", extra="ignore")
-
-    episodes: int = Field(default=3, gt=0, description="Missions to fly.")
-    humans: int = Field(default=4, ge=1, le=50, description="People generated and enrolled.")
-    humans_seed: int = Field(default=21, ge=0, description="Not a seed the policies trained on.")
-    people_dir: Path | None = Field(default=None, description="An existing `humans build` root.")
-    setup: Literal[1, 2] = 1
-    controller: Literal["policy", "rule", "rule-paper", "static"] = "policy"
-    policy: Path | None = Field(default=None, description="Default: models/policy-setup<N>.onnx.")
-    min_distance_m: float = Field(default=1.5, gt=0)
-    max_distance_m: float = Field(
-        default=5.0, gt=0, description="Within the shipped setup-1 policy's measured range."
-    )
-    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
-    target_confidence: float = Field(
-        default=0.2, ge=0, le=1, description="A correct recognition this confident ends a mission."
-    )
-    fps: float = Field(default=10.0, gt=0, description="The sim's realtime frame rate.")
-    seed: int = Field(default=0, description="Who, from where, heading and light per mission.")
-    port: int = Field(default=0, ge=0, le=65535, description="Server port; 0: a free one.")
-    json_path: Path | None = None
-    log_dir: Path | None = Field(default=None, description="Child logs; default: a temp dir.")
 
 
 @dataclass

@@ -25,13 +25,10 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field
-from pydantic_settings import SettingsConfigDict
 
 from activeface import protocol
 from activeface.actions import Action
@@ -40,63 +37,18 @@ from activeface.client.http import (
     RecognitionClient,
     ServiceError,
     ServiceUnavailable,
-    UploadEncoding,
     fitted_upload,
 )
-from activeface.client.settings import ApiKeySettings
+from activeface.client.settings import EdgeSettings
 from activeface.client.telemetry import TelemetryPoster
 from activeface.machine import peak_rss_mb
 from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
 from activeface.server.schemas import UploadLimits
-from activeface.zenoh_session import ZenohSettings
 
 if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger(__name__)
-
-
-class EdgeSettings(ApiKeySettings, ZenohSettings):
-    """Settings of ``activeface edge``; every field is also ``ACTIVEFACE_<FIELD>``."""
-
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
-
-    drone: str = "sim0"
-    controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
-        default="policy",
-        description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
-    )
-    policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
-    setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
-    server_url: str = Field(default="http://127.0.0.1:8000", pattern=r"^https?://[^\s/]+")
-    onnx_threads: int = Field(default=1, ge=0)
-    onnx_providers: list[str] = Field(default_factory=list)
-    target: str | None = Field(default=None, description="Identity the mission looks for.")
-    target_confidence: float = Field(default=0.5, ge=0, le=1)
-    max_steps: int = Field(default=400, gt=0)
-    missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
-    frame_timeout_s: float = Field(default=10.0, gt=0)
-    hires_timeout_s: float = Field(default=1.0, gt=0)
-    max_frame_pixels: int = Field(
-        default=3840 * 2160,
-        gt=0,
-        description="Frames (policy and hires) declaring more pixels, or with a larger payload "
-        "than such an RGB8 frame, are dropped as malformed before decoding (default: 4K UHD).",
-    )
-    upload_encoding: UploadEncoding = Field(
-        default="jpeg",
-        description="How recognition images are sent: jpeg (quality 90, ~1/6 of png's bytes) "
-        "or png (lossless: the service sees the camera's pixels).",
-    )
-    http_timeout_s: float = Field(default=5.0, gt=0)
-    http_retries: int = Field(default=1, ge=0)
-    breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
-    breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
-    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
-    summary_path: Path | None = Field(default=None, description="JSON lines, one per mission.")
-    dashboard: bool = Field(
-        default=False, description="Feed the server's /dashboard (needs the gallery key)."
-    )
 
 
 class FrameSlot:

@@ -14,13 +14,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Literal
 
 import httpx
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from activeface.client.settings import UploadEncoding
 from activeface.errors import ActivefaceError
 from activeface.server.imaging import size_within
 from activeface.server.schemas import (
@@ -72,9 +72,6 @@ def encode_image(image: ImageInput) -> tuple[bytes, str]:
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
         return data, "image/webp"
     return data, "image/jpeg"
-
-
-UploadEncoding = Literal["jpeg", "png"]
 
 
 def fitted_upload(

@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from activeface.config import cli
 from activeface.paths import default_data_dir
+from activeface.zenoh_session import ZenohSettings
+
+#: What a server URL must look like (a scheme httpx speaks and a host).
+SERVER_URL_PATTERN = r"^https?://[^\s/]+"
+
+UploadEncoding = Literal["jpeg", "png"]
+"""How the edge sends recognition images (:func:`activeface.client.http.fitted_upload`)."""
 
 
 class ApiKeySettings(BaseSettings):
@@ -34,5 +43,132 @@ class ApiKeySettings(BaseSettings):
 class ClientSettings(ApiKeySettings):
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    server_url: str = Field(default="http://127.0.0.1:8000", pattern=r"^https?://[^\s/]+")
-    timeout_s: float = Field(default=30.0, gt=0)
+    server_url: str = Field(
+        default="http://127.0.0.1:8000",
+        pattern=SERVER_URL_PATTERN,
+        description="The recognition service.",
+        json_schema_extra=cli(aliases=["--server"]),
+    )
+    timeout_s: float = Field(default=30.0, gt=0, description="Per request.")
+
+
+class EdgeSettings(ApiKeySettings, ZenohSettings):
+    """Settings of ``activeface edge``; every field is also ``ACTIVEFACE_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
+
+    drone: str = Field(default="sim0", description="Drone id: the <drone> of every key.")
+    controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
+        default="policy",
+        description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
+    )
+    policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
+    setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
+    server_url: str = Field(
+        default="http://127.0.0.1:8000",
+        pattern=SERVER_URL_PATTERN,
+        description="The recognition service.",
+        json_schema_extra=cli(aliases=["--server"]),
+    )
+    onnx_threads: int = Field(default=1, ge=0, description="ONNX Runtime threads of the policy.")
+    onnx_providers: list[str] = Field(
+        default_factory=list,
+        description="ONNX Runtime execution providers of the policy, in order (repeat the flag).",
+        json_schema_extra=cli(aliases=["--onnx-provider"], repeat=True, metavar="PROVIDER"),
+    )
+    target: str | None = Field(default=None, description="Identity the mission looks for.")
+    target_confidence: float = Field(
+        default=0.5, ge=0, le=1, description="A recognition of the target this confident ends."
+    )
+    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
+    missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
+    frame_timeout_s: float = Field(
+        default=10.0, gt=0, description="A mission waiting this long for a frame gives up."
+    )
+    hires_timeout_s: float = Field(
+        default=1.0, gt=0, description="How long a camera/hires query may take."
+    )
+    max_frame_pixels: int = Field(
+        default=3840 * 2160,
+        gt=0,
+        description="Frames (policy and hires) declaring more pixels, or with a larger payload "
+        "than such an RGB8 frame, are dropped as malformed before decoding (3840x2160: 4K UHD).",
+    )
+    upload_encoding: UploadEncoding = Field(
+        default="jpeg",
+        description="How recognition images are sent: jpeg (quality 90, ~1/6 of png's bytes) "
+        "or png (lossless: the service sees the camera's pixels).",
+    )
+    http_timeout_s: float = Field(default=5.0, gt=0, description="Per recognition request.")
+    http_retries: int = Field(default=1, ge=0, description="Retries of a failed request.")
+    breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
+    breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
+    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
+    summary_path: Path | None = Field(
+        default=None,
+        description="JSON lines, one per mission.",
+        json_schema_extra=cli(aliases=["--summary"]),
+    )
+    dashboard: bool = Field(
+        default=False, description="Feed the server's /dashboard (needs the gallery key)."
+    )
+
+
+class EnrollOptions(ClientSettings):
+    """``activeface gallery enroll NAME IMAGE...``."""
+
+    name: str = Field(description="The identity's name.", json_schema_extra=cli(positional=True))
+    images: list[Path] = Field(
+        description="Images of that person (JPEG, PNG, WebP).",
+        json_schema_extra=cli(positional=True, metavar="IMAGE"),
+    )
+
+
+class DeleteOptions(ClientSettings):
+    """``activeface gallery delete ID``."""
+
+    identity_id: str = Field(
+        description="The identity's id (from enroll or list).",
+        json_schema_extra=cli(positional=True),
+    )
+
+
+class IdentifyOptions(ClientSettings):
+    """``activeface identify IMAGE``."""
+
+    image: Path = Field(
+        description="The image to identify.", json_schema_extra=cli(positional=True)
+    )
+
+
+class DemoSettings(BaseSettings):
+    """Settings of ``activeface demo``; fields are also ``ACTIVEFACE_DEMO_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_DEMO_", extra="ignore")
+
+    episodes: int = Field(default=3, gt=0, description="Missions to fly.")
+    humans: int = Field(default=4, ge=1, le=50, description="People generated and enrolled.")
+    humans_seed: int = Field(default=21, ge=0, description="Not a seed the policies trained on.")
+    people_dir: Path | None = Field(default=None, description="An existing `humans build` root.")
+    setup: Literal[1, 2] = Field(default=1, description="1: distance only; 2: around the person.")
+    controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
+        default="policy", description="Who flies (rule-paper: the paper's rule-based agent)."
+    )
+    policy: Path | None = Field(default=None, description="Default: models/policy-setup<N>.onnx.")
+    min_distance_m: float = Field(default=1.5, gt=0, description="Nearest start.")
+    max_distance_m: float = Field(
+        default=5.0, gt=0, description="Farthest start, within the shipped policy's range."
+    )
+    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
+    target_confidence: float = Field(
+        default=0.2, ge=0, le=1, description="A correct recognition this confident ends a mission."
+    )
+    fps: float = Field(default=10.0, gt=0, description="The sim's realtime frame rate.")
+    seed: int = Field(default=0, description="Who, from where, heading and light per mission.")
+    port: int = Field(default=0, ge=0, le=65535, description="Server port; 0: a free one.")
+    json_path: Path | None = Field(
+        default=None,
+        description="Write the results here.",
+        json_schema_extra=cli(aliases=["--json"]),
+    )
+    log_dir: Path | None = Field(default=None, description="Child logs; default: a temp dir.")

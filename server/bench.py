@@ -10,7 +10,6 @@ import statistics
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -21,17 +20,9 @@ from activeface.machine import describe_machine
 from activeface.process import ServerProcess
 from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_jpeg
+from activeface.server.bench_options import ServerBenchOptions
 
 IMAGE_SIZE = (640, 480)
-
-
-@dataclass(frozen=True)
-class BenchOptions:
-    requests: int = 20
-    concurrency: int = 4
-    concurrent_requests: int = 60
-    server_args: tuple[str, ...] = ()
-    """Flags for ``activeface server`` (backend, detector, min face size...)."""
 
 
 def benchmark_image() -> bytes:
@@ -49,7 +40,7 @@ def _identify(client: httpx.Client, image: bytes) -> float:
     return elapsed_ms
 
 
-def run_server_benchmark(options: BenchOptions) -> dict[str, object]:
+def run_server_benchmark(options: ServerBenchOptions) -> dict[str, object]:
     image = benchmark_image()
     with (
         tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,

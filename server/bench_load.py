@@ -34,6 +34,7 @@ from activeface.machine import describe_machine
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
 from activeface.server.bench import benchmark_image
+from activeface.server.bench_options import LoadBenchOptions
 
 OPERATIONS = ("identify", "list_identities", "get_identity", "enroll")
 READER_CYCLE = ("identify", "list_identities", "get_identity")
@@ -41,27 +42,6 @@ REQUEST_TIMEOUT_S = 300.0
 """Generous: with 16 clients on 2 cores one identify waits for the 15 others."""
 
 MAX_ERROR_SAMPLES = 5
-
-
-@dataclass(frozen=True)
-class LoadOptions:
-    clients: int = 16
-    seconds: float = 60.0
-    writers: int | None = None
-    """Clients that enrol; None: a quarter of the clients (at least one)."""
-    url: str | None = None
-    """A running server; None starts one here."""
-    api_key: str | None = None
-    """The gallery key of the server at ``url``."""
-    server_args: tuple[str, ...] = ()
-    """Flags for the ``activeface server`` started here (backend, detector...)."""
-    progress: bool = True
-
-    @property
-    def writer_count(self) -> int:
-        if self.writers is not None:
-            return self.writers
-        return max(1, self.clients // 4)
 
 
 @dataclass
@@ -188,12 +168,12 @@ def _summary(recorder: _Recorder, elapsed_s: float) -> dict[str, dict[str, float
 
 
 @contextmanager
-def _server_url(options: LoadOptions) -> Iterator[tuple[str, str]]:
+def _server_url(options: LoadBenchOptions) -> Iterator[tuple[str, str]]:
     """(base URL, gallery key): the server at ``options.url``, or one started here."""
     if options.url is not None:
-        if not options.api_key:
+        if options.api_key is None:
             raise ValueError("a server given by --url needs its gallery key (ACTIVEFACE_API_KEY)")
-        yield options.url.rstrip("/"), options.api_key
+        yield options.url.rstrip("/"), options.api_key.get_secret_value()
         return
     key = secrets.token_urlsafe(24)
     with (
@@ -206,7 +186,7 @@ def _server_url(options: LoadOptions) -> Iterator[tuple[str, str]]:
 
 
 def _run_clients(
-    url: str, key: str, work: _Workload, options: LoadOptions, recorder: _Recorder
+    url: str, key: str, work: _Workload, options: LoadBenchOptions, recorder: _Recorder
 ) -> float:
     """Run every client until the deadline; the seconds from start until the last one ended."""
     writers = min(options.writer_count, options.clients)
@@ -232,7 +212,7 @@ def _run_clients(
 
 
 def _show_progress(
-    threads: list[threading.Thread], recorder: _Recorder, start: float, options: LoadOptions
+    threads: list[threading.Thread], recorder: _Recorder, start: float, options: LoadBenchOptions
 ) -> None:
     """A progress bar on stderr (stdout keeps only the report) until every client is done."""
     with Progress(
@@ -271,7 +251,7 @@ def _check_and_clean_gallery(
     }
 
 
-def run_load_benchmark(options: LoadOptions) -> dict[str, object]:
+def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
     if options.clients < 2:
         raise ValueError("the load benchmark needs at least 2 clients (a writer and a reader)")
     hopper, collins = load_photo("grace_hopper"), load_photo("eileen_collins")

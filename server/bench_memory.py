@@ -14,7 +14,6 @@ import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -22,19 +21,11 @@ import httpx
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg
+from activeface.server.bench_options import MemoryBenchOptions
 
 IMAGE_SIZE = (4000, 3000)
 FACE_PHOTO_HEIGHT_PX = 1500
 """The portrait is pasted this tall (its face ~600 px), as in a 12 MP photo taken at a few m."""
-
-
-@dataclass(frozen=True)
-class MemoryBenchOptions:
-    sequential: int = 5
-    concurrent: int = 8
-    settle_s: float = 10.0
-    """Wait after the concurrent burst before RSS is read again."""
-    server_args: tuple[str, ...] = ()
 
 
 def large_image() -> bytes:

@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from activeface.config import cli
 from activeface.decision import (
     DEFAULT_CUTOFF_DISTANCE,
     SIMULATED_CUTOFF_DISTANCE,
@@ -26,9 +27,11 @@ class ServerSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=0, le=65535)
-    data_dir: Path = Field(default_factory=default_data_dir)
+    host: str = Field(default="127.0.0.1", description="Bind address.")
+    port: int = Field(default=8000, ge=0, le=65535, description="Port.")
+    data_dir: Path = Field(
+        default_factory=default_data_dir, description="Gallery (SQLite) and key file directory."
+    )
     api_key: SecretStr | None = Field(
         default=None,
         description="Key for gallery writes; when unset a random key is kept in data_dir/api_key.",
@@ -52,8 +55,9 @@ class ServerSettings(BaseSettings):
     )
     onnx_providers: list[str] = Field(
         default_factory=list,
-        description="ONNX Runtime execution providers in order; empty picks TensorRT, CUDA, CPU "
-        "from those installed.",
+        description="ONNX Runtime execution providers in order of preference (repeat the flag); "
+        "empty picks TensorRT, CUDA, CPU from those installed.",
+        json_schema_extra=cli(aliases=["--onnx-provider"], repeat=True, metavar="PROVIDER"),
     )
     min_face_px: int = Field(
         default=0,
@@ -80,7 +84,9 @@ class ServerSettings(BaseSettings):
         gt=0.0,
         description="Cut-off a of eq. 3-4: a face is that identity when d < a.",
     )
-    max_body_bytes: int = Field(default=10 * 1024 * 1024, gt=0)
+    max_body_bytes: int = Field(
+        default=10 * 1024 * 1024, gt=0, description="Request bodies larger than this get 413."
+    )
     max_pixels: int = Field(default=40_000_000, gt=0, description="Decompression-bomb guard.")
     detect_max_pixels: int = Field(
         default=1920 * 1080,
@@ -133,7 +139,9 @@ class ServerSettings(BaseSettings):
     cors_origins: list[str] = Field(
         default_factory=list, description="Origins allowed by CORS; empty means CORS is closed."
     )
-    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        default="info", description="uvicorn's log level."
+    )
 
     @property
     def gallery_path(self) -> Path:

@@ -25,58 +25,26 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import zenoh
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface import protocol
 from activeface.actions import Action, actions_for
 from activeface.protocol import Command, DroneState, MessageError, SimReset
 from activeface.sim.person_scene import Light, random_light
+from activeface.sim.settings import DroneSettings
 from activeface.sim.world import (
     RADIUS_STEP_M,
     GridPose,
-    RecognitionMode,
     Scene,
     World,
     WorldConfig,
     apply_action,
 )
-from activeface.zenoh_session import ZenohSettings, open_session
+from activeface.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
-
-
-class DroneSettings(BaseSettings, ZenohSettings):
-    """Settings of ``activeface sim --drone``; fields are also ``ACTIVEFACE_<FIELD>``."""
-
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
-
-    drone: str = Field(default="sim0", description="Drone id: the <drone> of every key.")
-    mode: Literal["lockstep", "realtime"] = "lockstep"
-    fps: float = Field(default=10.0, gt=0, le=240)
-    human: Path | None = Field(
-        default=None, description="A person folder (identity.json) or a people root."
-    )
-    person: int = Field(default=0, ge=0, description="Index of the person under a people root.")
-    setup: Literal[1, 2] = 2
-    seed: int = 0
-    distance_m: float = Field(default=5.0, gt=0, description="Start distance.")
-    arc_deg: float | None = Field(default=None, description="Start angle; random when unset.")
-    policy_width_px: int = Field(default=400, gt=0)
-    policy_height_px: int = Field(default=300, gt=0)
-    hires_width_px: int = Field(default=1024, gt=0)
-    hires_height_px: int = Field(default=768, gt=0)
-    renderer: Literal["tiny", "egl"] = "tiny"
-    recognition: RecognitionMode = Field(
-        default="full",
-        description="camera/hires answers: the full recognition frame (the deployed truth) or "
-        "only the centred face window (cheap, for training-like runs).",
-    )
-    resend_s: float = Field(default=1.0, gt=0)
 
 
 @dataclass

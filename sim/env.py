@@ -34,10 +34,10 @@ from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import RenderCache
 from activeface.sim.reward import Recognition
+from activeface.sim.settings import RecognitionMode
 from activeface.sim.world import (
     RADIUS_STEP_M,
     GridPose,
-    RecognitionMode,
     Scene,
     WorldConfig,
     apply_action,

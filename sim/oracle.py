@@ -23,13 +23,8 @@ from numpy.typing import NDArray
 
 from activeface.actions import Action, actions_for
 from activeface.sim.render_cache import RenderCache
+from activeface.sim.settings import PAPER_GRID
 from activeface.sim.world import RADIUS_STEP_M, GridPose, apply_action
-
-#: The paper's start grids: Table I (setup 1) distances; Table II (setup 2) distances x angles.
-PAPER_GRID: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {
-    1: ((1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 10.0, 15.0, 20.0), (0.0,)),
-    2: ((3.0, 5.0, 7.0), (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)),
-}
 
 
 @dataclass(frozen=True)

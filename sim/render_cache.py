@@ -36,9 +36,9 @@ from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reward import Recognition
+from activeface.sim.settings import RecognitionMode
 from activeface.sim.world import (
     GridPose,
-    RecognitionMode,
     Scene,
     WorldConfig,
     eye_position_m,

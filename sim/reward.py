@@ -20,9 +20,9 @@ from activeface.server.onnx.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light
+from activeface.sim.settings import RecognitionMode
 from activeface.sim.world import (
     GridPose,
-    RecognitionMode,
     Scene,
     World,
     WorldConfig,

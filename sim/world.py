@@ -37,14 +37,12 @@ from activeface.frames import RESIZE_METHODS, ResizeMethod, resize_frame
 from activeface.paths import default_cache_dir
 from activeface.protocol import Pose
 from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
+from activeface.sim.settings import RecognitionMode
 
 log = logging.getLogger(__name__)
 
 RADIUS_STEP_M = 0.1
 
-RecognitionMode = Literal["window", "full"]
-"""What the recognizer sees: the recognition camera's centred face window, or its full frame
-(the deployed truth: the drone sends full frames to the service)."""
 
 #: The face window: ``WINDOW_MARGIN`` x the height a face of ``WINDOW_FACE_HEIGHT_M`` (brows to
 #: chin, with room for the forehead) has in the recognition camera's pixels at the pose's

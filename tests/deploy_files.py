@@ -81,9 +81,9 @@ def compose_services() -> dict[str, dict[str, Any]]:
 
 def settings_types() -> dict[str, type[BaseSettings]]:
     """The settings class of each long-running subcommand."""
-    from activeface.client.edge import EdgeSettings
+    from activeface.client.settings import EdgeSettings
     from activeface.server.settings import ServerSettings
-    from activeface.sim.drone import DroneSettings
+    from activeface.sim.settings import DroneSettings
 
     return {"server": ServerSettings, "edge": EdgeSettings, "sim": DroneSettings}
 

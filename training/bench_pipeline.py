@@ -20,8 +20,9 @@ from typing import Any, Literal
 import numpy as np
 
 from activeface.client.controllers import OnnxPolicy
-from activeface.client.edge import EdgeNode, EdgeSettings, build_controller
+from activeface.client.edge import EdgeNode, build_controller
 from activeface.client.http import RecognitionClient
+from activeface.client.settings import EdgeSettings
 from activeface.client.stack import LocalStack, StackOptions
 from activeface.machine import describe_machine
 from activeface.reporting import progress_console

@@ -31,8 +31,9 @@ from activeface.actions import Action
 from activeface.client.controllers import Controller, Decision
 from activeface.decision import confidence
 from activeface.sim.env import CachedActiveFaceEnv
-from activeface.sim.oracle import PAPER_GRID, oracle_cells, oracle_grids
+from activeface.sim.oracle import oracle_cells, oracle_grids
 from activeface.sim.render_cache import RenderCache
+from activeface.sim.settings import PAPER_GRID
 
 STUCK_STEPS = 20
 """Steps at one pose after which an episode is over (see the module docstring)."""

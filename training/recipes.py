@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -145,12 +145,10 @@ def run_recipe(
         plan_cache,
     )
     from activeface.training.export import export_policy
+    from activeface.training.options import EvalOptions, TrainOptions
     from activeface.training.table_report import write_json, write_markdown, write_plot
-    from activeface.training.tables import (
-        EvalOptions,
-        evaluate_table,
-    )
-    from activeface.training.train import TrainOptions, train
+    from activeface.training.tables import evaluate_table
+    from activeface.training.train import train
 
     paths.run.mkdir(parents=True, exist_ok=True)
     record_path = paths.run / "recipe.json"
@@ -214,8 +212,7 @@ def run_recipe(
         **{**recipe.train, **({"steps": steps} if steps is not None else {})},
     )
     # A run directory trained with other options is not this recipe's: refuse to go on with it.
-    wanted = {k: v for k, v in asdict(options).items() if k != "resume"}
-    wanted = json.loads(json.dumps(wanted, default=str))
+    wanted = options.model_dump(mode="json", exclude={"resume"})
     before = record.get("train_options")
     if before is not None and before != wanted:
         changed = sorted(k for k in wanted if before.get(k) != wanted[k])
@@ -243,7 +240,7 @@ def run_recipe(
     started = time.perf_counter()
     report = evaluate_table(
         EvalOptions(
-            table=recipe.table,  # type: ignore[arg-type]
+            table=recipe.table,
             policy=policy,
             humans_seed=recipe.eval_humans_seed,
             humans=recipe.eval_humans,

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-METHODS = ("static", "rule_paper", "rule_search", "proposed", "oracle")
+from typing import Literal, get_args
+
+RowName = Literal["static", "rule_paper", "rule_search", "proposed", "oracle", "rule_based"]
+"""A row as ``--methods`` takes it (``rule_based``: an alias)."""
+METHODS = get_args(RowName)[:-1]
 """The rows, in report order."""
 ALIASES = {"rule_based": "rule_search"}
 """Old row names still accepted, and written to the JSON beside the row they name."""

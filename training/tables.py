@@ -31,9 +31,9 @@ import queue
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -47,72 +47,13 @@ from activeface.client.controllers import (
 from activeface.people import ensure_people, people_dirs
 from activeface.process import ChildProcess
 from activeface.reporting import progress_console
-from activeface.server.settings import DetectorName
-from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import person_digest
 from activeface.sim.world import Scene
 from activeface.training.episodes import EpisodeTracker, Outcome, run_episode, summarize_cells
-from activeface.training.rows import ALIASES, EDGE_CONTROLLER, METHODS, PAPER_ROWS
+from activeface.training.options import EvalOptions
+from activeface.training.rows import ALIASES, EDGE_CONTROLLER, PAPER_ROWS
 from activeface.training.table_report import write_json
-
-Transport = Literal["local", "zenoh"]
-
-
-@dataclass(frozen=True)
-class Grid:
-    setup: Literal[1, 2]
-    distances_m: tuple[float, ...]
-    angles_deg: tuple[float, ...]
-
-
-GRIDS: dict[str, Grid] = {"table1": Grid(1, *PAPER_GRID[1]), "table2": Grid(2, *PAPER_GRID[2])}
-QUICK_GRIDS: dict[str, Grid] = {
-    "table1": Grid(1, (1, 4, 7, 15), (0,)),
-    "table2": Grid(2, (3, 7), (0, 120, 240)),
-}
-
-
-@dataclass
-class EvalOptions:
-    table: Literal["table1", "table2"]
-    policy: Path | None = None
-    humans_seed: int = 2
-    humans: int = 4
-    gallery: int = 6
-    episodes_per_cell: int = 1
-    max_steps: int = 400
-    stop_confidence: float | None = None
-    transport: Transport = "local"
-    workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
-    quick: bool = False
-    people_dir: Path | None = None
-    seed: int = 0
-    methods: tuple[str, ...] = METHODS
-    """Rows to produce (``rule_based``: ``rule_search``)."""
-    rule_detector: DetectorName = "hog"
-    """The rule agents' face detector on each 400x300 policy frame, upsampled once."""
-    oracle_cache: Path | None = None
-    """Where the oracle's render caches live (default: the user's cache dir, ``oracle/``)."""
-    distances_m: tuple[float, ...] | None = None
-    """Start distances instead of the table's (or the quick mode's)."""
-    angles_deg: tuple[float, ...] | None = None
-    log_dir: Path | None = None
-    """zenoh transport: keep the child processes' logs here (default: a temporary dir)."""
-
-    def __post_init__(self) -> None:
-        self.methods = tuple(dict.fromkeys(ALIASES.get(m, m) for m in self.methods))
-
-    @property
-    def grid(self) -> Grid:
-        table = (QUICK_GRIDS if self.quick else GRIDS)[self.table]
-        return Grid(
-            table.setup,
-            self.distances_m or table.distances_m,
-            self.angles_deg
-            if self.angles_deg is not None and table.setup == 2
-            else table.angles_deg,
-        )
 
 
 @dataclass(frozen=True)
@@ -426,12 +367,12 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             "episodes": runs[method],
         }
     above_oracle = _cells_above_oracle(report)
-    for alias, method in ALIASES.items():
-        if method in report:
-            report[alias] = report[method]
+    for alias, row in ALIASES.items():
+        if row in report:
+            report[alias] = report[row]
     report["meta"] = {
         "above_oracle": above_oracle,
-        **{k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
+        **options.model_dump(mode="json"),
         "grid": asdict(grid),
         "people": [p.name for p in people[: options.humans]],
         "gallery_people": [p.name for p in people],

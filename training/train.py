@@ -19,7 +19,6 @@ import json
 import re
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,52 +31,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.machine import code_commit, describe_machine
 from activeface.sim.env import CachedActiveFaceEnv
-from activeface.sim.oracle import PAPER_GRID
 from activeface.sim.render_cache import RenderCache
+from activeface.sim.settings import PAPER_GRID
 from activeface.training.episodes import evaluate_on_cache
+from activeface.training.options import TrainOptions
 from activeface.training.policy import PaperPolicy
 from activeface.training.warm_start import warm_start
-
-
-@dataclass
-class TrainOptions:
-    setup: int
-    steps: int
-    out: Path
-    cache: Path
-    seed: int = 0
-    envs: int = 8
-    holdout: int = 3
-    """The last ``holdout`` people of the cache are never trained on."""
-    episode_steps: int = 1000
-    n_steps: int = 256
-    batch_size: int = 256
-    epochs: int = 4
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.01
-    stay_ends_episode: bool = False
-    """A *stay* ends the episode (see :mod:`activeface.sim.env`)."""
-    warm_start_epochs: int = 0
-    """Epochs of behaviour cloning of the oracle's moves before PPO (0: PPO alone, the paper's)."""
-    warm_start_epoch_poses: int | None = None
-    """Poses per warm-start epoch, drawn anew each epoch (None: all of them)."""
-    warm_start_smooth_steps: int = 0
-    """Warm-start targets from rewards averaged over +-this many radius steps (0: as cached)."""
-    warm_start_stay_share: float = 0.25
-    """The share of the warm-start loss given to the poses where *stay* is optimal."""
-    warm_start_augment: bool = False
-    """Vary the warm start's frames (brightness, contrast, mirroring: :func:`augment`)."""
-    eval_every: int = 50_000
-    """Steps between held-out evaluations (0: only at the end)."""
-    checkpoint_every: int = 100_000
-    torch_threads: int = 2
-    resume: bool = False
-    eval_starts_m: list[float] = field(default_factory=list)
-    recipe: str | None = None
-    """The recipe (:mod:`activeface.training.recipes`) the run belongs to, if any."""
 
 
 def split_people(cache: RenderCache, holdout: int) -> tuple[list[int], list[int]]:
@@ -274,7 +233,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "warm_start": warm,
         "evaluations": evaluations.history,
         "evaluation_held_out": evaluation,
-        "options": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(options).items()},
+        "options": options.model_dump(mode="json"),
         "machine": describe_machine(),
         "code_commit": code_commit(),
         "recipe": options.recipe,

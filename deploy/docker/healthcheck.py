@@ -51,7 +51,7 @@ def check_server(path: str, timeout_s: float) -> str | None:
 
 def check_edge(timeout_s: float) -> str | None:
     """None when the edge's Prometheus endpoint serves the edge's own series."""
-    from activeface.client.edge import EdgeSettings
+    from activeface.client.settings import EdgeSettings
 
     port = EdgeSettings().metrics_port
     if port == 0:
@@ -111,7 +111,7 @@ def check_sim(timeout_s: float) -> str | None:
     import zenoh
 
     from activeface import protocol
-    from activeface.sim.drone import DroneSettings
+    from activeface.sim.settings import DroneSettings
 
     settings = DroneSettings()
     key = protocol.key(settings.drone, protocol.CAMERA_HIRES)

@@ -14,8 +14,9 @@ import zenoh
 
 from activeface import protocol
 from activeface.client.controllers import StaticController
-from activeface.client.edge import EdgeNode, EdgeSettings
+from activeface.client.edge import EdgeNode
 from activeface.client.http import RecognitionClient
+from activeface.client.settings import EdgeSettings
 from activeface.process import ServerProcess, free_port
 from activeface.protocol import Command, RecognitionEvent
 from activeface.samples import framed, load_photo, to_array

@@ -92,7 +92,7 @@ def test_command_line_is_accepted_by_the_cli(
     line: CommandLine, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from activeface.cli import build_parser
-    from activeface.config import settings_from_args
+    from activeface.config import options_from_args
 
     assert line.argv[0] == "activeface"
     try:
@@ -109,7 +109,7 @@ def test_command_line_is_accepted_by_the_cli(
     assert not unknown, f"not fields of {settings_type.__name__}: {sorted(unknown)}"
     for name, value in line.env.items():
         monkeypatch.setenv(name, value)
-    settings_from_args(settings_type, args)
+    options_from_args(settings_type, args)
 
 
 def test_the_command_lines_cover_every_process() -> None:

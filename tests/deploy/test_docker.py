@@ -154,7 +154,8 @@ _IMAGE_SMOKE = {
     "edge": """
 import numpy as np
 from activeface.cli import build_parser
-from activeface.client.edge import EdgeSettings, build_controller
+from activeface.client.edge import build_controller
+from activeface.client.settings import EdgeSettings
 from activeface.client.http import RecognitionClient
 build_parser().parse_args(["edge"])
 settings = EdgeSettings(policy=MODELS / "policy-setup1.onnx")
@@ -163,7 +164,8 @@ print(controller.decide(np.zeros((300, 400, 3), dtype=np.uint8)).action)
 """,
     "sim": """
 from activeface.cli import build_parser
-from activeface.sim.drone import DroneSettings, resolve_person
+from activeface.sim.drone import resolve_person
+from activeface.sim.settings import DroneSettings
 import activeface.sim.world
 person = TMP / "seed_1" / "person_00"
 person.mkdir(parents=True)

@@ -16,7 +16,8 @@ import zenoh
 from activeface import protocol
 from activeface.process import free_port
 from activeface.protocol import Command, DroneState, SimReset
-from activeface.sim.drone import DroneNode, DroneSettings
+from activeface.sim.drone import DroneNode
+from activeface.sim.settings import DroneSettings
 from activeface.sim.world import centered_crop, recognition_window_px
 from activeface.zenoh_session import ZenohSettings, open_session
 

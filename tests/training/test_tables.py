@@ -7,12 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from activeface.training.options import EvalOptions
+from activeface.training.rows import METHODS
 from activeface.training.table_report import write_json, write_markdown, write_plot
-from activeface.training.tables import (
-    METHODS,
-    EvalOptions,
-    evaluate_table,
-)
+from activeface.training.tables import evaluate_table
 
 pytestmark = pytest.mark.integration
 

@@ -14,8 +14,9 @@ import torch
 from activeface.sim.render_cache import RenderCache, build, plan_cache
 from activeface.sim.world import WorldConfig
 from activeface.training.export import export_policy, onnx_probs, sample_frames, sb3_probs
+from activeface.training.options import TrainOptions
 from activeface.training.policy import PaperCnn
-from activeface.training.train import TrainOptions, train
+from activeface.training.train import train
 
 pytestmark = pytest.mark.slow
 

@@ -1,0 +1,100 @@
+"""Options of the service's benchmarks (``activeface bench server|load|memory|recognizer``) and of
+``activeface models convert``. Nothing heavy is imported here: the command line is built from
+these models. The recognizer settings a benchmark hands on to the server it starts are
+:class:`~activeface.server.settings.ServerSettings` fields (``RECOGNIZER_FIELDS``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, Field, SecretStr
+
+from activeface.config import cli
+
+_JSON = cli(aliases=["--json"])
+_SERVER_ARGS = cli(internal=True)
+
+
+class ServerBenchOptions(BaseModel):
+    """``activeface bench server``: /v1/identify on a 640x480 image with one face."""
+
+    requests: int = Field(default=20, ge=1, description="Sequential requests (p50/p99).")
+    concurrency: int = Field(default=4, ge=1, description="Concurrent clients for rps.")
+    concurrent_requests: int = Field(
+        default=60, ge=1, description="Requests sent by the concurrent clients in all."
+    )
+    json_output: bool = Field(
+        default=False, description="Print one JSON object.", json_schema_extra=_JSON
+    )
+    server_args: tuple[str, ...] = Field(
+        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
+    )
+
+
+class LoadBenchOptions(BaseModel):
+    """``activeface bench load``: many clients identify and read the gallery during enrolments."""
+
+    clients: int = Field(default=16, ge=1, description="Concurrent clients in all.")
+    seconds: float = Field(default=60.0, gt=0, description="How long the clients run.")
+    writers: int | None = Field(
+        default=None, ge=1, description="Clients that enrol (default: a quarter, at least one)."
+    )
+    url: str | None = Field(
+        default=None,
+        pattern=r"^https?://[^\s/]+",
+        description="A running server (its key from ACTIVEFACE_API_KEY or --api-key-file); "
+        "default: start one on loopback with a temporary gallery.",
+    )
+    api_key_file: Path | None = Field(default=None, description="Gallery key file for --url.")
+    progress: bool = Field(default=True, description="Show a progress bar.")
+    json_output: bool = Field(
+        default=False, description="Print one JSON object.", json_schema_extra=_JSON
+    )
+    api_key: SecretStr | None = Field(default=None, description="The gallery key of --url.")
+    server_args: tuple[str, ...] = Field(
+        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
+    )
+
+    @property
+    def writer_count(self) -> int:
+        if self.writers is not None:
+            return self.writers
+        return max(1, self.clients // 4)
+
+
+class MemoryBenchOptions(BaseModel):
+    """``activeface bench memory``: server RSS under 12 MP JPEG uploads."""
+
+    sequential: int = Field(default=5, ge=1, description="Requests one at a time.")
+    concurrent: int = Field(default=8, ge=1, description="Requests sent at once.")
+    settle_s: float = Field(
+        default=10.0, ge=0, description="Wait after the burst before RSS is read again."
+    )
+    json_output: bool = Field(
+        default=False, description="Print one JSON object.", json_schema_extra=_JSON
+    )
+    server_args: tuple[str, ...] = Field(
+        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
+    )
+
+
+class RecognizerBenchOptions(BaseModel):
+    """``activeface bench recognizer``: ONNX vs dlib-bin speed and parity."""
+
+    runs: int = Field(default=20, ge=1, description="Runs per median.")
+    min_face_px: int = Field(
+        default=0, ge=0, description="Also time ONNX MMOD with this minimum face size (0: no)."
+    )
+    onnx_threads: int = Field(default=0, ge=0, description="ONNX Runtime threads (0: all).")
+    json_output: bool = Field(
+        default=False, description="Print one JSON object.", json_schema_extra=_JSON
+    )
+
+
+class ModelsConvertOptions(BaseModel):
+    """``activeface models convert``."""
+
+    cache_dir: Path | None = Field(
+        default=None, description="Model cache dir (default: the user cache dir)."
+    )
+    force: bool = Field(default=False, description="Convert even if up to date.")
