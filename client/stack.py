@@ -148,7 +148,7 @@ class LocalStack:
         missing = [p for p in self.options.people if not (p / "gallery.png").is_file()]
         if missing:
             from activeface.sim.reward import write_gallery_images
-            from activeface.sim.world import WorldConfig
+            from activeface.sim.settings import WorldConfig
 
             write_gallery_images(missing, WorldConfig())
         with RecognitionClient(self.server_url, api_key=self.api_key, timeout_s=120.0) as client:

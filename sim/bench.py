@@ -21,7 +21,8 @@ import numpy as np
 
 from activeface.machine import describe_machine
 from activeface.paths import default_cache_dir
-from activeface.sim.world import GridPose, Scene, World, WorldConfig
+from activeface.sim.settings import WorldConfig
+from activeface.sim.world import GridPose, Scene, World
 
 CACHED_STEPS = 200_000
 

@@ -41,7 +41,8 @@ from activeface.machine import describe_machine
 from activeface.reporting import progress_console
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reward import Recognition, recognize_at
-from activeface.sim.world import RADIUS_STEP_M, GridPose, Scene, WorldConfig, centered_crop
+from activeface.sim.settings import RADIUS_STEP_M, WorldConfig
+from activeface.sim.world import GridPose, Scene, centered_crop
 
 #: The parity poses' distance range (m): where setup 2 flies and faces are found.
 PARITY_DISTANCE_M = (0.5, 8.0)

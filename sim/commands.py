@@ -93,7 +93,7 @@ def _cache_spec(options: CacheBuildOptions) -> Any:
     """The :class:`CacheSpec` of ``sim cache build``'s options."""
     from activeface.people import people_dirs
     from activeface.sim.render_cache import plan_cache
-    from activeface.sim.world import WorldConfig
+    from activeface.sim.settings import WorldConfig
 
     people = [p.resolve() for p in people_dirs(options.humans)][: options.people]
     config = WorldConfig(
@@ -287,8 +287,7 @@ def run_gallery_images(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.people import people_dirs
     from activeface.sim.reward import write_gallery_images
-    from activeface.sim.settings import HumansGalleryOptions
-    from activeface.sim.world import WorldConfig
+    from activeface.sim.settings import HumansGalleryOptions, WorldConfig
 
     options = options_from_args(HumansGalleryOptions, args)
     width, height = options.size

@@ -33,15 +33,8 @@ from activeface import protocol
 from activeface.actions import Action, actions_for
 from activeface.protocol import Command, DroneState, MessageError, SimReset
 from activeface.sim.person_scene import Light, random_light
-from activeface.sim.settings import DroneSettings
-from activeface.sim.world import (
-    RADIUS_STEP_M,
-    GridPose,
-    Scene,
-    World,
-    WorldConfig,
-    apply_action,
-)
+from activeface.sim.settings import RADIUS_STEP_M, DroneSettings
+from activeface.sim.world import GridPose, Scene, World, apply_action
 from activeface.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
@@ -68,13 +61,7 @@ class DroneNode:
         self.settings = settings
         self.people = list(people)
         self.actions = actions_for(settings.setup)
-        config = WorldConfig(
-            policy_width_px=settings.policy_width_px,
-            policy_height_px=settings.policy_height_px,
-            hires_width_px=settings.hires_width_px,
-            hires_height_px=settings.hires_height_px,
-            renderer=settings.renderer,
-        )
+        config = settings.world()
         rng = np.random.default_rng(settings.seed)
         light = random_light(rng) if settings.seed else Light()
         self.world = World(config)

@@ -34,14 +34,8 @@ from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import RenderCache
 from activeface.sim.reward import Recognition
-from activeface.sim.settings import RecognitionMode
-from activeface.sim.world import (
-    RADIUS_STEP_M,
-    GridPose,
-    Scene,
-    WorldConfig,
-    apply_action,
-)
+from activeface.sim.settings import RADIUS_STEP_M, RecognitionMode, WorldConfig
+from activeface.sim.world import GridPose, Scene, apply_action
 
 EPISODE_STEPS = 1000
 #: Start distances (m) drawn uniformly on the 0.1 m grid, per setup.

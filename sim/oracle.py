@@ -23,8 +23,8 @@ from numpy.typing import NDArray
 
 from activeface.actions import Action, actions_for
 from activeface.sim.render_cache import RenderCache
-from activeface.sim.settings import PAPER_GRID
-from activeface.sim.world import RADIUS_STEP_M, GridPose, apply_action
+from activeface.sim.settings import PAPER_GRID, RADIUS_STEP_M
+from activeface.sim.world import GridPose, apply_action
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,11 @@ import pybullet
 import pybullet_data
 from numpy.typing import NDArray
 
+from activeface.sim.settings import FOV_DEG
+
 #: The check's camera: 640x480, 60 degrees vertical field of view.
 WIDTH_PX = 640
 HEIGHT_PX = 480
-FOV_DEG = 60.0
 
 
 @dataclass(frozen=True)

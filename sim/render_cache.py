@@ -36,14 +36,8 @@ from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reward import Recognition
-from activeface.sim.settings import RecognitionMode
-from activeface.sim.world import (
-    GridPose,
-    Scene,
-    WorldConfig,
-    eye_position_m,
-    world_pose,
-)
+from activeface.sim.settings import RecognitionMode, WorldConfig
+from activeface.sim.world import GridPose, Scene, eye_position_m, world_pose
 
 MANIFEST = "manifest.json"
 VERSION = 3

@@ -20,14 +20,8 @@ from activeface.server.onnx.model_cache import ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light
-from activeface.sim.settings import RecognitionMode
-from activeface.sim.world import (
-    GridPose,
-    Scene,
-    World,
-    WorldConfig,
-    face_height_px,
-)
+from activeface.sim.settings import RecognitionMode, WorldConfig
+from activeface.sim.world import GridPose, Scene, World, face_height_px
 
 GALLERY_RADIUS_STEPS = 10  # 1 m
 

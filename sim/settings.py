@@ -4,13 +4,15 @@ the command line is built from these models without loading PyBullet."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.config import cli, parse_size
+from activeface.frames import RESIZE_METHODS, ResizeMethod
 from activeface.zenoh_session import ZenohSettings
 
 #: The paper's start grids: Table I (setup 1) distances; Table II (setup 2) distances x angles.
@@ -19,9 +21,104 @@ PAPER_GRID: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {
     2: ((3.0, 5.0, 7.0), (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)),
 }
 
+RADIUS_STEP_M = 0.1
+"""The pose grid's radius step."""
+FOV_DEG = 60.0
+"""The cameras' vertical field of view."""
+
 RecognitionMode = Literal["window", "full"]
 """What the recognizer sees: the recognition camera's centred face window, or its full frame
 (the deployed truth: the drone sends full frames to the service)."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything about the world that changes pixels or the action geometry (stored in render
+    caches' manifests; each field's ``metadata["description"]`` is its help)."""
+
+    room_side_m: float = field(
+        default=50.0, metadata={"description": "Side of the square room around the person."}
+    )
+    policy_width_px: int = field(
+        default=400, metadata={"description": "Policy camera (camera/rgb) width."}
+    )
+    policy_height_px: int = field(default=300, metadata={"description": "Policy camera height."})
+    hires_width_px: int = field(
+        default=1024, metadata={"description": "Recognition camera (camera/hires) width."}
+    )
+    hires_height_px: int = field(
+        default=768, metadata={"description": "Recognition camera height."}
+    )
+    observation_width_px: int = field(
+        default=0,
+        metadata={
+            "description": "The env's observations: the policy frame resized to this width (0: "
+            "the policy camera's), as the edge resizes frames for a policy."
+        },
+    )
+    observation_height_px: int = field(
+        default=0, metadata={"description": "The observations' height (0: the policy camera's)."}
+    )
+    observation_resize: ResizeMethod = field(
+        default="area",
+        metadata={
+            "description": "The resize that makes observations (the policy's card names it)."
+        },
+    )
+    fov_deg: float = field(
+        default=FOV_DEG, metadata={"description": "Vertical field of view of both cameras."}
+    )
+    arc_step_deg: float = field(
+        default=5.0, metadata={"description": "Arc step of the pose grid (divides 360)."}
+    )
+    min_distance_m: float = field(default=0.5, metadata={"description": "Nearest pose."})
+    max_distance_m: float = field(default=20.0, metadata={"description": "Farthest pose."})
+    props_seed: int = field(default=0, metadata={"description": "Seed of the room props."})
+    renderer: Literal["tiny", "egl"] = field(
+        default="tiny",
+        metadata={
+            "description": "tiny: TinyRenderer (CPU, deterministic; caches are built with it); "
+            "egl: PyBullet's EGL plugin (GPU OpenGL) where it loads, else tiny with a warning."
+        },
+    )
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_distance_m < self.max_distance_m < self.room_side_m / 2:
+            raise ValueError("need 0 < min_distance_m < max_distance_m < room_side_m / 2")
+        if not 0 < self.arc_step_deg <= 90 or (360 / self.arc_step_deg) % 1:
+            raise ValueError("arc_step_deg must divide 360 and be in (0, 90]")
+        if self.observation_resize not in RESIZE_METHODS:
+            raise ValueError(f"observation_resize must be one of {', '.join(RESIZE_METHODS)}")
+
+    @property
+    def observation_size(self) -> tuple[int, int]:
+        """(width, height) of the env's observations."""
+        return (
+            self.observation_width_px or self.policy_width_px,
+            self.observation_height_px or self.policy_height_px,
+        )
+
+    @property
+    def min_radius_steps(self) -> int:
+        return round(self.min_distance_m / RADIUS_STEP_M)
+
+    @property
+    def max_radius_steps(self) -> int:
+        return round(self.max_distance_m / RADIUS_STEP_M)
+
+    @property
+    def arc_positions(self) -> int:
+        """Distinct arc poses around the person (360 / arc_step_deg)."""
+        return round(360 / self.arc_step_deg)
+
+
+def world_field(name: str, **bounds: Any) -> Any:
+    """A settings field for :class:`WorldConfig`'s field ``name``, with its default and help."""
+    (world,) = [f for f in fields(WorldConfig) if f.name == name]
+    return Field(default=world.default, description=world.metadata["description"], **bounds)
+
+
+_WORLD = WorldConfig()
 
 
 class DroneSettings(BaseSettings, ZenohSettings):
@@ -44,13 +141,12 @@ class DroneSettings(BaseSettings, ZenohSettings):
     seed: int = Field(default=0, description="Heading, light and start angle.")
     distance_m: float = Field(default=5.0, gt=0, description="Start distance.")
     arc_deg: float | None = Field(default=None, description="Start angle; random when unset.")
-    policy_width_px: int = Field(default=400, gt=0, description="camera/rgb width.")
-    policy_height_px: int = Field(default=300, gt=0, description="camera/rgb height.")
-    hires_width_px: int = Field(default=1024, gt=0, description="camera/hires width.")
-    hires_height_px: int = Field(default=768, gt=0, description="camera/hires height.")
-    renderer: Literal["tiny", "egl"] = Field(
-        default="tiny", description="TinyRenderer (CPU, deterministic) or PyBullet's EGL."
-    )
+    # The world's fields the drone takes: defaults and help are WorldConfig's (see world()).
+    policy_width_px: int = world_field("policy_width_px", gt=0)
+    policy_height_px: int = world_field("policy_height_px", gt=0)
+    hires_width_px: int = world_field("hires_width_px", gt=0)
+    hires_height_px: int = world_field("hires_height_px", gt=0)
+    renderer: Literal["tiny", "egl"] = world_field("renderer")
     recognition: RecognitionMode = Field(
         default="full",
         description="camera/hires answers: the full recognition frame (the deployed truth) or "
@@ -61,6 +157,11 @@ class DroneSettings(BaseSettings, ZenohSettings):
         gt=0,
         description="lockstep: a frame without a command is sent again after this.",
     )
+
+    def world(self) -> WorldConfig:
+        """The drone's world: :class:`WorldConfig` with the fields set here."""
+        names = {f.name for f in fields(WorldConfig)} & set(type(self).model_fields)
+        return WorldConfig(**{name: getattr(self, name) for name in names})
 
 
 # -- the one-shot commands' options (flags only) ------------------------------------------------
@@ -105,7 +206,9 @@ class HumansGalleryOptions(BaseModel):
 
     dir: Path = Field(description="A `humans build` root.", json_schema_extra=cli(positional=True))
     size: tuple[int, int] = Field(
-        default=(1024, 768), description="Gallery image size.", json_schema_extra=_SIZE
+        default=(_WORLD.hires_width_px, _WORLD.hires_height_px),
+        description="Gallery image size (the recognition camera's).",
+        json_schema_extra=_SIZE,
     )
 
 
@@ -120,24 +223,32 @@ class CacheBuildOptions(BaseModel):
     seed: int = Field(default=0, description="Scene headings and lights.")
     workers: int = Field(default=1, ge=1, description="Processes.")
     policy_size: tuple[int, int] = Field(
-        default=(400, 300), description="Policy camera size.", json_schema_extra=_SIZE
+        default=(_WORLD.policy_width_px, _WORLD.policy_height_px),
+        description="Policy camera size.",
+        json_schema_extra=_SIZE,
     )
     hires_size: tuple[int, int] = Field(
-        default=(1024, 768), description="Recognition camera size.", json_schema_extra=_SIZE
+        default=(_WORLD.hires_width_px, _WORLD.hires_height_px),
+        description="Recognition camera size.",
+        json_schema_extra=_SIZE,
     )
     obs_size: tuple[int, int] = Field(
         default=(0, 0),
         description="Store observations resized to this (0x0: the policy camera's size).",
         json_schema_extra=_SIZE,
     )
-    min_distance_m: float = Field(default=0.5, gt=0, description="Nearest cached pose.")
+    min_distance_m: float = Field(
+        default=_WORLD.min_distance_m, gt=0, description="Nearest cached pose."
+    )
     max_distance_m: float | None = Field(
         default=None,
         gt=0,
         description="Farthest cached pose (default: 20 for setup 1, 8 for setup 2: its starts "
         "reach 8 m).",
     )
-    arc_step_deg: float = Field(default=5.0, gt=0, description="Arc step between poses.")
+    arc_step_deg: float = Field(
+        default=_WORLD.arc_step_deg, gt=0, description="Arc step between poses."
+    )
     recognition: RecognitionMode = Field(
         default="window", description="What the recognizer sees: the face window or the full frame."
     )

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import pybullet
@@ -33,16 +33,13 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.actions import Action
-from activeface.frames import RESIZE_METHODS, ResizeMethod, resize_frame
+from activeface.frames import resize_frame
 from activeface.paths import default_cache_dir
 from activeface.protocol import Pose
-from activeface.sim.person_scene import FOV_DEG, Light, load_person_body, render_camera
-from activeface.sim.settings import RecognitionMode
+from activeface.sim.person_scene import Light, load_person_body, render_camera
+from activeface.sim.settings import RADIUS_STEP_M, RecognitionMode, WorldConfig
 
 log = logging.getLogger(__name__)
-
-RADIUS_STEP_M = 0.1
-
 
 #: The face window: ``WINDOW_MARGIN`` x the height a face of ``WINDOW_FACE_HEIGHT_M`` (brows to
 #: chin, with room for the forehead) has in the recognition camera's pixels at the pose's
@@ -52,60 +49,6 @@ RADIUS_STEP_M = 0.1
 WINDOW_FACE_HEIGHT_M = 0.25
 WINDOW_MARGIN = 2.0
 WINDOW_MIN_PX = 96
-
-
-@dataclass(frozen=True)
-class WorldConfig:
-    """Everything about the world that changes pixels or the action geometry."""
-
-    room_side_m: float = 50.0
-    policy_width_px: int = 400
-    policy_height_px: int = 300
-    hires_width_px: int = 1024
-    hires_height_px: int = 768
-    observation_width_px: int = 0
-    observation_height_px: int = 0
-    """The env's observation: the policy frame resized to this (0: the policy camera's size)
-    with :func:`activeface.frames.resize_frame`, as the edge resizes frames for a policy."""
-    observation_resize: ResizeMethod = "area"
-    """The resize that makes observations (the policy's card names it; the edge uses it)."""
-    fov_deg: float = FOV_DEG
-    arc_step_deg: float = 5.0
-    min_distance_m: float = 0.5
-    max_distance_m: float = 20.0
-    props_seed: int = 0
-    renderer: Literal["tiny", "egl"] = "tiny"
-    """tiny: TinyRenderer (CPU, deterministic; caches are built with it). egl: PyBullet's EGL
-    plugin (GPU OpenGL) where it loads, else TinyRenderer with a warning."""
-
-    def __post_init__(self) -> None:
-        if not 0 < self.min_distance_m < self.max_distance_m < self.room_side_m / 2:
-            raise ValueError("need 0 < min_distance_m < max_distance_m < room_side_m / 2")
-        if not 0 < self.arc_step_deg <= 90 or (360 / self.arc_step_deg) % 1:
-            raise ValueError("arc_step_deg must divide 360 and be in (0, 90]")
-        if self.observation_resize not in RESIZE_METHODS:
-            raise ValueError(f"observation_resize must be one of {', '.join(RESIZE_METHODS)}")
-
-    @property
-    def observation_size(self) -> tuple[int, int]:
-        """(width, height) of the env's observations."""
-        return (
-            self.observation_width_px or self.policy_width_px,
-            self.observation_height_px or self.policy_height_px,
-        )
-
-    @property
-    def min_radius_steps(self) -> int:
-        return round(self.min_distance_m / RADIUS_STEP_M)
-
-    @property
-    def max_radius_steps(self) -> int:
-        return round(self.max_distance_m / RADIUS_STEP_M)
-
-    @property
-    def arc_positions(self) -> int:
-        """Distinct arc poses around the person (360 / arc_step_deg)."""
-        return round(360 / self.arc_step_deg)
 
 
 def focal_length_px(config: WorldConfig) -> float:

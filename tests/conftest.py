@@ -12,7 +12,7 @@ from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
 
 if TYPE_CHECKING:
-    from activeface.sim.world import WorldConfig
+    from activeface.sim.settings import WorldConfig
 
 API_KEY = "test-key-0123456789"
 
@@ -78,7 +78,7 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 def small_world() -> WorldConfig:
     """Small frames keep the real renderer and recognizer quick; the 480x360 recognition
     camera shows a face of ~55 px at 1 m, which the simulated detector finds."""
-    from activeface.sim.world import WorldConfig
+    from activeface.sim.settings import WorldConfig
 
     return WorldConfig(
         policy_width_px=80,

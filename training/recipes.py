@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from activeface.errors import ActivefaceError
-from activeface.sim.world import WorldConfig
+from activeface.sim.settings import WorldConfig
 
 STAGES = ("people", "cache", "train", "export", "evaluate")
 

@@ -97,7 +97,7 @@ class _LocalRunner:
     def __init__(self, people: list[Path], options: EvalOptions) -> None:
         from activeface.sim.env import ActiveFaceEnv
         from activeface.sim.reward import simulated_recognizer, threads_per_worker
-        from activeface.sim.world import WorldConfig
+        from activeface.sim.settings import WorldConfig
 
         self.options = options
         threads = threads_per_worker(options.workers)
@@ -414,7 +414,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     from activeface.paths import default_cache_dir
     from activeface.sim.oracle import oracle_cells, oracle_grids
     from activeface.sim.render_cache import CacheSpec, RenderCache, build_with_progress
-    from activeface.sim.world import WorldConfig
+    from activeface.sim.settings import WorldConfig
 
     grid = options.grid
     world = WorldConfig()

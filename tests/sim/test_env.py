@@ -16,7 +16,8 @@ from activeface.decision import SIMULATED_CUTOFF_DISTANCE, confidence
 from activeface.sim.env import ActiveFaceEnv, CachedActiveFaceEnv
 from activeface.sim.person_scene import Light
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, missing_rows, plan_cache
-from activeface.sim.world import Scene, WorldConfig
+from activeface.sim.settings import WorldConfig
+from activeface.sim.world import Scene
 
 pytestmark = pytest.mark.slow
 

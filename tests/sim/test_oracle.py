@@ -23,7 +23,8 @@ from activeface.sim.oracle import (
     oracle_report,
 )
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, plan_cache
-from activeface.sim.world import GridPose, WorldConfig, apply_action
+from activeface.sim.settings import WorldConfig
+from activeface.sim.world import GridPose, apply_action
 
 pytestmark = pytest.mark.slow
 

@@ -10,13 +10,13 @@ import pytest
 
 from activeface.sim.bench_cache import check_poses, parity_summary
 from activeface.sim.person_scene import Light
+from activeface.sim.settings import WorldConfig
 from activeface.sim.world import (
     WINDOW_MARGIN,
     WINDOW_MIN_PX,
     GridPose,
     Scene,
     World,
-    WorldConfig,
     centered_crop,
     face_height_px,
     recognition_window_px,

@@ -9,7 +9,8 @@ import pytest
 
 from activeface.actions import Action, actions_for
 from activeface.sim.person_scene import Light
-from activeface.sim.world import GridPose, Scene, World, WorldConfig, apply_action
+from activeface.sim.settings import WorldConfig
+from activeface.sim.world import GridPose, Scene, World, apply_action
 
 pytestmark = pytest.mark.slow
 

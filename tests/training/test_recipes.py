@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from activeface.sim.world import WorldConfig
+from activeface.sim.settings import WorldConfig
 from activeface.training.recipes import (
     RECIPES,
     RecipeMismatch,

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from activeface.sim.render_cache import RenderCache, build, plan_cache
-from activeface.sim.world import WorldConfig
+from activeface.sim.settings import WorldConfig
 from activeface.training.export import export_policy, onnx_probs, sample_frames, sb3_probs
 from activeface.training.options import TrainOptions
 from activeface.training.policy import PaperCnn
