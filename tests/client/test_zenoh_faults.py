@@ -1,4 +1,4 @@
-"""Zenoh faults (issue #10): a drone killed and restarted, a router restarted under its clients,
+"""Zenoh faults: a drone killed and restarted, a router restarted under its clients,
 and malformed frames and commands (generated with hypothesis) published at running processes.
 
 The drone and the edge are real processes (``python -P -m activeface sim|edge``): the point is
