@@ -291,6 +291,9 @@ def check_options(options: EvalOptions) -> None:
                              f"setup {grid.setup}")  # fmt: skip
 
 
+LOCAL_PATHS = {"people_dir", "oracle_cache", "log_dir"}
+"""Options that name folders of the machine that runs the evaluation, left out of its report."""
+
 PARTIAL_EVERY_S = 10.0
 """How often a running evaluation rewrites its partial results."""
 
@@ -372,7 +375,10 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             report[alias] = report[row]
     report["meta"] = {
         "above_oracle": above_oracle,
-        **options.model_dump(mode="json"),
+        # Where things lay on the machine that ran it is no result: the policy by its file name,
+        # the people and the oracle's cache by their digests (below, and the oracle row's).
+        **options.model_dump(mode="json", exclude={"policy", *LOCAL_PATHS}),
+        "policy": options.policy.name if options.policy else None,
         "grid": asdict(grid),
         "people": [p.name for p in people[: options.humans]],
         "gallery_people": [p.name for p in people],

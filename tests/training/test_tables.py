@@ -92,7 +92,11 @@ def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) ->
     write_json(local_report, tmp_path / "t.json")
     write_markdown(local_report, tmp_path / "t.md")
     write_plot(local_report, tmp_path / "t.png")
-    assert json.loads((tmp_path / "t.json").read_text())["meta"]["table"] == "table1"
+    written = (tmp_path / "t.json").read_text()
+    assert json.loads(written)["meta"]["table"] == "table1"
+    # The run had its people and oracle cache in temporary folders: the report names neither.
+    assert '"/' not in written  # no absolute path anywhere
+    assert json.loads(written)["meta"]["policy"] == SHIPPED.name
     markdown = (tmp_path / "t.md").read_text()
     assert "| 15 m |" in markdown and "paper rule_paper" in markdown
     # The paper's published 15 m cells: static 0, rule-based 0, proposed 0.68.
