@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
-from pydantic import BaseModel, SecretStr, ValidationError
+from pydantic import BaseModel, Field, SecretStr, ValidationError
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 from pydantic_settings import BaseSettings
@@ -33,6 +33,9 @@ from pydantic_settings import BaseSettings
 from activeface.errors import CommandError
 
 ModelT = TypeVar("ModelT", bound=BaseModel)
+
+#: What a recognition service URL must look like (a scheme httpx speaks and a host).
+SERVER_URL_PATTERN = r"^https?://[^\s/]+"
 
 
 def cli(
@@ -178,6 +181,23 @@ def add_flags(
         )
 
 
+def add_command(
+    subparsers: Any,
+    name: str,
+    help_text: str,
+    run: Callable[[argparse.Namespace], int],
+    *models: type[BaseModel],
+    **defaults: Any,
+) -> argparse.ArgumentParser:
+    """The subcommand ``name``: its flags from ``models`` (:func:`add_flags`), running ``run``;
+    ``defaults``: more values it sets (``options``, the models, is set here)."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(name, help=help_text)
+    for model in models:
+        add_flags(parser, model)
+    parser.set_defaults(run=run, options=models[0] if len(models) == 1 else models, **defaults)
+    return parser
+
+
 def options_from_args(model: type[ModelT], args: argparse.Namespace) -> ModelT:
     """``model`` from the flags set in ``args`` (those whose dest is a field's name and whose
     value is not None) over, for a settings model, its environment variables. A bad value (a
@@ -225,3 +245,13 @@ def forwarded_flags(
         else:
             words.append(f"{flag}={value}")
     return tuple(words)
+
+
+class JsonOutput(BaseModel):
+    """The ``--json`` switch of the commands that print a report."""
+
+    json_output: bool = Field(
+        default=False,
+        description="Print one JSON object.",
+        json_schema_extra=cli(aliases=["--json"]),
+    )

@@ -16,7 +16,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         EnrollOptions,
         IdentifyOptions,
     )
-    from activeface.config import add_flags
+    from activeface.config import add_command
 
     gallery = subparsers.add_parser("gallery", help="manage the recognition service's gallery")
     actions = gallery.add_subparsers(dest="gallery_action", required=True, metavar="ACTION")
@@ -25,33 +25,28 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("list", ClientSettings, "list enrolled identities"),
         ("delete", DeleteOptions, "delete an identity by id"),
     ):
-        parser = actions.add_parser(action, help=help_text)
-        add_flags(parser, model)
-        parser.set_defaults(run=run_gallery, options=model)
-
-    identify = subparsers.add_parser("identify", help="identify the faces in an image")
-    add_flags(identify, IdentifyOptions)
-    identify.set_defaults(run=run_identify, options=IdentifyOptions)
-
-    demo = subparsers.add_parser(
-        "demo",
-        help="server + simulated drone + edge over Zenoh: fly missions, print a table",
+        add_command(actions, action, help_text, run_gallery, model)
+    add_command(
+        subparsers, "identify", "identify the faces in an image", run_identify, IdentifyOptions
     )
-    add_flags(demo, DemoSettings)
-    demo.set_defaults(run=run_demo, options=DemoSettings)
+    add_command(
+        subparsers, "demo",
+        "server + simulated drone + edge over Zenoh: fly missions, print a table",
+        run_demo, DemoSettings,
+    )  # fmt: skip
 
     _register_edge(subparsers)
 
 
 def _register_edge(subparsers: Any) -> None:
     from activeface.client.settings import EdgeSettings
-    from activeface.config import add_flags
+    from activeface.config import add_command
 
-    edge = subparsers.add_parser(
-        "edge", help="the edge process: Zenoh frames -> controller -> commands; recognise on stay"
-    )
-    add_flags(edge, EdgeSettings)
-    edge.set_defaults(run=run_edge, options=EdgeSettings)
+    add_command(
+        subparsers, "edge",
+        "the edge process: Zenoh frames -> controller -> commands; recognize on stay",
+        run_edge, EdgeSettings,
+    )  # fmt: skip
 
 
 def run_edge(args: argparse.Namespace) -> int:

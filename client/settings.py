@@ -8,12 +8,9 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from activeface.config import cli
+from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
 from activeface.zenoh_session import ZenohSettings
-
-#: What a server URL must look like (a scheme httpx speaks and a host).
-SERVER_URL_PATTERN = r"^https?://[^\s/]+"
 
 UploadEncoding = Literal["jpeg", "png"]
 """How the edge sends recognition images (:func:`activeface.client.http.fitted_upload`)."""
@@ -40,7 +37,9 @@ class ApiKeySettings(BaseSettings):
         return None
 
 
-class ClientSettings(ApiKeySettings):
+class ServiceSettings(ApiKeySettings):
+    """Where a client finds the recognition service, and its key."""
+
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
     server_url: str = Field(
@@ -49,10 +48,13 @@ class ClientSettings(ApiKeySettings):
         description="The recognition service.",
         json_schema_extra=cli(aliases=["--server"]),
     )
+
+
+class ClientSettings(ServiceSettings):
     timeout_s: float = Field(default=30.0, gt=0, description="Per request.")
 
 
-class EdgeSettings(ApiKeySettings, ZenohSettings):
+class EdgeSettings(ServiceSettings, ZenohSettings):
     """Settings of ``activeface edge``; every field is also ``ACTIVEFACE_<FIELD>``."""
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
@@ -64,12 +66,6 @@ class EdgeSettings(ApiKeySettings, ZenohSettings):
     )
     policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
     setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
-    server_url: str = Field(
-        default="http://127.0.0.1:8000",
-        pattern=SERVER_URL_PATTERN,
-        description="The recognition service.",
-        json_schema_extra=cli(aliases=["--server"]),
-    )
     onnx_threads: int = Field(default=1, ge=0, description="ONNX Runtime threads of the policy.")
     onnx_providers: list[str] = Field(
         default_factory=list,

@@ -9,13 +9,20 @@ from pathlib import Path
 
 from pydantic import BaseModel, Field, SecretStr
 
-from activeface.config import cli
-
-_JSON = cli(aliases=["--json"])
-_SERVER_ARGS = cli(internal=True)
+from activeface.config import SERVER_URL_PATTERN, JsonOutput, cli
 
 
-class ServerBenchOptions(BaseModel):
+class _StartsServer(JsonOutput):
+    """A benchmark that starts an ``activeface server`` (unless told a URL)."""
+
+    server_args: tuple[str, ...] = Field(
+        default=(),
+        description="Flags of the server started (the recognizer flags given).",
+        json_schema_extra=cli(internal=True),
+    )
+
+
+class ServerBenchOptions(_StartsServer):
     """``activeface bench server``: /v1/identify on a 640x480 image with one face."""
 
     requests: int = Field(default=20, ge=1, description="Sequential requests (p50/p99).")
@@ -23,15 +30,9 @@ class ServerBenchOptions(BaseModel):
     concurrent_requests: int = Field(
         default=60, ge=1, description="Requests sent by the concurrent clients in all."
     )
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
-    server_args: tuple[str, ...] = Field(
-        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
-    )
 
 
-class LoadBenchOptions(BaseModel):
+class LoadBenchOptions(_StartsServer):
     """``activeface bench load``: many clients identify and read the gallery during enrolments."""
 
     clients: int = Field(default=16, ge=1, description="Concurrent clients in all.")
@@ -41,19 +42,13 @@ class LoadBenchOptions(BaseModel):
     )
     url: str | None = Field(
         default=None,
-        pattern=r"^https?://[^\s/]+",
+        pattern=SERVER_URL_PATTERN,
         description="A running server (its key from ACTIVEFACE_API_KEY or --api-key-file); "
         "default: start one on loopback with a temporary gallery.",
     )
     api_key_file: Path | None = Field(default=None, description="Gallery key file for --url.")
     progress: bool = Field(default=True, description="Show a progress bar.")
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
     api_key: SecretStr | None = Field(default=None, description="The gallery key of --url.")
-    server_args: tuple[str, ...] = Field(
-        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
-    )
 
     @property
     def writer_count(self) -> int:
@@ -62,7 +57,7 @@ class LoadBenchOptions(BaseModel):
         return max(1, self.clients // 4)
 
 
-class MemoryBenchOptions(BaseModel):
+class MemoryBenchOptions(_StartsServer):
     """``activeface bench memory``: server RSS under 12 MP JPEG uploads."""
 
     sequential: int = Field(default=5, ge=1, description="Requests one at a time.")
@@ -70,15 +65,9 @@ class MemoryBenchOptions(BaseModel):
     settle_s: float = Field(
         default=10.0, ge=0, description="Wait after the burst before RSS is read again."
     )
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
-    server_args: tuple[str, ...] = Field(
-        default=(), description="Flags of the server started.", json_schema_extra=_SERVER_ARGS
-    )
 
 
-class RecognizerBenchOptions(BaseModel):
+class RecognizerBenchOptions(JsonOutput):
     """``activeface bench recognizer``: ONNX vs dlib-bin speed and parity."""
 
     runs: int = Field(default=20, ge=1, description="Runs per median.")
@@ -86,9 +75,6 @@ class RecognizerBenchOptions(BaseModel):
         default=0, ge=0, description="Also time ONNX MMOD with this minimum face size (0: no)."
     )
     onnx_threads: int = Field(default=0, ge=0, description="ONNX Runtime threads (0: all).")
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
 
 
 class ModelsConvertOptions(BaseModel):

@@ -20,12 +20,12 @@ def _add_model_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
-    from activeface.config import add_flags
+    from activeface.config import add_command
     from activeface.server.settings import ServerSettings
 
-    server = subparsers.add_parser("server", help="run the recognition service (uvicorn)")
-    add_flags(server, ServerSettings)
-    server.set_defaults(run=run_server, options=ServerSettings)
+    add_command(
+        subparsers, "server", "run the recognition service (uvicorn)", run_server, ServerSettings
+    )
 
     from activeface.server import bench_options as bo
 
@@ -39,19 +39,18 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("recognizer", bo.RecognizerBenchOptions, run_bench_recognizer, False,
          "ONNX vs dlib-bin: embedding and MMOD detection speed and parity"),
     ):  # fmt: skip
-        parser = bench_subparsers.add_parser(name, help=help_text)
-        add_flags(parser, model)
+        parser = add_command(bench_subparsers, name, help_text, run, model)
         if recognizer:
             _add_model_flags(parser)
         parser.set_defaults(run=run, options=(model, ServerSettings) if recognizer else model)
 
     models = subparsers.add_parser("models", help="the converted ONNX models in the cache")
     actions = models.add_subparsers(dest="models_action", required=True, metavar="ACTION")
-    convert = actions.add_parser(
-        "convert", help="convert dlib's .dat networks to ONNX into the cache (with a manifest)"
-    )
-    add_flags(convert, bo.ModelsConvertOptions)
-    convert.set_defaults(run=run_convert, options=bo.ModelsConvertOptions)
+    add_command(
+        actions, "convert",
+        "convert dlib's .dat networks to ONNX into the cache (with a manifest)",
+        run_convert, bo.ModelsConvertOptions,
+    )  # fmt: skip
 
 
 def run_server(args: argparse.Namespace) -> int:

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
-    from activeface.config import add_flags
+    from activeface.config import add_command
     from activeface.sim import settings
 
     humans = subparsers.add_parser("humans", help="seeded MakeHuman people for the simulator")
@@ -32,9 +32,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("gallery", settings.HumansGalleryOptions, run_gallery_images,
          "write each person's gallery image (frontal, 1 m) as <person>/gallery.png"),
     ):  # fmt: skip
-        parser = actions.add_parser(name, help=help_text)
-        add_flags(parser, model)
-        parser.set_defaults(run=run, options=model)
+        add_command(actions, name, help_text, run, model)
 
     _register_sim(subparsers)
     for name, bench_model, bench_run, help_text in (
@@ -42,13 +40,11 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("cache", settings.CacheBenchOptions, run_bench_cache,
          "face-window vs full-frame recognition parity, and cache build speed"),
     ):  # fmt: skip
-        parser = bench_subparsers.add_parser(name, help=help_text)
-        add_flags(parser, bench_model)
-        parser.set_defaults(run=bench_run, options=bench_model)
+        add_command(bench_subparsers, name, help_text, bench_run, bench_model)
 
 
 def _register_sim(subparsers: Any) -> None:
-    from activeface.config import add_flags
+    from activeface.config import add_command, add_flags
     from activeface.sim import settings
     from activeface.sim.settings import DroneSettings
 
@@ -69,9 +65,7 @@ def _register_sim(subparsers: Any) -> None:
         ("oracle", settings.CacheOracleOptions, run_cache_oracle,
          "the best confidence any policy reaches from each start (BFS over the grid)"),
     ):  # fmt: skip
-        parser = cache_actions.add_parser(name, help=help_text)
-        add_flags(parser, model)
-        parser.set_defaults(run=run, options=model)
+        add_command(cache_actions, name, help_text, run, model)
 
 
 def run_drone(args: argparse.Namespace) -> int:

@@ -11,7 +11,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from activeface.config import cli, parse_size
+from activeface.config import JsonOutput, cli, parse_size
 from activeface.frames import RESIZE_METHODS, ResizeMethod
 from activeface.zenoh_session import ZenohSettings
 
@@ -167,7 +167,6 @@ class DroneSettings(BaseSettings, ZenohSettings):
 # -- the one-shot commands' options (flags only) ------------------------------------------------
 
 _SIZE = cli(parse=parse_size, metavar="WxH")
-_JSON = cli(aliases=["--json"])
 
 
 class HumansBuildOptions(BaseModel):
@@ -187,12 +186,8 @@ class _HumansQueryOptions(BaseModel):
     )
 
 
-class HumansCheckOptions(_HumansQueryOptions):
+class HumansCheckOptions(_HumansQueryOptions, JsonOutput):
     """``activeface humans check``."""
-
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
 
 
 class HumansPreviewOptions(_HumansQueryOptions):
@@ -286,17 +281,14 @@ class CacheOracleOptions(BaseModel):
     )
 
 
-class SimBenchOptions(BaseModel):
+class SimBenchOptions(JsonOutput):
     """``activeface bench sim``."""
 
     humans: Path | None = Field(default=None, description="People root (default: one built).")
     steps: int = Field(default=200, ge=1, description="Live env steps to time.")
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
-    )
 
 
-class CacheBenchOptions(BaseModel):
+class CacheBenchOptions(JsonOutput):
     """``activeface bench cache``."""
 
     humans_seed: int = Field(
@@ -313,7 +305,4 @@ class CacheBenchOptions(BaseModel):
     )
     max_arc_deg: float = Field(
         default=180.0, ge=0, le=180, description="Parity poses within this angle of the face."
-    )
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON
     )

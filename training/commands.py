@@ -9,20 +9,18 @@ from typing import Any
 
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
-    from activeface.config import add_flags
+    from activeface.config import add_command
     from activeface.training import options as o
 
-    train = subparsers.add_parser(
-        "train",
-        help="PPO with the paper's network on a render cache, or a shipped policy's recipe",
-    )
-    add_flags(train, o.TrainCommand)
-    add_flags(train, o.TrainOptions)
-    train.set_defaults(run=run_train, options=(o.TrainCommand, o.TrainOptions))
-
-    export = subparsers.add_parser("export", help="a trained run to ONNX (+ int8, model card)")
-    add_flags(export, o.ExportOptions)
-    export.set_defaults(run=run_export, options=o.ExportOptions)
+    add_command(
+        subparsers, "train",
+        "PPO with the paper's network on a render cache, or a shipped policy's recipe",
+        run_train, o.TrainCommand, o.TrainOptions,
+    )  # fmt: skip
+    add_command(
+        subparsers, "export", "a trained run to ONNX (+ int8, model card)", run_export,
+        o.ExportOptions,
+    )  # fmt: skip
 
     evaluate = subparsers.add_parser("eval", help="evaluate policies")
     eval_actions = evaluate.add_subparsers(dest="eval_action", required=True, metavar="ACTION")
@@ -30,15 +28,12 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("table1", "the paper's Table I: setup 1, starts 1-20 m in front"),
         ("table2", "the paper's Table II: setup 2, starts 3/5/7 m x 0-300 degrees"),
     ):
-        parser = eval_actions.add_parser(table, help=help_text)
-        add_flags(parser, o.EvalCommand)
-        parser.set_defaults(run=run_eval_table, table=table, options=o.EvalCommand)
-
-    pipeline = bench_subparsers.add_parser(
-        "pipeline", help="sim (lockstep) + edge + server over Zenoh and HTTP, per controller"
-    )
-    add_flags(pipeline, o.PipelineBenchOptions)
-    pipeline.set_defaults(run=run_bench_pipeline, options=o.PipelineBenchOptions)
+        add_command(eval_actions, table, help_text, run_eval_table, o.EvalCommand, table=table)
+    add_command(
+        bench_subparsers, "pipeline",
+        "sim (lockstep) + edge + server over Zenoh and HTTP, per controller",
+        run_bench_pipeline, o.PipelineBenchOptions,
+    )  # fmt: skip
 
 
 def run_train(args: argparse.Namespace) -> int:

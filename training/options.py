@@ -14,13 +14,12 @@ from typing import Literal, cast
 
 from pydantic import BaseModel, Field, model_validator
 
-from activeface.config import cli
+from activeface.config import JsonOutput, cli
 from activeface.server.settings import DetectorName
 from activeface.sim.settings import PAPER_GRID
 from activeface.training.rows import ALIASES, METHODS, RowName
 
 Transport = Literal["local", "zenoh"]
-_JSON_OUTPUT = cli(aliases=["--json"])
 
 
 class TrainOptions(BaseModel):
@@ -116,7 +115,7 @@ class ExportOptions(BaseModel):
     out: Path = Field(description="The ONNX file, e.g. models/policy-setup1.onnx.")
 
 
-class PipelineBenchOptions(BaseModel):
+class PipelineBenchOptions(JsonOutput):
     """``activeface bench pipeline``."""
 
     policy: Path = Field(
@@ -125,9 +124,6 @@ class PipelineBenchOptions(BaseModel):
     humans: Path | None = Field(default=None, description="People root (default: one built).")
     distances_m: list[float] = Field(default=[2.0, 4.0], description="Start distances.")
     max_steps: int = Field(default=60, ge=1, description="Commands per episode.")
-    json_output: bool = Field(
-        default=False, description="Print one JSON object.", json_schema_extra=_JSON_OUTPUT
-    )
 
 
 @dataclass(frozen=True)
