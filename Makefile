@@ -23,7 +23,7 @@ $(VENV)/.deps-server: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[server,sim,train,dev]'
+	$(BIN)/pip install --quiet -e '.[server,sim,train,robots,dev]'
 	touch $@
 
 # Debian tools the tests use, installed once (as root or with sudo): Chromium and ChromeDriver

@@ -25,6 +25,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from activeface.client import commands as client_commands
+    from activeface.robots import commands as robot_commands
     from activeface.server import commands as server_commands
     from activeface.sim import commands as sim_commands
     from activeface.training import commands as training_commands
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     client_commands.register(subparsers, bench_subparsers)
     sim_commands.register(subparsers, bench_subparsers)
     training_commands.register(subparsers, bench_subparsers)
+    robot_commands.register(subparsers, bench_subparsers)
     return parser
 
 
