@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # folders to activeface.<component>, which mypy can follow (the default import hook it cannot).
 EDITABLE := --no-deps -e . --config-settings editable_mode=strict
 
-.PHONY: demo test test-fast lint typecheck bench-server clean
+.PHONY: demo test test-fast test-pythons lint typecheck bench-server clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -24,6 +24,28 @@ $(VENV)/.deps-server: pyproject.toml | $(BIN)/python
 
 $(VENV)/.deps-dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[server,sim,train,robots,dev]'
+	touch $@
+
+# The other Pythons of requires-python that make test runs, each with a venv of its own under
+# .venv: 3.10 (JetPack 6's, docs/robots.md) and 3.12. They get the edge, the robot drivers, the
+# recognition service (the edge's tests talk to a real one) and the test runner, in the default
+# editable mode: an import hook, no link tree under build/ (mypy runs on 3.11 alone).
+OTHER_PYTHONS := 3.10 3.12
+OTHER_VENVS := $(OTHER_PYTHONS:%=$(VENV)/py%)
+
+# python3.X from PATH, else pyenv's build of it (pyenv's shims answer only for the versions that
+# `pyenv global` names).
+$(OTHER_VENVS:%=%/bin/python): $(VENV)/py%/bin/python:
+	@python=$$(for candidate in python$* $(HOME)/.pyenv/versions/$*.*/bin/python$*; do \
+	  "$$candidate" -c '' 2>/dev/null && { echo "$$candidate"; break; }; done); \
+	if [ -z "$$python" ]; then \
+	  echo "make: no Python $* (python$* on PATH, or pyenv's $*.x)" >&2; exit 1; \
+	fi; \
+	echo "$$python -m venv $(VENV)/py$*"; "$$python" -m venv $(VENV)/py$*
+	$(VENV)/py$*/bin/pip install --quiet --upgrade pip
+
+$(OTHER_VENVS:%=%/.deps-edge): $(VENV)/py%/.deps-edge: pyproject.toml | $(VENV)/py%/bin/python
+	$(VENV)/py$*/bin/pip install --quiet -e '.[edge,robots,server,test]'
 	touch $@
 
 # Debian tools the tests use, installed once (as root or with sudo): Chromium and ChromeDriver
@@ -49,6 +71,25 @@ test: $(VENV)/.deps-dev $(VENV)/.debian-tools
 	$(BIN)/ruff format --check .
 	cd build/__editable__.activeface-*/ && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p activeface
 	$(BIN)/pytest
+	$(MAKE) --no-print-directory test-pythons
+
+# On the other Pythons: the tests of what `activeface[edge,robots]` installs (the core's Zenoh
+# contract, frames, decision rule and flags; the edge; the robot drivers). Left out there, as
+# they need the simulator (PyBullet, torch) or a browser: the demo, the local stack and the Zenoh
+# fault tests (a simulated drone), and the server, sim, training and deploy folders (3.11 only).
+EDGE_TESTS := tests/test_protocol.py tests/test_frames.py tests/test_decision.py \
+	tests/test_options.py tests/client tests/robots
+EDGE_TESTS_LEFT_OUT := tests/client/test_demo.py tests/client/test_stack.py \
+	tests/client/test_zenoh_faults.py
+
+# The venvs are made and installed one at a time; the tests of both run at once (one core each
+# here), each one's output printed when it ends.
+test-pythons: $(OTHER_VENVS:%=%/.deps-edge)
+	$(MAKE) --no-print-directory -j2 --output-sync=target $(OTHER_PYTHONS:%=test-py%)
+
+.PHONY: $(OTHER_PYTHONS:%=test-py%)
+$(OTHER_PYTHONS:%=test-py%): test-py%: $(VENV)/py%/.deps-edge
+	$(VENV)/py$*/bin/pytest -q $(EDGE_TESTS) $(EDGE_TESTS_LEFT_OUT:%=--ignore=%)
 
 # The unit tests alone (no processes, servers, browsers or renders): a quick check while working.
 # `make test` runs them and every other test.

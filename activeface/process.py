@@ -22,6 +22,23 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
+def python_argv(*args: str) -> list[str]:
+    """This interpreter's command line for ``python -P args`` (``-m MODULE ...`` or
+    ``-c CODE ...``): the working directory is not put on sys.path, so the source folders of a
+    checkout never shadow the installed package.
+
+    Python 3.10 has no ``-P``: there the command runs as ``-c`` code that first drops
+    ``sys.path[0]`` (the working directory, for ``-c``), a module through :func:`runpy.run_module`
+    as ``-m`` would.
+    """
+    if sys.version_info >= (3, 11):
+        return [sys.executable, "-P", *args]
+    option, target, *rest = args
+    if option == "-m":
+        target = f"import runpy; runpy.run_module({target!r}, run_name='__main__', alter_sys=True)"
+    return [sys.executable, "-c", f"import sys; del sys.path[0]\n{target}", *rest]
+
+
 def _die_with_parent() -> None:
     """In the child, before exec: ask Linux to SIGTERM it when its parent dies (even by
     SIGKILL), so no child outlives the demo, a benchmark or a test run."""
@@ -42,8 +59,7 @@ class ChildProcess:
     def __init__(
         self, args: Sequence[str], log_path: Path, env: Mapping[str, str] | None = None
     ) -> None:
-        # -P: never let the working directory's source folders shadow the installed package.
-        self._args = [sys.executable, "-P", "-m", "activeface", *args]
+        self._args = python_argv("-m", "activeface", *args)
         self._env = {**os.environ, **(env or {})}
         self.log_path = log_path
         self._process: subprocess.Popen[bytes] | None = None

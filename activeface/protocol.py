@@ -9,6 +9,8 @@ Key expressions (``<drone>`` is the drone id):
 - ``activeface/<drone>/recognition``: payload a UTF-8 JSON :class:`RecognitionEvent`.
 - ``activeface/<drone>/state``: payload a UTF-8 JSON :class:`DroneState` (simulator ground truth,
   for evaluation only).
+- ``activeface/<drone>/vehicle``: payload a UTF-8 JSON :class:`VehicleState` (a real flight
+  controller's telemetry, from ``activeface mavlink``).
 
 Decoders raise :class:`MessageError` on anything malformed; receivers count and drop those.
 """
@@ -46,6 +48,7 @@ CMD = "cmd"
 RECOGNITION = "recognition"
 STATE = "state"
 SIM_RESET = "sim/reset"
+VEHICLE = "vehicle"
 
 
 class MessageError(ValueError):
@@ -142,6 +145,40 @@ class RecognitionEvent(_Message):
     latency_ms: float
     faces: int = 0
     error: str | None = None
+
+
+class VehicleState(_Message):
+    """A flight controller's telemetry and the MAVLink adapter's own state (``vehicle``).
+
+    Positions are the autopilot's local NED frame (metres from its local origin: north, east,
+    down); angles in degrees, yaw clockwise from north. None: not received yet."""
+
+    stamp_ns: int = Field(ge=0, le=INT64_MAX, description="Publication time, ns since epoch.")
+    connected: bool = Field(description="A vehicle heartbeat within the heartbeat timeout.")
+    autopilot: Literal["px4", "ardupilot", "other"]
+    mode: str = Field(description="The flight mode's name, e.g. OFFBOARD, GUIDED.")
+    armed: bool
+    in_control: bool = Field(description="Connected, armed, in OFFBOARD/GUIDED: moves apply.")
+    hold: Literal["not_in_control", "heartbeat_lost", "cmd_timeout"] | None = Field(
+        description="Why the setpoint is held (None: following commands)."
+    )
+    north_m: float | None = None
+    east_m: float | None = None
+    down_m: float | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+    yaw_deg: float | None = None
+    battery_v: float | None = None
+    battery_pct: float | None = Field(default=None, description="Remaining charge, 0-100.")
+    range_m: float = Field(description="Estimated horizontal distance to the person.")
+    range_source: Literal["configured", "sensor"]
+    target_north_m: float | None = None
+    target_east_m: float | None = None
+    target_down_m: float | None = None
+    target_yaw_deg: float | None = None
+    moves_applied: int = Field(ge=0)
+    moves_refused: int = Field(ge=0)
+    commands_malformed: int = Field(ge=0)
 
 
 MessageT = TypeVar("MessageT", bound=_Message)

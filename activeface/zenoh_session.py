@@ -61,7 +61,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 
     mode = settings.zenoh_mode
     if settings.zenoh_config is not None:
-        config = zenoh.Config.from_file(str(settings.zenoh_config))
+        # Typed here: zenoh's stubs return typing.Self, which Python 3.10's typing lacks (Any).
+        config: zenoh.Config = zenoh.Config.from_file(str(settings.zenoh_config))
     else:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")

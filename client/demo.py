@@ -34,6 +34,7 @@ from activeface.client.settings import DemoSettings
 from activeface.client.stack import LocalStack, StackOptions
 from activeface.errors import ActivefaceError
 from activeface.people import cached_people_root, people_dirs
+from activeface.policies import shipped_policy
 from activeface.process import ChildProcess
 from activeface.protocol import DroneState
 
@@ -104,7 +105,7 @@ def _telemetry_p50(server_url: str, series: str) -> float | None:
 
 def run(settings: DemoSettings) -> int:
     console = Console(width=None if Console().is_terminal else 120)
-    policy = settings.policy or Path(f"models/policy-setup{settings.setup}.onnx")
+    policy = settings.policy or shipped_policy(f"setup{settings.setup}")
     if settings.controller == "policy" and not policy.is_file():
         raise DemoError(
             f"no policy at {policy} (setup {settings.setup}): pass --policy, or --controller rule"

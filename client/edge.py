@@ -205,28 +205,28 @@ class MissionSummary:
 
 
 class _Metrics:
-    """Prometheus series of one edge process (its own registry)."""
+    """Prometheus series of one edge process (its own registry, durations in seconds)."""
 
     def __init__(self) -> None:
-        from prometheus_client import CollectorRegistry, Counter, Histogram
+        from prometheus_client import Counter, Histogram
 
-        self.registry = CollectorRegistry()
-        ms = (0.1, 0.25, 0.5, 1, 2, 3, 5, 10, 25, 50, 100, 250, 500, 1000, 2500)
-        self.frame_age = Histogram(
-            "activeface_edge_frame_age_ms", "Frame age on arrival (stamp to receipt)",
-            buckets=ms, registry=self.registry,
-        )  # fmt: skip
-        self.policy = Histogram(
-            "activeface_edge_policy_ms", "Controller latency", buckets=ms, registry=self.registry
+        from activeface.metrics import LATENCY_BUCKETS_S, process_registry
+
+        self.registry = process_registry("edge")
+
+        def seconds(name: str, help_text: str) -> Histogram:
+            return Histogram(name, help_text, buckets=LATENCY_BUCKETS_S, registry=self.registry)
+
+        self.frame_age = seconds(
+            "activeface_edge_frame_age_seconds", "Frame age on arrival (stamp to receipt)."
         )
-        self.frame_to_cmd = Histogram(
-            "activeface_edge_frame_to_cmd_ms", "Frame arrival to command published",
-            buckets=ms, registry=self.registry,
-        )  # fmt: skip
-        self.recognition = Histogram(
-            "activeface_edge_recognition_ms", "hires fetch + identify round trip",
-            buckets=ms, registry=self.registry,
-        )  # fmt: skip
+        self.policy = seconds("activeface_edge_policy_seconds", "Controller latency.")
+        self.frame_to_cmd = seconds(
+            "activeface_edge_frame_to_cmd_seconds", "Frame arrival to command published."
+        )
+        self.recognition = seconds(
+            "activeface_edge_recognition_seconds", "hires fetch + identify round trip."
+        )
         self.frames = Counter(
             "activeface_edge_frames", "Frames by outcome", ["outcome"], registry=self.registry
         )
@@ -321,7 +321,7 @@ class EdgeNode:
                             self.settings.drone)  # fmt: skip
                 continue
             frame, info, arrived = taken
-            self.metrics.frame_age.observe(max(0.0, (time.time_ns() - info.stamp_ns) / 1e6))
+            self.metrics.frame_age.observe(max(0.0, (time.time_ns() - info.stamp_ns) / 1e9))
             decision = self.controller.decide(frame)
             command = Command(
                 frame_id=info.frame_id,
@@ -337,8 +337,8 @@ class EdgeNode:
             latency_ms = (time.perf_counter() - arrived) * 1000
             latencies.append(latency_ms)
             controller_ms.append(decision.policy_ms)
-            self.metrics.policy.observe(decision.policy_ms)
-            self.metrics.frame_to_cmd.observe(latency_ms)
+            self.metrics.policy.observe(decision.policy_ms / 1000)
+            self.metrics.frame_to_cmd.observe(latency_ms / 1000)
             self.metrics.commands.labels(decision.action.label).inc()
             if self.telemetry is not None:
                 self.telemetry.command(
@@ -412,7 +412,12 @@ class EdgeNode:
         try:
             if self._limits is None:  # the service's own, so that a 4K frame is never a 413
                 self._limits = self.client.ready().limits
-            upload = fitted_upload(image, self._limits, self.settings.upload_encoding)
+            upload = fitted_upload(
+                image,
+                self._limits,
+                self.settings.upload_encoding,
+                self.settings.upload_jpeg_quality,
+            )
             response = self.client.identify(upload)
         except (ServiceUnavailable, ServiceError, ValueError) as error:
             refused = isinstance(error, ValueError) or (
@@ -436,7 +441,7 @@ class EdgeNode:
             log.info("recognition service is back")
         self.breaker.success()
         latency_ms = (time.perf_counter() - start) * 1000
-        self.metrics.recognition.observe(latency_ms)
+        self.metrics.recognition.observe(latency_ms / 1000)
         face = response.faces[0] if response.faces else None
         return RecognitionEvent(
             frame_id=info.frame_id,

@@ -35,10 +35,6 @@ from activeface.server.schemas import (
 
 _RETRY_STATUSES = {429, 502, 503, 504}
 
-#: JPEG quality of images sent to fit the service's limits: a 1024x768 photo is ~120 KB at 90
-#: (~750 KB as PNG); distances to the enrolled face moved by at most 0.04 (docs/edge.md).
-JPEG_QUALITY = 90
-
 ImageInput = bytes | Path | NDArray[np.uint8]
 """Encoded JPEG/PNG/WebP bytes, a path to such a file, or an RGB uint8 array (H, W, 3)."""
 
@@ -75,17 +71,17 @@ def encode_image(image: ImageInput) -> tuple[bytes, str]:
 
 
 def fitted_upload(
-    image: NDArray[np.uint8],
-    limits: UploadLimits,
-    encoding: UploadEncoding = "jpeg",
-    quality: int = JPEG_QUALITY,
+    image: NDArray[np.uint8], limits: UploadLimits, encoding: UploadEncoding, quality: int
 ) -> bytes:
     """``image`` (H, W, 3) encoded as the service accepts it: scaled down to its pixel limit,
     and further by 0.8 per try until it fits the body limit too (aspect kept, antialiased).
 
-    ``encoding``: ``jpeg`` (``quality``) for the wire; ``png`` where the pixels must reach the
-    service unchanged (evaluations comparing against the in-process pipeline).
+    ``encoding``: ``jpeg`` at ``quality`` (1-100, the edge's ``upload_jpeg_quality``) for the
+    wire; ``png`` where the pixels must reach the service unchanged (evaluations comparing
+    against the in-process pipeline; ``quality`` is then unused).
     Raises ValueError when no size of at least 64 px a side fits (a body limit of a few KB)."""
+    if not 1 <= quality <= 100:
+        raise ValueError(f"JPEG quality {quality} is not within 1-100")
     picture = Image.fromarray(np.ascontiguousarray(image))
     size = size_within(picture.width, picture.height, limits.max_pixels)
     while min(size) >= 64 or size == picture.size:

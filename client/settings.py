@@ -5,11 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
+from activeface.policies import resolve_optional_policy
 from activeface.zenoh_session import ZenohSettings
 
 UploadEncoding = Literal["jpeg", "png"]
@@ -64,7 +65,11 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
         default="policy",
         description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
     )
-    policy: Path | None = Field(default=None, description="Exported policy (.onnx + .json).")
+    policy: Path | None = Field(
+        default=None,
+        description="Exported policy (.onnx + .json), or a shipped one by name: setup1, setup2, "
+        "setup2.int8, ... (activeface models list).",
+    )
     setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
     onnx_threads: int = Field(default=1, ge=0, description="ONNX Runtime threads of the policy.")
     onnx_providers: list[str] = Field(
@@ -92,8 +97,16 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     )
     upload_encoding: UploadEncoding = Field(
         default="jpeg",
-        description="How recognition images are sent: jpeg (quality 90, ~1/6 of png's bytes) "
-        "or png (lossless: the service sees the camera's pixels).",
+        description="How recognition images are sent: jpeg (--upload-jpeg-quality; at 90 ~1/6 "
+        "of png's bytes) or png (lossless: the service sees the camera's pixels).",
+    )
+    # At 90 a 1024x768 photo is ~120 KB (~750 KB as PNG) and its distances to the enrolled face
+    # moved by at most 0.04 (docs/edge.md); lower trades recognition margin for a slow link.
+    upload_jpeg_quality: int = Field(
+        default=90,
+        ge=1,
+        le=100,
+        description="JPEG quality (1-100) of the recognition images with --upload-encoding jpeg.",
     )
     http_timeout_s: float = Field(default=5.0, gt=0, description="Per recognition request.")
     http_retries: int = Field(default=1, ge=0, description="Retries of a failed request.")
@@ -108,6 +121,8 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     dashboard: bool = Field(
         default=False, description="Feed the server's /dashboard (needs the gallery key)."
     )
+
+    shipped_policy_name = field_validator("policy")(resolve_optional_policy)
 
 
 class EnrollOptions(ClientSettings):
@@ -150,7 +165,11 @@ class DemoSettings(BaseSettings):
     controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
         default="policy", description="Who flies (rule-paper: the paper's rule-based agent)."
     )
-    policy: Path | None = Field(default=None, description="Default: models/policy-setup<N>.onnx.")
+    policy: Path | None = Field(
+        default=None,
+        description="A policy file or a shipped name (as the edge's); default: the shipped "
+        "policy-setup<N>.",
+    )
     min_distance_m: float = Field(default=1.5, gt=0, description="Nearest start.")
     max_distance_m: float = Field(
         default=5.0, gt=0, description="Farthest start, within the shipped policy's range."
@@ -168,3 +187,5 @@ class DemoSettings(BaseSettings):
         json_schema_extra=cli(aliases=["--json"]),
     )
     log_dir: Path | None = Field(default=None, description="Child logs; default: a temp dir.")
+
+    shipped_policy_name = field_validator("policy")(resolve_optional_policy)

@@ -8,12 +8,22 @@ from typing import Any
 
 def register(subparsers: Any, bench_subparsers: Any) -> None:
     from activeface.config import add_command
-    from activeface.robots.settings import CameraSettings, MavlinkSettings, Ros2Settings
+    from activeface.robots.settings import (
+        CameraBenchOptions,
+        CameraSettings,
+        MavlinkSettings,
+        Ros2Settings,
+    )
 
     add_command(
         subparsers, "camera",
         "an OpenCV camera, video file or stream -> camera/rgb and camera/hires over Zenoh",
         run_camera, CameraSettings,
+    )  # fmt: skip
+    add_command(
+        bench_subparsers, "camera",
+        "a 1280x720 video file through activeface camera: capture -> camera/rgb latency",
+        run_bench_camera, CameraBenchOptions,
     )  # fmt: skip
     add_command(
         subparsers, "mavlink",
@@ -28,12 +38,47 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
 
 
 def run_camera(args: argparse.Namespace) -> int:
-    raise NotImplementedError  # robots/camera.py
+    import json
+
+    from activeface.config import options_from_args
+    from activeface.robots.camera import serve
+    from activeface.robots.settings import CameraSettings
+
+    summary = serve(options_from_args(CameraSettings, args))
+    print(json.dumps({"camera": summary}))
+    return 0
+
+
+def run_bench_camera(args: argparse.Namespace) -> int:
+    from activeface.config import options_from_args
+    from activeface.reporting import print_report
+    from activeface.robots.bench_camera import run_camera_benchmark
+    from activeface.robots.settings import CameraBenchOptions
+
+    options = options_from_args(CameraBenchOptions, args)
+    print_report(run_camera_benchmark(options), as_json=options.json_output)
+    return 0
 
 
 def run_mavlink(args: argparse.Namespace) -> int:
-    raise NotImplementedError  # robots/mavlink.py
+    import json
+
+    from activeface.config import options_from_args
+    from activeface.robots.mavlink import serve
+    from activeface.robots.settings import MavlinkSettings
+
+    summary = serve(options_from_args(MavlinkSettings, args))
+    print(json.dumps({"mavlink": summary}))
+    return 0
 
 
 def run_ros2(args: argparse.Namespace) -> int:
-    raise NotImplementedError  # robots/ros2.py
+    import json
+
+    from activeface.config import options_from_args
+    from activeface.robots.ros2 import serve
+    from activeface.robots.settings import Ros2Settings
+
+    summary = serve(options_from_args(Ros2Settings, args))
+    print(json.dumps({"ros2": summary}))
+    return 0

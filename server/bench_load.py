@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 
@@ -258,7 +258,7 @@ def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
     enrol_jpegs = tuple(to_jpeg(image) for image in (hopper, collins, variant(hopper)))
     run_tag = f"load-{secrets.token_hex(4)}"
     recorder = _Recorder()
-    started_at = datetime.now(UTC)
+    started_at = datetime.now(timezone.utc)
     with (
         _server_url(options) as (url, key),
         httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key}) as client,

@@ -44,13 +44,18 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
             _add_model_flags(parser)
         parser.set_defaults(run=run, options=(model, ServerSettings) if recognizer else model)
 
-    models = subparsers.add_parser("models", help="the converted ONNX models in the cache")
+    models = subparsers.add_parser(
+        "models", help="the shipped policies, and the recognizer's ONNX models in the cache"
+    )
     actions = models.add_subparsers(dest="models_action", required=True, metavar="ACTION")
     add_command(
         actions, "convert",
         "convert dlib's .dat networks to ONNX into the cache (with a manifest)",
         run_convert, bo.ModelsConvertOptions,
     )  # fmt: skip
+    from activeface import policies
+
+    policies.register(actions)
 
 
 def run_server(args: argparse.Namespace) -> int:

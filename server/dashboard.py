@@ -123,7 +123,7 @@ def _decode_frame(frame_jpeg_b64: str) -> bytes:
 
 
 def _asset(name: str) -> str:
-    return resources.files("activeface.server").joinpath("static", name).read_text("utf-8")
+    return (resources.files("activeface.server") / "static" / name).read_text("utf-8")
 
 
 def dashboard_router(hub: TelemetryHub, require_key: Callable[[Request], None]) -> APIRouter:

@@ -18,7 +18,7 @@ import threading
 import unicodedata
 import uuid
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +199,7 @@ class Gallery:
         key = name_key(name)
         _check_embeddings(embeddings)
         identity_id = uuid.uuid4().hex
-        created_at = datetime.now(UTC)
+        created_at = datetime.now(timezone.utc)
         with self._lock:
             try:
                 self._db.execute("BEGIN IMMEDIATE")
@@ -232,7 +232,7 @@ class Gallery:
     ) -> IdentityRecord:
         """Add ``embeddings`` (n, 128) to an existing identity in one transaction."""
         _check_embeddings(embeddings)
-        created_at = datetime.now(UTC)
+        created_at = datetime.now(timezone.utc)
         with self._lock:
             if identity_id not in self._names:
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")

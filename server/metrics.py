@@ -1,19 +1,19 @@
-"""Prometheus metrics of the recognition service (one registry per app instance)."""
+"""Prometheus metrics of the recognition service (one registry per app instance).
+
+Durations in seconds; the buckets start at 0.1 ms because matching and decoding take well under
+1 ms. The registry also carries the process collectors and ``activeface_build_info``.
+"""
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import Counter, Gauge, Histogram
 
-# Sub-millisecond resolution at the bottom: matching and decoding take well under 1 ms.
-STAGE_BUCKETS_S = (
-    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05,
-    0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
-)  # fmt: skip
+from activeface.metrics import LATENCY_BUCKETS_S, process_registry
 
 
 class ServerMetrics:
     def __init__(self) -> None:
-        self.registry = CollectorRegistry()
+        self.registry = process_registry("server")
         self.requests = Counter(
             "activeface_http_requests",
             "HTTP requests by route template, method and status code.",
@@ -24,14 +24,14 @@ class ServerMetrics:
             "activeface_http_request_duration_seconds",
             "HTTP request latency by route template.",
             ["route"],
-            buckets=STAGE_BUCKETS_S,
+            buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
         self.stage_seconds = Histogram(
             "activeface_pipeline_stage_duration_seconds",
             "Recognition pipeline stage latency (decode, detect, embed, match).",
             ["stage"],
-            buckets=STAGE_BUCKETS_S,
+            buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
         self.connections_refused = Counter(

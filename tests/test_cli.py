@@ -5,12 +5,11 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from activeface.process import ServerProcess
+from activeface.process import ServerProcess, python_argv
 from activeface.samples import load_photo, variant
 
 pytestmark = pytest.mark.integration
@@ -18,7 +17,7 @@ pytestmark = pytest.mark.integration
 
 def _cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-P", "-m", "activeface", *args],
+        python_argv("-m", "activeface", *args),
         capture_output=True,
         text=True,
         env={**os.environ, **env},

@@ -76,21 +76,21 @@ tests:
     interval: 1m
     input_series:
       # d1: every decision between 50 and 100 ms; d2: every decision under 5 ms.
-      - series: 'activeface_edge_policy_ms_bucket{le="5.0", drone="d1", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.005", drone="d1", job="activeface-edge"}'
         values: "0+0x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="50.0", drone="d1", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.05", drone="d1", job="activeface-edge"}'
         values: "0+0x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="100.0", drone="d1", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.1", drone="d1", job="activeface-edge"}'
         values: "0+600x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="+Inf", drone="d1", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="+Inf", drone="d1", job="activeface-edge"}'
         values: "0+600x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="5.0", drone="d2", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.005", drone="d2", job="activeface-edge"}'
         values: "0+600x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="50.0", drone="d2", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.05", drone="d2", job="activeface-edge"}'
         values: "0+600x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="100.0", drone="d2", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="0.1", drone="d2", job="activeface-edge"}'
         values: "0+600x30"
-      - series: 'activeface_edge_policy_ms_bucket{le="+Inf", drone="d2", job="activeface-edge"}'
+      - series: 'activeface_edge_policy_seconds_bucket{le="+Inf", drone="d2", job="activeface-edge"}'
         values: "0+600x30"
     alert_rule_test:
       - eval_time: 20m

@@ -35,7 +35,7 @@ groups:
         # The policy runs on every frame: at 10 fps, a p99 over 50 ms eats half the budget.
         expr: |
           histogram_quantile(0.99,
-            sum by (drone, le) (rate(activeface_edge_policy_ms_bucket[5m]))) > 50
+            sum by (drone, le) (rate(activeface_edge_policy_seconds_bucket[5m]))) > 0.05
         for: 10m
         labels:
           severity: warning

@@ -81,7 +81,10 @@ ModelSource = str | os.PathLike[str] | bytes | bytearray | memoryview
 #   ("max_pool"|"avg_pool", nr, nc, stride)  (0,0 = global "pool everything")
 #   ("add_prev", tag) ("tag", id) ("skip", id)
 
-SpecEntry = tuple[str, *tuple[int, ...]]
+# The shapes above, one by one (tuple[str, *tuple[int, ...]] needs Python 3.11).
+SpecEntry = (
+    tuple[str] | tuple[str, int] | tuple[str, int, int, int] | tuple[str, int, int, int, int]
+)
 Spec = list[SpecEntry]
 
 

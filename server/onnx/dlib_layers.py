@@ -68,9 +68,13 @@ class DlibStream:
         """A scalar deserialized into a C++ ``float`` (dlib converts mantissa to float first)."""
         mantissa = self.read_int(8)
         exponent = self.read_int(2)
+        # Declared: numpy's stubs type scalars with typing.Self, which is Any for Python 3.10.
+        value: np.float32
         if exponent in _FLOAT_SPECIAL:
-            return np.float32(_FLOAT_SPECIAL[exponent])
-        return np.float32(np.ldexp(np.float32(mantissa), exponent))
+            value = np.float32(_FLOAT_SPECIAL[exponent])
+        else:
+            value = np.float32(np.ldexp(np.float32(mantissa), exponent))
+        return value
 
     def read_bool(self) -> bool:
         ch = self._take(1)[0]

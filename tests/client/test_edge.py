@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from prometheus_checks import check_exposition, histogram_sum_count
+from prometheus_client import generate_latest
 
 from activeface import protocol
 from activeface.client.controllers import StaticController
@@ -128,11 +130,16 @@ def _frame() -> np.ndarray:
 def test_a_frame_gets_a_command_for_its_frame_id_and_a_recognition(
     edge_and_drone: tuple[EdgeNode, _Drone],
 ) -> None:
-    _, drone = edge_and_drone
+    node, drone = edge_and_drone
     command = drone.send(_frame(), frame_id=41)
     assert (command.frame_id, command.action, command.action_name) == (41, 0, "stay")
     event = drone.last_event()
     assert event.frame_id == 41 and event.identity == "grace" and event.confidence > 0.3
+    # The edge's metrics: in seconds (the round trip it observed is the event's, / 1000).
+    families = check_exposition(generate_latest(node.metrics.registry).decode(), "edge")
+    total_s, count = histogram_sum_count(families["activeface_edge_recognition_seconds"])
+    assert count == 1 and total_s == pytest.approx(event.latency_ms / 1000, abs=1e-6)
+    assert histogram_sum_count(families["activeface_edge_policy_seconds"])[1] == 1
 
 
 def test_malformed_frames_are_counted_and_dropped(edge_and_drone: tuple[EdgeNode, _Drone]) -> None:
@@ -191,7 +198,8 @@ def test_the_shipped_policy_commands_frames_of_any_size() -> None:
 def test_the_edge_refuses_a_policy_that_is_not_its_cards(tmp_path: Path) -> None:
     import shutil
     import subprocess
-    import sys
+
+    from activeface.process import python_argv
 
     for name in ("policy-setup1.onnx", "policy-setup1.int8.onnx", "policy-setup1.json"):
         shutil.copy(SHIPPED_POLICY.parent / name, tmp_path / name)
@@ -200,8 +208,8 @@ def test_the_edge_refuses_a_policy_that_is_not_its_cards(tmp_path: Path) -> None
     tampered[len(tampered) // 2] ^= 0xFF
     policy.write_bytes(bytes(tampered))
     result = subprocess.run(
-        [sys.executable, "-P", "-m", "activeface", "edge", "--drone", "d1", "--controller",
-         "policy", "--policy", str(policy), "--server", "http://127.0.0.1:9"],
+        python_argv("-m", "activeface", "edge", "--drone", "d1", "--controller",
+                    "policy", "--policy", str(policy), "--server", "http://127.0.0.1:9"),
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert result.returncode == 2, result.stderr

@@ -32,6 +32,7 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from prometheus_checks import check_exposition, histogram_sum_count
 from zenoh_messages import (
     BOMB_WARNINGS,
     malformed_frames,
@@ -354,11 +355,16 @@ class _EdgeTarget:
                 break
         assert command.frame_id == frame_id, f"a command for frame {command.frame_id}"
 
+    def metrics_text(self) -> str:
+        """The edge's Prometheus exposition, from its ``--metrics-port``."""
+        return httpx.get(self._metrics_url, timeout=5).text
+
     def frames(self, outcome: str) -> float:
         """The edge's own count of frames by outcome, from its Prometheus endpoint."""
-        text = httpx.get(self._metrics_url, timeout=5).text
         found = re.search(
-            rf'^activeface_edge_frames_total\{{outcome="{outcome}"\}} (\S+)$', text, re.M
+            rf'^activeface_edge_frames_total\{{outcome="{outcome}"\}} (\S+)$',
+            self.metrics_text(),
+            re.M,
         )
         return float(found.group(1)) if found else 0.0
 
@@ -406,6 +412,24 @@ def test_malformed_frames_are_counted_and_dropped_by_a_running_edge(
     assert sent > 0
     summary = _stop_edge(edge_target.edge)
     assert summary["frames_malformed"] + summary["frames_dropped"] == sent
+
+
+def test_a_running_edge_serves_seconds_process_series_and_build_info(
+    edge_target: _EdgeTarget,
+) -> None:
+    # The warm-up frame was commanded; its latencies are observed just after the command.
+    deadline = time.monotonic() + 10
+    while True:
+        families = check_exposition(edge_target.metrics_text(), "edge")
+        _, decisions = histogram_sum_count(families["activeface_edge_policy_seconds"])
+        if decisions >= 1 or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert decisions >= 1
+    total_s, commanded = histogram_sum_count(families["activeface_edge_frame_to_cmd_seconds"])
+    assert commanded >= 1 and 0 < total_s < commanded  # each command well under a second
+    (rss,) = families["process_resident_memory_bytes"].samples
+    assert rss.value > 20e6  # a Python process with numpy and zenoh loaded
 
 
 def _fails_its_check(payload: bytes, attachment: bytes | None) -> bool:

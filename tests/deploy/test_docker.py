@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import re
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -19,6 +18,13 @@ from deploy_files import (
     parse_dockerfile,
     run_tool,
 )
+
+from activeface.process import python_argv
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # the same parser before Python 3.11, from PyPI (the dev extra)
+    import tomli as tomllib
 
 pytestmark = pytest.mark.integration
 
@@ -194,5 +200,5 @@ def test_image_extras_are_enough_for_its_process(image: str, tmp_path: Path) -> 
         f"from pathlib import Path\nMODELS = Path({str(REPO / 'models')!r})\n"
         f"TMP = Path({str(tmp_path)!r})\n{_IMAGE_SMOKE[image]}"
     )
-    result = run_tool([sys.executable, "-P", "-c", script], env=os_env())
+    result = run_tool(python_argv("-c", script), env=os_env())
     assert result.returncode == 0, result.stderr[-3000:]

@@ -158,9 +158,22 @@ def test_dashboard_uses_only_exported_metrics(path: Path) -> None:
     used: set[str] = set()
     for expr in exprs:
         used |= _check_expr(expr, series, allowed=set())
-    # Both processes are on it.
+    # Both processes are on it, and the process collectors' series and versions of each.
     assert any(n.startswith("activeface_http_") for n in used)
     assert any(n.startswith("activeface_edge_") for n in used)
+    assert {"process_cpu_seconds_total", "activeface_build_info"} <= used
+
+
+@pytest.mark.parametrize("component", ["server", "edge"])
+def test_the_registries_export_seconds_process_series_and_build_info(component: str) -> None:
+    from prometheus_checks import check_exposition
+    from prometheus_client import generate_latest
+
+    from activeface.client.edge import _Metrics
+    from activeface.server.metrics import ServerMetrics
+
+    owner = ServerMetrics() if component == "server" else _Metrics()
+    check_exposition(generate_latest(owner.registry).decode(), component)
 
 
 def test_the_metric_check_refuses_an_unknown_series() -> None:

@@ -9,6 +9,7 @@ import unicodedata
 import httpx
 import pytest
 from PIL import Image
+from prometheus_checks import check_exposition
 
 pytestmark = pytest.mark.integration
 
@@ -362,6 +363,7 @@ def test_metrics_report_routes_stages_and_gallery(http: httpx.Client, hopper_id:
     assert 'activeface_http_requests_total{method="POST",route="/v1/identify",status="200"}' in text
     assert 'activeface_pipeline_stage_duration_seconds_bucket{le="0.0001",stage="match"}' in text
     assert "activeface_gallery_identities" in text
+    check_exposition(text, "server")
 
 
 def test_openapi_documents_every_route(http: httpx.Client) -> None:

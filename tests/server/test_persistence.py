@@ -5,13 +5,12 @@ from __future__ import annotations
 import os
 import sqlite3
 import subprocess
-import sys
 from pathlib import Path
 
 import httpx
 import pytest
 
-from activeface.process import ServerProcess, free_port
+from activeface.process import ServerProcess, free_port, python_argv
 from activeface.server.data_dir_lock import DataDirLock, DataDirLocked
 
 pytestmark = pytest.mark.integration
@@ -74,8 +73,8 @@ def test_second_server_on_the_same_data_dir_exits_2_naming_the_holder(
         lock_file = tmp_path / "server.lock"
         assert lock_file.read_text().strip() == str(first.pid)
         second = subprocess.run(
-            [sys.executable, "-P", "-m", "activeface", "server", "--detector", "hog",
-             "--port", str(free_port()), "--data-dir", str(tmp_path)],
+            python_argv("-m", "activeface", "server", "--detector", "hog",
+                        "--port", str(free_port()), "--data-dir", str(tmp_path)),
             env={**_env_without_activeface(), "ACTIVEFACE_API_KEY": api_key},
             capture_output=True,
             text=True,

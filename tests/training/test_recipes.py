@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from activeface.process import python_argv
 from activeface.sim.settings import WorldConfig
 from activeface.training.recipes import (
     RECIPES,
@@ -86,7 +86,7 @@ def test_the_shipped_recipes_train_on_the_deployed_cameras() -> None:
 
 def test_train_without_a_recipe_names_the_missing_flags() -> None:
     result = subprocess.run(
-        [sys.executable, "-P", "-m", "activeface", "train", "--setup", "1"],
+        python_argv("-m", "activeface", "train", "--setup", "1"),
         capture_output=True,
         text=True,
         timeout=60,

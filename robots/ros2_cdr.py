@@ -1,0 +1,214 @@
+"""CDR codec of the ROS 2 messages ``activeface ros2`` speaks, and ROS images to RGB8.
+
+A payload is what DDS carries and zenoh-bridge-ros2dds forwards as is: the 4-byte encapsulation
+header (``00 01 00 00``: CDR little-endian, what this module writes; ``00 00 00 00``, big-endian,
+is read too), then the CDR (XCDR1) body. The codec is rosbags' typestore with ROS 2 Humble's
+definitions: ``sensor_msgs/msg/Image``, ``sensor_msgs/msg/CompressedImage``,
+``geometry_msgs/msg/Twist`` and ``std_msgs/msg/String`` are the same in Humble, Iron, Jazzy and
+Kilted, so their bytes are too.
+
+Every decoder raises :class:`activeface.protocol.MessageError` on anything malformed: a payload
+rosbags cannot read, an unsupported encoding, sizes that do not add up, too many pixels.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import TYPE_CHECKING, cast
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, UnidentifiedImageError
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.stores.ros2_humble import (
+    geometry_msgs__msg__Twist,
+    geometry_msgs__msg__Vector3,
+    sensor_msgs__msg__CompressedImage,
+    sensor_msgs__msg__Image,
+    std_msgs__msg__Header,
+    std_msgs__msg__String,
+)
+
+from activeface.frames import resize_frame
+from activeface.protocol import INT64_MAX, MessageError
+
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+TWIST = "geometry_msgs/msg/Twist"
+STRING = "std_msgs/msg/String"
+
+#: The largest side ``camera/rgb`` and ``camera/hires`` may declare (protocol.FrameInfo).
+MAX_SIDE_PX = 16384
+#: Bytes of an Image message besides its pixels: the header's frame id and the encoding string
+#: (a few dozen bytes in practice) and the fixed fields.
+_IMAGE_OVERHEAD_BYTES = 4096
+
+#: Each supported ``Image.encoding``: its channels, and whether its first three are in BGR order
+#: (an alpha channel is dropped; mono8's single channel is repeated three times).
+ENCODINGS: dict[str, tuple[int, bool]] = {
+    "rgb8": (3, False),
+    "bgr8": (3, True),
+    "rgba8": (4, False),
+    "bgra8": (4, True),
+    "mono8": (1, False),
+}
+
+
+@lru_cache(maxsize=1)
+def typestore() -> Typestore:
+    """rosbags' typestore of ROS 2 Humble (built once: it parses every definition)."""
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def to_rgb(pixels: NDArray[np.uint8], bgr: bool) -> NDArray[np.uint8]:
+    """(H, W, 3) RGB8 of ``pixels`` (H, W, C) in a ROS layout: channels past the third dropped,
+    BGR reversed, one channel repeated. A new contiguous array."""
+    height_px, width_px, channels = pixels.shape
+    colour = pixels[:, :, : min(channels, 3)]
+    if bgr:
+        colour = colour[:, :, ::-1]
+    return np.ascontiguousarray(np.broadcast_to(colour, (height_px, width_px, 3)))
+
+
+@dataclass(frozen=True)
+class RosImage:
+    """A decoded ROS image: ``pixels`` (H, W, C) uint8 in the ROS encoding's layout (for a raw
+    Image, a read-only view of the payload), ``bgr`` whether its colours are in BGR order, and
+    ``stamp_ns`` its header stamp in ns."""
+
+    pixels: NDArray[np.uint8]
+    bgr: bool
+    stamp_ns: int
+
+    def rgb(self) -> NDArray[np.uint8]:
+        """The full image as (H, W, 3) RGB8."""
+        return to_rgb(self.pixels, self.bgr)
+
+
+def max_payload_bytes(max_pixels: int) -> int:
+    """The largest image payload worth decoding: an RGBA8 image of ``max_pixels`` plus the
+    message's other fields (a JPEG of that many pixels is far smaller)."""
+    return max_pixels * 4 + _IMAGE_OVERHEAD_BYTES
+
+
+def _deserialize(payload: bytes, typename: str) -> object:
+    try:
+        return typestore().deserialize_cdr(payload, typename)
+    except SerdeError as error:
+        raise MessageError(f"bad {typename} CDR: {error}") from None
+
+
+def header_stamp_ns(header: std_msgs__msg__Header) -> int:
+    """The header's stamp in ns (ROS time: since the Unix epoch unless the system runs on
+    simulated time); a negative one (before 1970) is malformed."""
+    stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+    if not 0 <= stamp_ns <= INT64_MAX:
+        raise MessageError(f"header stamp {header.stamp.sec} s is out of range")
+    return stamp_ns
+
+
+def _check_size(width_px: int, height_px: int, max_pixels: int) -> None:
+    if not (0 < width_px <= MAX_SIDE_PX and 0 < height_px <= MAX_SIDE_PX):
+        raise MessageError(f"image of {width_px}x{height_px} pixels")
+    if width_px * height_px > max_pixels:
+        raise MessageError(
+            f"image of {width_px}x{height_px} is over the limit of {max_pixels} pixels"
+        )
+
+
+def image_pixels(message: sensor_msgs__msg__Image, max_pixels: int) -> RosImage:
+    """The pixels of a decoded ``sensor_msgs/msg/Image`` (a view: each row's padding left out)."""
+    width_px, height_px = message.width, message.height
+    _check_size(width_px, height_px, max_pixels)
+    try:
+        channels, bgr = ENCODINGS[message.encoding]
+    except KeyError:
+        raise MessageError(f"unsupported image encoding {message.encoding[:32]!r}") from None
+    row_bytes = width_px * channels
+    if message.step < row_bytes:
+        raise MessageError(f"step {message.step} is shorter than a row ({row_bytes} bytes)")
+    data = message.data
+    if data.size != message.step * height_px:
+        raise MessageError(f"{data.size} data bytes, expected step * height")
+    rows = data.reshape(height_px, message.step)[:, :row_bytes]
+    pixels = rows.reshape(height_px, width_px, channels)
+    return RosImage(pixels, bgr, header_stamp_ns(message.header))
+
+
+def decode_image(payload: bytes, max_pixels: int) -> RosImage:
+    """A ``sensor_msgs/msg/Image`` payload in one of the :data:`ENCODINGS`."""
+    if len(payload) > max_payload_bytes(max_pixels):
+        raise MessageError(f"image payload of {len(payload)} bytes is over the limit")
+    message = cast(sensor_msgs__msg__Image, _deserialize(payload, IMAGE))
+    return image_pixels(message, max_pixels)
+
+
+def decode_compressed_image(payload: bytes, max_pixels: int) -> RosImage:
+    """A ``sensor_msgs/msg/CompressedImage`` payload holding a JPEG, as RGB8. The JPEG's header
+    size is checked against ``max_pixels`` before a pixel is decoded; the pixels are RGB."""
+    if len(payload) > max_payload_bytes(max_pixels):
+        raise MessageError(f"image payload of {len(payload)} bytes is over the limit")
+    message = cast(sensor_msgs__msg__CompressedImage, _deserialize(payload, COMPRESSED_IMAGE))
+    stamp_ns = header_stamp_ns(message.header)
+    try:
+        with warnings.catch_warnings():
+            # The size check below replaces Pillow's decompression-bomb warning.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            jpeg = Image.open(io.BytesIO(message.data.tobytes()), formats=["JPEG"])
+        with jpeg:
+            _check_size(jpeg.width, jpeg.height, max_pixels)
+            rgb = np.asarray(jpeg.convert("RGB"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as error:
+        raise MessageError(f"CompressedImage is no readable JPEG: {error}") from None
+    return RosImage(rgb, False, stamp_ns)
+
+
+def centre_crop(image: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
+    """The largest centred crop of ``image`` (H, W, C) with exactly the aspect of
+    ``width_px`` x ``height_px``, in whole aspect units: with a:b that size in lowest terms
+    (400x300: 4:3) and m = min(W // a, H // b), the crop is (a*m) x (b*m), centred (offsets
+    rounded down). Whole units keep the area resize to the policy size cheap (its block is at
+    most m pixels). A view, not a copy."""
+    common = math.gcd(width_px, height_px)
+    unit_w, unit_h = width_px // common, height_px // common
+    height_in, width_in = image.shape[:2]
+    units = min(width_in // unit_w, height_in // unit_h)
+    if units == 0:
+        raise MessageError(
+            f"a {width_in}x{height_in} image is smaller than one {unit_w}:{unit_h} aspect unit"
+        )
+    crop_w, crop_h = unit_w * units, unit_h * units
+    left, top = (width_in - crop_w) // 2, (height_in - crop_h) // 2
+    return image[top : top + crop_h, left : left + crop_w]
+
+
+def policy_frame(image: RosImage, width_px: int, height_px: int) -> NDArray[np.uint8]:
+    """``image`` as a (height_px, width_px, 3) RGB8 policy frame: :func:`centre_crop`, the area
+    resize (:func:`activeface.frames.resize_frame`), then :func:`to_rgb`. Resizing first in the
+    image's own layout costs the colour conversion only the small frame's pixels."""
+    channels = min(image.pixels.shape[2], 3)  # an alpha channel is never resized
+    cropped = centre_crop(image.pixels[:, :, :channels], width_px, height_px)
+    return to_rgb(resize_frame(cropped, width_px, height_px), image.bgr)
+
+
+def encode_twist(linear_x: float, linear_y: float, angular_z: float) -> bytes:
+    """A ``geometry_msgs/msg/Twist`` payload (m/s along the body's x forward and y left, rad/s
+    about z up, REP 103); the other three components are zero."""
+    twist = geometry_msgs__msg__Twist(
+        linear=geometry_msgs__msg__Vector3(x=linear_x, y=linear_y, z=0.0),
+        angular=geometry_msgs__msg__Vector3(x=0.0, y=0.0, z=angular_z),
+    )
+    return bytes(typestore().serialize_cdr(twist, TWIST))
+
+
+def encode_string(text: str) -> bytes:
+    """A ``std_msgs/msg/String`` payload."""
+    return bytes(typestore().serialize_cdr(std_msgs__msg__String(data=text), STRING))

@@ -1,0 +1,177 @@
+"""A video of a simulated person, flown by the edge to a MAVLink vehicle: all real processes.
+
+The video (tests/robot_video.py) is the simulator's render of a person seen from a drone that
+approaches and circles them, written by OpenCV's VideoWriter; four processes run as on a drone:
+``activeface camera`` publishes the file as ``camera/rgb`` (and serves ``camera/hires``),
+``activeface edge`` with the shipped setup-2 policy commands each frame, ``activeface mavlink``
+turns each command into a setpoint, and the MAVSDK vehicle of tests/mavlink_vehicle.py decodes
+them. The test reads the frames and commands on Zenoh and checks that every command answers a
+published frame, in order, and that the vehicle saw one new setpoint per move, in the order of
+the commands, of the kind each command asked for.
+
+The recognition service is left unreachable: a *stay* is then a hover, which the adapter holds.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import threading
+from collections.abc import Iterator
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+from mavlink_vehicle import MavsdkVehicle, Setpoint
+from robot_video import VIDEO_PATH
+
+from activeface import protocol
+from activeface.actions import Action
+from activeface.process import ChildProcess, free_port
+from activeface.protocol import Command, VehicleState
+from activeface.zenoh_session import ZenohSettings, open_session
+
+pytestmark = pytest.mark.integration
+
+DRONE = "e2e1"
+STEPS = 12
+RANGE_M = 3.0
+DEADLINE_S = 90.0
+
+
+class _Observer:
+    """The test's Zenoh view of the drone: published frame ids, commands, the last telemetry."""
+
+    def __init__(self) -> None:
+        self.frame_ids: list[int] = []
+        self.commands: list[Command] = []
+        self.vehicle: VehicleState | None = None
+        self.changed = threading.Condition()
+
+    def on_frame(self, sample: object) -> None:
+        attachment = sample.attachment  # type: ignore[attr-defined]
+        info = protocol.decode_json(protocol.FrameInfo, attachment.to_bytes())
+        with self.changed:
+            self.frame_ids.append(info.frame_id)
+
+    def on_cmd(self, sample: object) -> None:
+        payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        with self.changed:
+            self.commands.append(protocol.decode_json(Command, payload))
+
+    def on_vehicle(self, sample: object) -> None:
+        payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        with self.changed:
+            self.vehicle = protocol.decode_json(VehicleState, payload)
+            self.changed.notify_all()
+
+    def wait_moves(self, moves: int) -> VehicleState:
+        with self.changed:
+            self.changed.wait_for(
+                lambda: (
+                    self.vehicle is not None
+                    and self.vehicle.moves_applied + self.vehicle.moves_refused >= moves
+                ),
+                DEADLINE_S,
+            )
+            assert self.vehicle is not None, "no vehicle telemetry"
+            return self.vehicle
+
+
+def _kind(before: Setpoint, after: Setpoint) -> Action:
+    """The move from one target to the next, from geometry alone: a 0.1 m step along the
+    heading (yaw unchanged), or an arc step (yaw turned, positive: the vehicle's own left)."""
+    turn_deg = math.degrees(
+        math.remainder(after.yaw_rad - before.yaw_rad, 2 * math.pi)
+    )  # wrapped to [-180, 180]
+    if abs(turn_deg) > 1.0:
+        assert abs(abs(turn_deg) - 5.0) < 1e-3, turn_deg
+        return Action.LEFT if turn_deg > 0 else Action.RIGHT
+    along_m = (after.north_m - before.north_m) * math.cos(before.yaw_rad) + (
+        after.east_m - before.east_m
+    ) * math.sin(before.yaw_rad)
+    step_m = math.dist((before.north_m, before.east_m), (after.north_m, after.east_m))
+    assert abs(step_m - 0.1) < 1e-4 and abs(abs(along_m) - 0.1) < 1e-4, (before, after)
+    return Action.FORWARD if along_m > 0 else Action.BACKWARD
+
+
+def _distinct(setpoints: list[Setpoint]) -> list[Setpoint]:
+    targets: list[Setpoint] = []
+    for setpoint in setpoints:
+        if not targets or math.dist(setpoint.position, targets[-1].position) > 1e-6:
+            targets.append(setpoint)
+    return targets
+
+
+@pytest.fixture()
+def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle]]:
+    """The vehicle, the adapter, the camera and the edge started; yields once the edge has
+    flown its mission (exit 0) and the adapter has taken every command."""
+    observer = _Observer()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    udp_port = free_port()
+    with ExitStack() as stack:
+        session = stack.enter_context(open_session(ZenohSettings(zenoh_listen=[endpoint])))
+        for topic, callback in (
+            (protocol.CAMERA_RGB, observer.on_frame),
+            (protocol.CMD, observer.on_cmd),
+            (protocol.VEHICLE, observer.on_vehicle),
+        ):
+            stack.callback(
+                session.declare_subscriber(protocol.key(DRONE, topic), callback).undeclare
+            )
+        vehicle = stack.enter_context(
+            MavsdkVehicle("px4", pose=(0.0, 0.0, -1.5, 0.0)).start(udp_port)
+        )
+        zenoh_flags = ["--drone", DRONE, "--zenoh-connect", endpoint]
+        adapter_args = [
+            "mavlink", *zenoh_flags, "--connect", f"udpin://127.0.0.1:{udp_port}",
+            "--range-m", str(RANGE_M), "--telemetry-hz", "20",
+        ]  # fmt: skip
+        adapter = stack.enter_context(ChildProcess(adapter_args, tmp_path / "mavlink.log"))
+        with observer.changed:
+            assert observer.changed.wait_for(lambda: observer.vehicle is not None, DEADLINE_S), (
+                adapter.log_path.read_text()
+            )
+        stack.enter_context(
+            ChildProcess(
+                ["camera", *zenoh_flags, "--source", str(VIDEO_PATH), "--loop"],
+                tmp_path / "camera.log",
+            )
+        )
+        edge = ChildProcess(
+            ["edge", *zenoh_flags, "--policy", "setup2", "--max-steps", str(STEPS),
+             "--server-url", f"http://127.0.0.1:{free_port()}", "--http-retries", "0",
+             "--summary", str(tmp_path / "missions.jsonl")],
+            tmp_path / "edge.log",
+        )  # fmt: skip
+        with edge:
+            assert edge.wait(DEADLINE_S) == 0, edge.log_path.read_text()
+        moves = sum(c.action != Action.STAY for c in observer.commands)
+        observer.wait_moves(moves)
+        yield observer, vehicle
+
+
+def test_a_video_is_flown_to_mavlink_setpoints_one_per_move_in_order(
+    flight: tuple[_Observer, MavsdkVehicle], tmp_path: Path
+) -> None:
+    observer, vehicle = flight
+    mission = json.loads((tmp_path / "missions.jsonl").read_text().splitlines()[-1])
+    assert mission["steps"] == STEPS
+    commands = observer.commands
+    assert len(commands) == STEPS
+    # Every command answers a frame the camera published, each frame once, in order.
+    frame_ids = [c.frame_id for c in commands]
+    assert set(frame_ids) <= set(observer.frame_ids)
+    assert frame_ids == sorted(set(frame_ids))
+
+    state = observer.vehicle
+    assert state is not None
+    assert (state.in_control, state.moves_refused, state.commands_malformed) == (True, 0, 0)
+    moves = [Action(c.action) for c in commands if c.action != Action.STAY]
+    assert state.moves_applied == len(moves)
+    # The vehicle decoded the start target, then one new target per move, in command order.
+    targets = _distinct(vehicle.setpoints())
+    assert len(targets) == len(moves) + 1, targets
+    assert [_kind(a, b) for a, b in itertools.pairwise(targets)] == moves
