@@ -82,10 +82,14 @@ def compose_services() -> dict[str, dict[str, Any]]:
 def settings_types() -> dict[str, type[BaseSettings]]:
     """The settings class of each long-running subcommand."""
     from activeface.client.settings import EdgeSettings
+    from activeface.robots.settings import CameraSettings, MavlinkSettings, Ros2Settings
     from activeface.server.settings import ServerSettings
     from activeface.sim.settings import DroneSettings
 
-    return {"server": ServerSettings, "edge": EdgeSettings, "sim": DroneSettings}
+    return {
+        "server": ServerSettings, "edge": EdgeSettings, "sim": DroneSettings,
+        "camera": CameraSettings, "mavlink": MavlinkSettings, "ros2": Ros2Settings,
+    }  # fmt: skip
 
 
 def env_names(settings_type: type[BaseSettings]) -> set[str]:

@@ -117,7 +117,8 @@ def test_the_command_lines_cover_every_process() -> None:
     for process in ("server", "edge", "sim"):
         assert ("compose", process) in commands
         assert (f"{process}.Dockerfile", process) in commands
-    assert ("activeface-edge.service", "edge") in commands
+    for process in ("edge", "camera", "mavlink"):
+        assert (f"activeface-{process}.service", process) in commands
 
 
 @pytest.mark.parametrize("path", ENV_FILES, ids=lambda p: p.name)
