@@ -36,7 +36,7 @@ OTHER_VENVS := $(OTHER_PYTHONS:%=$(VENV)/py%)
 # python3.X from PATH, else pyenv's build of it (pyenv's shims answer only for the versions that
 # `pyenv global` names).
 $(OTHER_VENVS:%=%/bin/python): $(VENV)/py%/bin/python:
-	@python=$$(for candidate in python$* $(HOME)/.pyenv/versions/$*.*/bin/python$*; do \
+	@python=$$(for candidate in python$* $${PYENV_ROOT:-$(HOME)/.pyenv}/versions/$*.*/bin/python$*; do \
 	  "$$candidate" -c '' 2>/dev/null && { echo "$$candidate"; break; }; done); \
 	if [ -z "$$python" ]; then \
 	  echo "make: no Python $* (python$* on PATH, or pyenv's $*.x)" >&2; exit 1; \

@@ -30,6 +30,13 @@ class Action(IntEnum):
         return self.name.lower()
 
 
+#: How far a forward or backward move goes, in m: the simulator's pose grid is spaced by it
+#: (``activeface.sim.settings.RADIUS_STEP_M``), so every policy was trained on it.
+STEP_M = 0.1
+#: The angle around the person of a left or right move, in degrees: the simulator's default arc
+#: step (``WorldConfig.arc_step_deg``; a policy's card names the one it was trained with).
+ARC_STEP_DEG = 5.0
+
 Setup = Literal[1, 2]
 
 #: Setup 1: the person centred in front, only moving along the line of sight. Setup 2: all five.

@@ -46,3 +46,17 @@ def process_registry(component: str) -> CollectorRegistry:
     )
     build.labels(component, __version__, platform.python_version()).set(1)
     return registry
+
+
+def serve_metrics(port: int, registry: CollectorRegistry) -> None:
+    """``registry`` served on ``port`` (all interfaces, ``/metrics``) from a daemon thread; a
+    port that cannot be bound is a :class:`~activeface.errors.CommandError` naming
+    ``--metrics-port``."""
+    from prometheus_client import start_http_server
+
+    from activeface.errors import CommandError
+
+    try:
+        start_http_server(port, registry=registry)
+    except OSError as error:
+        raise CommandError(f"--metrics-port {port}: {error.strerror or error}") from None

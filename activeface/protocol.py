@@ -22,7 +22,7 @@ import json
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Literal, TypeVar
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +33,9 @@ PREFIX = "activeface"
 # Frame ids and stamps are int64 on the wire: what C, Rust and numpy receivers hold, and what
 # the edge can still turn into a float (a bigger number would raise inside its loop).
 INT64_MAX = 2**63 - 1
+#: A JSON message (command, state, event, reset, vehicle) larger than this is malformed; the
+#: largest real one, a command with its probabilities, is ~200 bytes.
+MAX_JSON_BYTES = 64 * 1024
 
 
 def key(drone_id: str, topic: str) -> str:
@@ -191,10 +194,28 @@ def decode_json(model: type[MessageT], data: bytes | None) -> MessageT:
     float field takes any JSON number."""
     if data is None:
         raise MessageError(f"missing {model.__name__}")
+    if len(data) > MAX_JSON_BYTES:
+        raise MessageError(f"{model.__name__} of {len(data)} bytes is over {MAX_JSON_BYTES}")
     try:
         return model.model_validate_json(data, strict=True)
     except (ValidationError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise MessageError(f"bad {model.__name__}: {error}") from None
+
+
+class Payload(Protocol):
+    """A transport's payload (``zenoh.ZBytes``): its size known before it is copied out."""
+
+    def __len__(self) -> int: ...
+
+    def to_bytes(self) -> bytes: ...
+
+
+def decode_payload(model: type[MessageT], payload: Payload) -> MessageT:
+    """:func:`decode_json` of a received payload whose size is checked before it is copied
+    out of the transport (a 50 MB "command" costs its sender, not the receiver)."""
+    if len(payload) > MAX_JSON_BYTES:
+        raise MessageError(f"{model.__name__} of {len(payload)} bytes is over {MAX_JSON_BYTES}")
+    return decode_json(model, payload.to_bytes())
 
 
 def encode_frame(

@@ -99,7 +99,9 @@ class _Arrivals:
             self.enough.set()
 
 
-def _camera_summary(log_path: Path) -> dict[str, int]:
+def camera_summary(log_path: Path) -> dict[str, int]:
+    """The summary ``activeface camera`` printed last in its log (``log_path``); a
+    :class:`CommandError` when it printed none."""
     for line in reversed(log_path.read_text().splitlines()):
         if line.startswith('{"camera"'):
             summary: dict[str, int] = json.loads(line)["camera"]
@@ -151,7 +153,7 @@ def run_camera_benchmark(options: CameraBenchOptions) -> dict[str, Any]:
             del subscriber
             if camera.returncode != 0:
                 raise CommandError(f"the camera exited with {camera.returncode}: {log_path}")
-            summary = _camera_summary(log_path)
+            summary = camera_summary(log_path)
     return _report(options, source, frame, arrivals, summary)
 
 

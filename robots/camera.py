@@ -3,12 +3,13 @@
 - **Sources** (:func:`parse_source`): a V4L2 device (``0``, ``/dev/video0``), a video file, an
   ``rtsp://`` / ``rtsps://`` / ``http://`` / ``https://`` URL (FFmpeg, with open and read
   timeouts), or ``gst:PIPELINE`` (OpenCV's GStreamer backend, where the build has one).
-- **camera/rgb**: each frame centre-cropped to the policy camera's aspect (:func:`crop_box`),
-  area-resized (:func:`activeface.frames.resize_frame`) to the policy size, RGB8, with a
+- **camera/rgb**: each frame fitted to the policy camera
+  (:func:`~activeface.robots.frames.fit_frame`: centre crop, area resize), then RGB8, with a
   :class:`~activeface.protocol.FrameInfo` (frame ids from 0, one per published frame; ``run_id``
   the start time in ns; ``stamp_ns`` the capture time).
 - **camera/hires**: one reply with the newest captured frame at the source's size (JPEG or
-  RGB8), carrying the id of the last published policy frame.
+  RGB8), carrying the id of the last published policy frame
+  (:class:`activeface.robots.frames.HiresQueryable`).
 - **Latest frame**: a capture thread reads continuously into a one-frame slot
   (:class:`LatestFrame`); the publisher takes the newest frame, and a frame replaced before it
   was published is counted as dropped. A file is read at its own rate (or ``--fps``), a live
@@ -19,16 +20,15 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
 import threading
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal
 from urllib.parse import urlsplit
 
 import cv2
@@ -37,9 +37,8 @@ from numpy.typing import NDArray
 
 from activeface import protocol
 from activeface.errors import CommandError
-from activeface.frames import resize_frame
-from activeface.metrics import LATENCY_BUCKETS_S, process_registry
-from activeface.protocol import FrameInfo
+from activeface.metrics import LATENCY_BUCKETS_S, process_registry, serve_metrics
+from activeface.robots.frames import MAX_SIDE_PX, HiresFrame, HiresQueryable, fit_frame
 from activeface.robots.settings import CameraSettings
 
 if TYPE_CHECKING:
@@ -56,16 +55,6 @@ GSTREAMER_PREFIX = "gst:"
 #: A live source reporting no rate (or a nonsense one: RTSP often says 90000) and no --fps.
 DEFAULT_FPS = 30.0
 MAX_FPS = 240.0
-#: The area resize works on blocks of source pixels that map onto whole output pixels; its cost
-#: grows with the output pixels per block (1066x800 -> 400x300: 200 across, 103 ms here;
-#: 1040x780: 5, 5 ms). A crop whose blocks are larger than this is narrowed, by up to
-#: CROP_SLACK of its side, to one whose blocks are not (or are the smallest within it).
-MAX_BLOCK_PX = 10
-CROP_SLACK = 0.03
-#: Queries waiting for the hires thread; a newer one pushes the oldest out (the asker times out).
-HIRES_QUEUE = 4
-#: The largest frame side the contract carries (FrameInfo's width and height).
-MAX_SIDE_PX = 16384
 #: /dev/video0 to /dev/video255 (Linux gives V4L2 devices minors 0-255).
 MAX_DEVICE_INDEX = 255
 
@@ -249,47 +238,12 @@ def bgr_to_rgb(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
 # -- fitting ------------------------------------------------------------------------------------
 
 
-def _block_px(size_in: int, size_out: int) -> int:
-    """Output pixels per block of the area resize along one axis (see :data:`MAX_BLOCK_PX`)."""
-    return size_out // math.gcd(size_in, size_out)
-
-
-@lru_cache(maxsize=16)
-def crop_box(
-    width_px: int, height_px: int, out_width_px: int, out_height_px: int
-) -> tuple[int, int, int, int]:
-    """(x, y, width, height) in pixels: the centred crop of a ``width_px`` x ``height_px``
-    frame with the output's aspect (within half a pixel), so the resize to the output distorts
-    nothing. It is the largest such crop unless its resize blocks are over
-    :data:`MAX_BLOCK_PX`: then the largest up to :data:`CROP_SLACK` smaller whose blocks are
-    not, else the one with the smallest blocks there (1280x720 -> 400x300: 960x720 at x=160;
-    1280x800: 1040x780 rather than 1066x800)."""
-    if min(width_px, height_px, out_width_px, out_height_px) < 1:
-        raise ValueError(f"cannot fit {width_px}x{height_px} to {out_width_px}x{out_height_px}")
-    widest = min(width_px, math.floor(height_px * out_width_px / out_height_px))
-    narrowest = max(1, math.ceil(widest * (1 - CROP_SLACK)))
-    crops = []  # (block px, width, height), the widest first
-    for crop_width in range(widest, narrowest - 1, -1):
-        crop_height = min(height_px, max(1, round(crop_width * out_height_px / out_width_px)))
-        block_px = max(_block_px(crop_width, out_width_px), _block_px(crop_height, out_height_px))
-        crops.append((block_px, crop_width, crop_height))
-    fine = [crop for crop in crops if crop[0] <= MAX_BLOCK_PX]
-    _, crop_width, crop_height = fine[0] if fine else min(crops, key=lambda crop: crop[0])
-    return (width_px - crop_width) // 2, (height_px - crop_height) // 2, crop_width, crop_height
-
-
-def fit_frame(image: NDArray[np.uint8], out_width_px: int, out_height_px: int) -> NDArray[np.uint8]:
-    """``image`` (H, W, 3) uint8 centre-cropped (:func:`crop_box`) and area-resized to
-    (out_height_px, out_width_px, 3); channel order kept."""
-    x, y, width, height = crop_box(image.shape[1], image.shape[0], out_width_px, out_height_px)
-    return resize_frame(image[y : y + height, x : x + width], out_width_px, out_height_px, "area")
-
-
 def policy_frame(
     image: NDArray[np.uint8], out_width_px: int, out_height_px: int
 ) -> NDArray[np.uint8]:
     """A camera/rgb frame from a captured one: ``image`` (H, W, 3) BGR fitted
-    (:func:`fit_frame`), then RGB (converted after the resize: 1/7 of the pixels at 1280x720)."""
+    (:func:`~activeface.robots.frames.fit_frame`), then RGB (converted after the resize: 1/7 of
+    the pixels at 1280x720)."""
     return bgr_to_rgb(fit_frame(image, out_width_px, out_height_px))
 
 
@@ -585,80 +539,42 @@ class CameraNode:
 
     # -- hires ------------------------------------------------------------------------------
 
-    def _hires_reply(self, frame: Captured, frame_id: int) -> tuple[bytes, bytes]:
-        """(payload, attachment) of ``frame`` at full size in the configured encoding."""
-        if self.settings.hires_encoding == "rgb8":
-            rgb = bgr_to_rgb(frame.image)
-            return protocol.encode_frame(rgb, frame_id, frame.stamp_ns, self._run_id)
-        quality = [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality]
-        ok, jpeg = cv2.imencode(".jpg", frame.image, quality)  # OpenCV encodes from BGR
-        if not ok:
-            raise RuntimeError("OpenCV could not encode the frame as JPEG")
-        height, width = frame.image.shape[:2]
-        info = FrameInfo(
-            frame_id=frame_id, width=width, height=height, encoding="jpeg",
-            stamp_ns=frame.stamp_ns, run_id=self._run_id,
-        )  # fmt: skip
-        return jpeg.tobytes(), info.to_json_bytes()
+    def _hires_frame(self) -> HiresFrame | None:
+        """The newest captured frame with the last published frame's id; None before the
+        first frame is published."""
+        frame, frame_id = self.slot.latest(), self._published_id
+        if frame is None or frame_id is None:
+            return None
+        return HiresFrame(frame_id, frame.stamp_ns, partial(bgr_to_rgb, frame.image))
 
-    def _serve_hires(self, queryable: zenoh.Queryable[Any]) -> None:
-        """Answer queries until the queryable is undeclared (its channel then ends)."""
-        for query in queryable:
-            try:
-                frame, frame_id = self.slot.latest(), self._published_id
-                if frame is None or frame_id is None:
-                    query.reply_err(json.dumps({"error": "no frame published yet"}).encode())
-                    continue
-                payload, attachment = self._hires_reply(frame, frame_id)
-                query.reply(query.key_expr, payload, attachment=attachment)
-                self.hires += 1
-                self.metrics.hires.inc()
-            except Exception:  # one bad reply must not end the queryable
-                log.exception("camera/hires reply failed")
-            finally:
-                query.drop()  # type: ignore[no-untyped-call]  # finalise: the asker stops waiting
+    def _count_hires(self, outcome: str) -> None:
+        if outcome == "replied":
+            self.hires += 1
+            self.metrics.hires.inc()
 
     # -- run --------------------------------------------------------------------------------
 
     def run(self, session: zenoh.Session) -> None:
         """Publish until the file ends or :meth:`stop`; re-raises what ended the capture thread
         other than the source's end."""
-        import zenoh
-
-        drone = self.settings.drone
-        publisher = session.declare_publisher(protocol.key(drone, protocol.CAMERA_RGB))
-        queryable = session.declare_queryable(
-            protocol.key(drone, protocol.CAMERA_HIRES), zenoh.handlers.RingChannel(HIRES_QUEUE)
-        )
-        threads = [
-            threading.Thread(target=self._capture_loop, name="camera-capture", daemon=True),
-            threading.Thread(
-                target=self._serve_hires, args=(queryable,), name="camera-hires", daemon=True
-            ),
-        ]
-        for thread in threads:
-            thread.start()
-        try:
-            self._publish_loop(publisher)
-        finally:
-            self.stop()
-            queryable.undeclare()  # type: ignore[no-untyped-call]  # ends the hires thread
-            publisher.undeclare()  # type: ignore[no-untyped-call]
-            # A stream read or reopen in progress ends within its timeouts.
-            wait_s = self.settings.read_timeout_s + self.settings.open_timeout_s + 1.0
-            for thread in threads:
-                thread.join(wait_s)
+        settings = self.settings
+        publisher = session.declare_publisher(protocol.key(settings.drone, protocol.CAMERA_RGB))
+        hires = HiresQueryable(
+            session, settings.drone, self._hires_frame, settings.hires_encoding,
+            settings.jpeg_quality, self._run_id, self._count_hires,
+        )  # fmt: skip
+        capture = threading.Thread(target=self._capture_loop, name="camera-capture", daemon=True)
+        with hires:
+            capture.start()
+            try:
+                self._publish_loop(publisher)
+            finally:
+                self.stop()
+                publisher.undeclare()  # type: ignore[no-untyped-call]
+                # A stream read or reopen in progress ends within its timeouts.
+                capture.join(settings.read_timeout_s + settings.open_timeout_s + 1.0)
         if self._failure is not None:
             raise self._failure
-
-
-def _start_metrics(port: int, registry: CollectorRegistry) -> None:
-    from prometheus_client import start_http_server
-
-    try:
-        start_http_server(port, registry=registry)
-    except OSError as error:
-        raise CommandError(f"--metrics-port {port}: {error.strerror or error}") from None
 
 
 def serve(settings: CameraSettings) -> dict[str, int]:
@@ -684,7 +600,7 @@ def serve(settings: CameraSettings) -> dict[str, int]:
         signal.signal(signum, on_signal)
     metrics = CameraMetrics()
     if settings.metrics_port:
-        _start_metrics(settings.metrics_port, metrics.registry)
+        serve_metrics(settings.metrics_port, metrics.registry)
     capture = open_capture(source, settings)
     first = first_frame(capture, source)
     reported_fps = source_fps(capture)

@@ -34,7 +34,7 @@ from pymavlink import mavutil
 from activeface import protocol
 from activeface.actions import Action
 from activeface.errors import ActivefaceError, CommandError
-from activeface.metrics import LATENCY_BUCKETS_S, process_registry
+from activeface.metrics import LATENCY_BUCKETS_S, process_registry, serve_metrics
 from activeface.protocol import Command, MessageError, VehicleState
 from activeface.robots.mavlink_geometry import NedPose, move
 from activeface.robots.mavlink_vehicle import Vehicle
@@ -66,8 +66,6 @@ STREAM_INTERVALS_US = {
 }
 #: A rangefinder reading older than this when the adapter takes control is not used.
 RANGEFINDER_FRESH_S = 1.0
-#: Commands are small JSON (docs/protocol.md); a larger payload is malformed.
-MAX_COMMAND_BYTES = 65_536
 #: Commands waiting for the next setpoint period; more are refused as ``rate``.
 MAX_QUEUED_COMMANDS = 64
 #: Messages read in a row before the clocks are looked at again (a flooding link cannot
@@ -221,9 +219,7 @@ class MavlinkAdapter:
         """Decode and queue a ``cmd``; a malformed one (or an action outside the list) is
         counted and dropped."""
         try:
-            if len(sample.payload) > MAX_COMMAND_BYTES:
-                raise MessageError(f"a command of {len(sample.payload)} bytes")
-            command = protocol.decode_json(Command, sample.payload.to_bytes())
+            command = protocol.decode_payload(Command, sample.payload)
             Action(command.action)
         except (MessageError, ValueError) as error:
             with self._lock:
@@ -513,12 +509,7 @@ def serve(settings: MavlinkSettings) -> dict[str, Any]:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: adapter.stop())
         if settings.metrics_port:
-            from prometheus_client import start_http_server
-
-            try:
-                start_http_server(settings.metrics_port, registry=adapter.metrics.registry)
-            except OSError as error:
-                raise CommandError(f"--metrics-port {settings.metrics_port}: {error}") from None
+            serve_metrics(settings.metrics_port, adapter.metrics.registry)
         if adapter.wait_for_vehicle():
             with open_session(settings) as session:
                 adapter.run(session)

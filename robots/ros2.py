@@ -5,12 +5,13 @@ name without its leading slash, after the bridge's namespace; the payload is the
 with its 4-byte encapsulation header (:mod:`activeface.robots.ros2_cdr`).
 
 - In: the camera topic (``sensor_msgs/msg/Image``, or ``CompressedImage`` holding a JPEG). Each
-  image is centre-cropped to the policy camera's aspect, area-resized to its size and converted
-  to RGB8 (:func:`activeface.robots.ros2_cdr.policy_frame`), then published on
-  ``activeface/<drone>/camera/rgb`` with a frame info whose ``stamp_ns`` is the ROS header's.
-  ``camera/hires`` answers with the last published frame's full image (JPEG or
-  rgb8). A Zenoh callback only checks an image's size and keeps its bytes; a worker thread
-  decodes the newest one (an image replaced while waiting is counted, never decoded).
+  image is fitted to the policy camera as ``activeface camera`` fits its frames (centre crop,
+  area resize) and converted to RGB8 (:func:`activeface.robots.ros2_cdr.policy_frame`), then
+  published on ``activeface/<drone>/camera/rgb`` with a frame info whose ``stamp_ns`` is the
+  ROS header's. ``camera/hires`` answers with the last published frame's full image (JPEG or
+  rgb8; :class:`activeface.robots.frames.HiresQueryable`). A Zenoh callback only checks an
+  image's size and keeps its bytes; a worker thread decodes the newest one (an image replaced
+  while waiting is counted, never decoded).
 - Out: each ``cmd`` becomes one *step* (:class:`StepPlanner`): a ``geometry_msgs/msg/Twist`` on
   the command topic, repeated at ``cmd_rate_hz`` for ``step_s``, then a zero Twist
   (:class:`Pilot`). Images are held back while a step runs and for ``settle_s`` after it, and
@@ -34,15 +35,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from activeface import protocol
 from activeface.actions import Action
 from activeface.errors import CommandError
-from activeface.metrics import LATENCY_BUCKETS_S, process_registry
-from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
+from activeface.metrics import LATENCY_BUCKETS_S, process_registry, serve_metrics
+from activeface.protocol import Command, MessageError, RecognitionEvent
 from activeface.robots import ros2_cdr
+from activeface.robots.frames import HiresFrame, HiresQueryable
 from activeface.robots.settings import Ros2Settings
 
 if TYPE_CHECKING:
@@ -50,9 +49,6 @@ if TYPE_CHECKING:
     from prometheus_client import CollectorRegistry
 
 log = logging.getLogger(__name__)
-
-#: A recognition event larger than this is malformed (a real one is ~200 bytes).
-MAX_EVENT_BYTES = 64 * 1024
 
 
 def ros_key(topic: str, namespace: str = "/") -> str:
@@ -276,14 +272,6 @@ class _Mailbox:
             self._condition.notify_all()
 
 
-@dataclass(frozen=True)
-class _Frame:
-    """The last published frame: its id and its ROS image (full size)."""
-
-    frame_id: int
-    image: ros2_cdr.RosImage
-
-
 class Ros2Bridge:
     """One drone's bridge; :meth:`run` serves on a session until :meth:`stop`."""
 
@@ -333,9 +321,7 @@ class Ros2Bridge:
         self._lock = threading.Lock()  # frame ids, the rest frame, the last frame; before pilot's
         self._next_frame_id = 0
         self._rest_frame_id: int | None = None  # first frame published since the last step
-        self._last: _Frame | None = None
-        self._hires_lock = threading.Lock()
-        self._hires_reply: tuple[int, bytes, bytes] | None = None  # frame id, payload, info
+        self._last: HiresFrame | None = None  # the last published frame, at full size
         self._twist_out: zenoh.Publisher | None = None
         self._events_out: zenoh.Publisher | None = None
         self._stopping = threading.Event()
@@ -385,45 +371,15 @@ class Ros2Bridge:
                 self._next_frame_id += 1
                 if self._rest_frame_id is None:
                     self._rest_frame_id = frame_id
-                self._last = _Frame(frame_id, image)
+                self._last = HiresFrame(frame_id, image.stamp_ns, image.rgb)
             payload, info = protocol.encode_frame(policy, frame_id, image.stamp_ns, self.run_id)
             rgb_out.put(payload, attachment=info)
             self.images.add("published")
             self.image_seconds.observe(time.perf_counter() - arrived_s)
 
-    def _hires_payload(self, frame: _Frame) -> tuple[bytes, bytes]:
-        """(payload, frame info) of ``frame``'s full image, encoded once per frame."""
-        with self._hires_lock:
-            cached = self._hires_reply
-            if cached is not None and cached[0] == frame.frame_id:
-                return cached[1], cached[2]
-            rgb = frame.image.rgb()
-            height_px, width_px = rgb.shape[:2]
-            if self.settings.hires_encoding == "jpeg":
-                payload = _jpeg(rgb, self.settings.jpeg_quality)
-            else:
-                payload = rgb.tobytes()
-            info = FrameInfo(
-                frame_id=frame.frame_id, width=width_px, height=height_px,
-                encoding=self.settings.hires_encoding, stamp_ns=frame.image.stamp_ns,
-                run_id=self.run_id,
-            ).to_json_bytes()  # fmt: skip
-            self._hires_reply = (frame.frame_id, payload, info)
-            return payload, info
-
-    def _on_hires(self, query: zenoh.Query) -> None:
+    def _hires_frame(self) -> HiresFrame | None:
         with self._lock:
-            frame = self._last
-        try:
-            if frame is None:
-                self.hires.add("empty")
-                query.reply_err(b'{"error": "no camera image yet"}')
-                return
-            payload, info = self._hires_payload(frame)
-            query.reply(query.key_expr, payload, attachment=info)
-            self.hires.add("replied")
-        finally:
-            query.drop()  # type: ignore[no-untyped-call]  # finalise: the asker stops waiting
+            return self._last
 
     # -- commands in, Twists out
 
@@ -434,9 +390,9 @@ class Ros2Bridge:
             )
             self.twists.add(reason)
 
-    def _command(self, payload: bytes) -> tuple[Command, Action] | None:
+    def _command(self, payload: protocol.Payload) -> tuple[Command, Action] | None:
         try:
-            command = protocol.decode_json(Command, payload)
+            command = protocol.decode_payload(Command, payload)
             return command, Action(command.action)
         except (MessageError, ValueError) as error:  # ValueError: an action outside the list
             self.commands.add("malformed")
@@ -444,7 +400,7 @@ class Ros2Bridge:
             return None
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        decoded = self._command(sample.payload.to_bytes())
+        decoded = self._command(sample.payload)
         if decoded is None:
             return
         command, action = decoded
@@ -469,9 +425,7 @@ class Ros2Bridge:
 
     def _on_recognition(self, sample: zenoh.Sample) -> None:
         try:
-            if len(sample.payload) > MAX_EVENT_BYTES:
-                raise MessageError(f"{len(sample.payload)} bytes is over the limit")
-            event = protocol.decode_json(RecognitionEvent, sample.payload.to_bytes())
+            event = protocol.decode_payload(RecognitionEvent, sample.payload)
         except MessageError as error:
             self.recognitions.add("malformed")
             log.warning("dropped a malformed recognition event: %s", error)
@@ -498,7 +452,6 @@ class Ros2Bridge:
                 ros_key(settings.image_topic, settings.ros_namespace), self._on_image
             ),
             session.declare_subscriber(protocol.key(drone, protocol.CMD), self._on_cmd),
-            session.declare_queryable(protocol.key(drone, protocol.CAMERA_HIRES), self._on_hires),
         ]
         if settings.recognition_topic:
             self._events_out = session.declare_publisher(
@@ -516,12 +469,17 @@ class Ros2Bridge:
         ]
         for thread in threads:
             thread.start()
-        log.info(
-            "ros2 bridge for drone %s up: %s -> camera/rgb, cmd -> %s",
-            drone, ros_key(settings.image_topic, settings.ros_namespace),
-            ros_key(settings.cmd_topic, settings.ros_namespace),
+        hires = HiresQueryable(
+            session, drone, self._hires_frame, settings.hires_encoding, settings.jpeg_quality,
+            self.run_id, self.hires.add,
         )  # fmt: skip
-        self._stopping.wait()
+        with hires:
+            log.info(
+                "ros2 bridge for drone %s up: %s -> camera/rgb, cmd -> %s",
+                drone, ros_key(settings.image_topic, settings.ros_namespace),
+                ros_key(settings.cmd_topic, settings.ros_namespace),
+            )  # fmt: skip
+            self._stopping.wait()
         self.pilot.stop()
         for thread in threads:
             thread.join()
@@ -538,16 +496,6 @@ class Ros2Bridge:
             "recognitions": dict(self.recognitions.counts),
             "range_m": round(self.planner.range_m, 6),
         }
-
-
-def _jpeg(rgb: NDArray[np.uint8], quality: int) -> bytes:
-    import io
-
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.fromarray(rgb).save(buffer, format="JPEG", quality=quality)
-    return buffer.getvalue()
 
 
 def serve(settings: Ros2Settings) -> dict[str, Any]:
@@ -568,12 +516,7 @@ def serve(settings: Ros2Settings) -> dict[str, Any]:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: bridge.stop())
     if settings.metrics_port:
-        from prometheus_client import start_http_server
-
-        try:
-            start_http_server(settings.metrics_port, registry=registry)
-        except OSError as error:
-            raise CommandError(f"metrics port {settings.metrics_port}: {error}") from None
+        serve_metrics(settings.metrics_port, registry)
     try:
         session = open_session(settings)
     except zenoh.ZError as error:

@@ -14,7 +14,6 @@ rosbags cannot read, an unsupported encoding, sizes that do not add up, too many
 from __future__ import annotations
 
 import io
-import math
 import warnings
 from dataclasses import dataclass
 from functools import lru_cache
@@ -34,8 +33,8 @@ from rosbags.typesys.stores.ros2_humble import (
     std_msgs__msg__String,
 )
 
-from activeface.frames import resize_frame
 from activeface.protocol import INT64_MAX, MessageError
+from activeface.robots.frames import MAX_SIDE_PX, fit_frame
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
@@ -45,8 +44,6 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 TWIST = "geometry_msgs/msg/Twist"
 STRING = "std_msgs/msg/String"
 
-#: The largest side ``camera/rgb`` and ``camera/hires`` may declare (protocol.FrameInfo).
-MAX_SIDE_PX = 16384
 #: Bytes of an Image message besides its pixels: the header's frame id and the encoding string
 #: (a few dozen bytes in practice) and the fixed fields.
 _IMAGE_OVERHEAD_BYTES = 4096
@@ -171,32 +168,13 @@ def decode_compressed_image(payload: bytes, max_pixels: int) -> RosImage:
     return RosImage(rgb, False, stamp_ns)
 
 
-def centre_crop(image: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
-    """The largest centred crop of ``image`` (H, W, C) with exactly the aspect of
-    ``width_px`` x ``height_px``, in whole aspect units: with a:b that size in lowest terms
-    (400x300: 4:3) and m = min(W // a, H // b), the crop is (a*m) x (b*m), centred (offsets
-    rounded down). Whole units keep the area resize to the policy size cheap (its block is at
-    most m pixels). A view, not a copy."""
-    common = math.gcd(width_px, height_px)
-    unit_w, unit_h = width_px // common, height_px // common
-    height_in, width_in = image.shape[:2]
-    units = min(width_in // unit_w, height_in // unit_h)
-    if units == 0:
-        raise MessageError(
-            f"a {width_in}x{height_in} image is smaller than one {unit_w}:{unit_h} aspect unit"
-        )
-    crop_w, crop_h = unit_w * units, unit_h * units
-    left, top = (width_in - crop_w) // 2, (height_in - crop_h) // 2
-    return image[top : top + crop_h, left : left + crop_w]
-
-
 def policy_frame(image: RosImage, width_px: int, height_px: int) -> NDArray[np.uint8]:
-    """``image`` as a (height_px, width_px, 3) RGB8 policy frame: :func:`centre_crop`, the area
-    resize (:func:`activeface.frames.resize_frame`), then :func:`to_rgb`. Resizing first in the
-    image's own layout costs the colour conversion only the small frame's pixels."""
+    """``image`` as a (height_px, width_px, 3) RGB8 policy frame: fitted as a camera's frame is
+    (:func:`activeface.robots.frames.fit_frame`: centre crop, area resize), then
+    :func:`to_rgb`. Fitting first in the image's own layout costs the colour conversion only
+    the small frame's pixels."""
     channels = min(image.pixels.shape[2], 3)  # an alpha channel is never resized
-    cropped = centre_crop(image.pixels[:, :, :channels], width_px, height_px)
-    return to_rgb(resize_frame(cropped, width_px, height_px), image.bgr)
+    return to_rgb(fit_frame(image.pixels[:, :, :channels], width_px, height_px), image.bgr)
 
 
 def encode_twist(linear_x: float, linear_y: float, angular_z: float) -> bytes:

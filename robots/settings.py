@@ -6,21 +6,68 @@ from __future__ import annotations
 import re
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from activeface.actions import ARC_STEP_DEG, STEP_M
 from activeface.config import JsonOutput, cli, parse_size
 from activeface.zenoh_session import ZenohSettings
 
+#: How a camera/hires reply carries the full frame (its FrameInfo.encoding).
+HiresEncoding = Literal["jpeg", "rgb8"]
 
-class CameraSettings(BaseSettings, ZenohSettings):
-    """``activeface camera``: an OpenCV source (V4L2 device, video file, RTSP/HTTP stream or
-    GStreamer pipeline) published as ``camera/rgb`` at the policy size, with ``camera/hires``
-    answering with the newest frame at the source's size (docs/robots.md, "Camera")."""
+
+class _DriverSettings(BaseSettings, ZenohSettings):
+    """What every robot driver takes besides its Zenoh session: its drone and metrics port."""
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
     drone: str = Field(default="drone0", description="Drone id: the <drone> of every key.")
+    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
+
+
+class _PublishedFrames(BaseModel):
+    """The camera keys of a driver that publishes a camera (docs/robots.md, "Frames")."""
+
+    policy_width_px: int = Field(
+        default=400, gt=0, le=4096, description="camera/rgb width (the policy camera's)."
+    )
+    policy_height_px: int = Field(default=300, gt=0, le=4096, description="camera/rgb height.")
+    hires_encoding: HiresEncoding = Field(
+        default="jpeg",
+        description="camera/hires replies: the full frame as a JPEG (--jpeg-quality) or rgb8.",
+    )
+    jpeg_quality: int = Field(
+        default=90, ge=1, le=100, description="JPEG quality (1-100) of the camera/hires replies."
+    )
+
+
+class _Steps(BaseModel):
+    """The moves a driver makes of the actions, and the range limits that refuse them. The
+    step defaults are the ones the policies were trained with (activeface.actions)."""
+
+    step_m: float = Field(
+        default=STEP_M, gt=0, le=1, description="Distance of a forward or backward move."
+    )
+    arc_step_deg: float = Field(
+        default=ARC_STEP_DEG,
+        gt=0,
+        le=90,
+        description="Angle around the person of a left or right move.",
+    )
+    min_range_m: float = Field(
+        default=0.5, gt=0, description="Geofence: a forward move to a range below this is refused."
+    )
+    max_range_m: float = Field(
+        default=20.0, gt=0, description="Geofence: a backward move beyond this range is refused."
+    )
+
+
+class CameraSettings(_PublishedFrames, _DriverSettings):
+    """``activeface camera``: an OpenCV source (V4L2 device, video file, RTSP/HTTP stream or
+    GStreamer pipeline) published as ``camera/rgb`` at the policy size, with ``camera/hires``
+    answering with the newest frame at the source's size (docs/robots.md, "Camera")."""
+
     source: str = Field(
         min_length=1,
         max_length=4096,
@@ -38,10 +85,6 @@ class CameraSettings(BaseSettings, ZenohSettings):
         description="Frames/s: the rate a file is read at, the most a live source is published "
         "at (default: the source's CAP_PROP_FPS).",
     )
-    policy_width_px: int = Field(
-        default=400, gt=0, le=4096, description="camera/rgb width (the policy camera's)."
-    )
-    policy_height_px: int = Field(default=300, gt=0, le=4096, description="camera/rgb height.")
     capture_width_px: int = Field(
         default=0, ge=0, le=16384, description="A V4L2 device: the width to ask for (0: its own)."
     )
@@ -53,10 +96,6 @@ class CameraSettings(BaseSettings, ZenohSettings):
         pattern=r"^[0-9A-Za-z]{4}$",
         description="A V4L2 device: the pixel format to ask for, e.g. MJPG (default: its own).",
     )
-    hires_encoding: Literal["jpeg", "rgb8"] = Field(
-        default="jpeg", description="camera/hires replies: JPEG or raw RGB8."
-    )
-    jpeg_quality: int = Field(default=90, ge=1, le=100, description="camera/hires JPEG quality.")
     open_timeout_s: float = Field(
         default=5.0, gt=0, le=120, description="A stream: the most an open (or reopen) may take."
     )
@@ -69,7 +108,6 @@ class CameraSettings(BaseSettings, ZenohSettings):
     reconnect_max_s: float = Field(
         default=10.0, gt=0, le=600, description="The longest wait between reopen attempts."
     )
-    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
 
     @model_validator(mode="after")
     def _backoff_in_order(self) -> CameraSettings:
@@ -110,13 +148,10 @@ class CameraBenchOptions(JsonOutput):
 MAVLINK_URL_PATTERN = r"^((udpin|udpout|tcp)://[^\s:/]+:[0-9]{1,5}|serial://[^\s:]+(:[0-9]{1,7})?)$"
 
 
-class MavlinkSettings(BaseSettings, ZenohSettings):
+class MavlinkSettings(_Steps, _DriverSettings):
     """``activeface mavlink``: ``cmd`` to MAVLink setpoints, the vehicle's telemetry back
     (docs/robots.md, "Flight controller")."""
 
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
-
-    drone: str = Field(default="drone0", description="Drone id: the <drone> of every key.")
     connect: str = Field(
         default="udpin://0.0.0.0:14540",
         description="The flight controller: udpin://HOST:PORT (listen; PX4 SITL sends to "
@@ -141,14 +176,6 @@ class MavlinkSettings(BaseSettings, ZenohSettings):
         description="Distance to the person when the adapter takes control (the arc radius), "
         "changed by forward/backward moves, replaced by a forward rangefinder's reading.",
     )
-    step_m: float = Field(
-        default=0.1, gt=0, le=1, description="Distance of a forward or backward move."
-    )
-    arc_step_deg: float = Field(
-        default=5.0, gt=0, le=90, description="Angle around the person of a left or right move."
-    )
-    min_range_m: float = Field(default=0.5, gt=0, description="Geofence: nearest range.")
-    max_range_m: float = Field(default=20.0, gt=0, description="Geofence: farthest range.")
     min_altitude_m: float = Field(
         default=1.0, ge=-1000, le=10000, description="Geofence: lowest altitude (above origin)."
     )
@@ -171,7 +198,6 @@ class MavlinkSettings(BaseSettings, ZenohSettings):
     telemetry_hz: float = Field(
         default=5.0, gt=0, le=50, description="vehicle messages published per second."
     )
-    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
 
     @field_validator("connect")
     @classmethod
@@ -197,13 +223,10 @@ _ROS_TOPIC = r"^(/[A-Za-z_][A-Za-z0-9_]*)+$"
 _TOPIC = cli(metavar="TOPIC")
 
 
-class Ros2Settings(BaseSettings, ZenohSettings):
+class Ros2Settings(_Steps, _PublishedFrames, _DriverSettings):
     """``activeface ros2``: ROS 2 topics (CDR over Zenoh, the keys of zenoh-bridge-ros2dds) to
     and from the activeface keys (docs/ros2.md)."""
 
-    model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
-
-    drone: str = Field(default="drone0", description="Drone id: the <drone> of every key.")
     ros_namespace: str = Field(
         default="/",
         pattern=r"^/$|" + _ROS_TOPIC,
@@ -234,29 +257,12 @@ class Ros2Settings(BaseSettings, ZenohSettings):
         description="std_msgs/msg/String out: each recognition event's JSON; empty: off.",
         json_schema_extra=_TOPIC,
     )
-    policy_width_px: int = Field(
-        default=400, gt=0, le=16384, description="camera/rgb width (the policy camera's)."
-    )
-    policy_height_px: int = Field(default=300, gt=0, le=16384, description="camera/rgb height.")
     max_image_pixels: int = Field(
         default=3840 * 2160,
         gt=0,
         le=16384 * 16384,
         description="ROS images with more pixels (or a larger payload than such an RGBA8 image) "
         "are dropped as malformed before decoding (3840x2160: 4K UHD).",
-    )
-    hires_encoding: Literal["jpeg", "rgb8"] = Field(
-        default="jpeg",
-        description="camera/hires replies: the full image as a JPEG (--jpeg-quality) or rgb8.",
-    )
-    jpeg_quality: int = Field(
-        default=95, ge=1, le=100, description="JPEG quality (1-100) of the hires replies."
-    )
-    step_m: float = Field(
-        default=0.1, gt=0, le=1, description="Distance of a forward or backward step."
-    )
-    arc_step_deg: float = Field(
-        default=5.0, gt=0, le=90, description="Angle around the person of a left or right step."
     )
     step_s: float = Field(
         default=1.0, gt=0, le=10, description="Duration of a step (speed: step / step_s)."
@@ -273,12 +279,6 @@ class Ros2Settings(BaseSettings, ZenohSettings):
         description="Distance to the person at start: the arc radius, updated by each "
         "forward/backward step (dead reckoning).",
     )
-    min_range_m: float = Field(
-        default=0.5, gt=0, description="A forward step below this range is refused (zero Twist)."
-    )
-    max_range_m: float = Field(
-        default=20.0, gt=0, description="A backward step beyond this range is refused."
-    )
     cmd_rate_hz: float = Field(
         default=10.0, gt=0, le=100, description="A step's Twist is repeated at this rate."
     )
@@ -288,7 +288,6 @@ class Ros2Settings(BaseSettings, ZenohSettings):
         le=60,
         description="No command for this long: a zero Twist, repeated every such period.",
     )
-    metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
 
     @model_validator(mode="after")
     def _consistent(self) -> Ros2Settings:

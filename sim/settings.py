@@ -11,6 +11,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from activeface.actions import ARC_STEP_DEG, STEP_M
 from activeface.config import JsonOutput, cli, parse_size
 from activeface.frames import RESIZE_METHODS, ResizeMethod
 from activeface.zenoh_session import ZenohSettings
@@ -21,8 +22,8 @@ PAPER_GRID: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {
     2: ((3.0, 5.0, 7.0), (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)),
 }
 
-RADIUS_STEP_M = 0.1
-"""The pose grid's radius step."""
+RADIUS_STEP_M = STEP_M
+"""The pose grid's radius step: one forward or backward move."""
 FOV_DEG = 60.0
 """The cameras' vertical field of view."""
 
@@ -69,7 +70,7 @@ class WorldConfig:
         default=FOV_DEG, metadata={"description": "Vertical field of view of both cameras."}
     )
     arc_step_deg: float = field(
-        default=5.0, metadata={"description": "Arc step of the pose grid (divides 360)."}
+        default=ARC_STEP_DEG, metadata={"description": "Arc step of the pose grid (divides 360)."}
     )
     min_distance_m: float = field(default=0.5, metadata={"description": "Nearest pose."})
     max_distance_m: float = field(default=20.0, metadata={"description": "Farthest pose."})

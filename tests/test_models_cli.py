@@ -18,6 +18,7 @@ import pytest
 from activeface.client.settings import DemoSettings, EdgeSettings
 from activeface.digests import sha256_file
 from activeface.policies import UnknownPolicy, shipped_dir, shipped_policy
+from activeface.process import python_argv
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "models"
@@ -26,7 +27,7 @@ SHIPPED = {"policy-setup1", "policy-setup1.int8", "policy-setup2", "policy-setup
 
 def _cli(*args: str, cwd: Path | None = None, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-P", "-m", "activeface", *args],
+        python_argv("-m", "activeface", *args),
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -169,7 +170,7 @@ def test_a_wheel_built_from_this_tree_ships_the_policies_and_finds_them(tmp_path
         "sys.exit(main(['models', 'path', 'setup1']))"
     )
     found = subprocess.run(
-        [sys.executable, "-P", "-c", probe, str(site)],
+        python_argv("-c", probe, str(site)),
         capture_output=True, text=True, cwd=tmp_path, timeout=60,
     )  # fmt: skip
     assert found.returncode == 0, found.stderr

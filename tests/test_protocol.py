@@ -118,3 +118,23 @@ def test_frames_over_the_pixel_limit_are_refused_before_decoding() -> None:
     uhd = FrameInfo(frame_id=1, width=3840, height=2160, stamp_ns=0)
     image, _ = decode_frame(bytes(3840 * 2160 * 3), uhd.to_json_bytes(), limit)
     assert image.shape == (2160, 3840, 3)  # a 4K camera is within the default
+
+
+class _FakeLargePayload:
+    """A fake transport payload of 50 MB whose bytes must never be copied out."""
+
+    def __len__(self) -> int:
+        return 50 * 1024 * 1024
+
+    def to_bytes(self) -> bytes:
+        raise AssertionError("copied out before its size was checked")
+
+
+def test_json_messages_over_64_kib_are_malformed_before_they_are_copied() -> None:
+    command = protocol.Command(frame_id=1, action=0)
+    padded = command.model_dump_json()[:-1] + ', "pad": "' + "x" * protocol.MAX_JSON_BYTES + '"}'
+    with pytest.raises(protocol.MessageError, match="over"):
+        protocol.decode_json(protocol.Command, padded.encode())
+    with pytest.raises(protocol.MessageError, match="over"):
+        protocol.decode_payload(protocol.Command, _FakeLargePayload())
+    assert protocol.decode_json(protocol.Command, command.to_json_bytes()) == command

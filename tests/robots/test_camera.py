@@ -10,7 +10,6 @@ at the edges of the policy frame)."""
 from __future__ import annotations
 
 import itertools
-import json
 import re
 import subprocess
 import threading
@@ -33,6 +32,7 @@ from activeface.errors import CommandError
 from activeface.frames import resize_frame
 from activeface.process import ChildProcess, free_port, python_argv
 from activeface.protocol import FrameInfo
+from activeface.robots.bench_camera import camera_summary
 from activeface.robots.camera import (
     Backoff,
     Captured,
@@ -40,12 +40,11 @@ from activeface.robots.camera import (
     Pacer,
     Rates,
     Source,
-    crop_box,
-    fit_frame,
     gstreamer_available,
     parse_source,
     serve,
 )
+from activeface.robots.frames import fit_frame
 from activeface.robots.settings import CameraSettings
 from activeface.zenoh_session import ZenohSettings, open_session
 
@@ -169,14 +168,6 @@ def _camera(tmp_path: Path, endpoint: str, *args: str) -> ChildProcess:
     )
 
 
-def _summary(camera: ChildProcess) -> dict[str, int]:
-    for line in reversed(camera.log_path.read_text().splitlines()):
-        if line.startswith('{"camera"'):
-            summary: dict[str, int] = json.loads(line)["camera"]
-            return summary
-    raise AssertionError(f"the camera printed no summary; see {camera.log_path}")
-
-
 def _hires(session: zenoh.Session) -> tuple[NDArray[np.uint8], FrameInfo]:
     key = protocol.key(DRONE, protocol.CAMERA_HIRES)
     replies = list(session.get(key, timeout=10))
@@ -216,7 +207,7 @@ def test_a_video_file_is_published_at_the_policy_size_then_the_process_ends(
         before = received.snapshot()[-1]
         image, info = _hires(session)
         assert camera.wait(timeout_s=START_S) == 0, f"see {camera.log_path}"
-        summary = _summary(camera)
+        summary = camera_summary(camera.log_path)
         last_id = summary["published"] - 1
         received.wait(
             lambda r: r[-1].info.frame_id == last_id, "the last frame", camera, running=False
@@ -272,7 +263,7 @@ def test_a_looped_file_goes_round_until_sigterm(
         range(got[0].info.frame_id, got[-1].info.frame_id + 1)
     )
     assert set(r.index for r in got) <= set(range(5))
-    summary = _summary(camera)
+    summary = camera_summary(camera.log_path)
     assert summary["published"] >= len(got) and summary["reconnects"] == 0
     assert (
         summary["captured"] - 1 <= summary["published"] + summary["dropped"] <= summary["captured"]
@@ -382,7 +373,7 @@ def test_an_mjpeg_stream_that_drops_is_reopened_and_frames_resume(
     assert all(r.colour is not None and (r.info.width, r.info.height) == (400, 300) for r in got)
     ids = [r.info.frame_id for r in got]
     assert ids == sorted(set(ids))
-    summary = _summary(camera)
+    summary = camera_summary(camera.log_path)
     assert summary["reconnects"] == 1 and summary["published"] >= len(got)
 
 
@@ -424,37 +415,6 @@ def test_a_bad_source_is_one_line_and_exit_2_at_once(case: str, tmp_path: Path) 
 
 
 # -- the pieces ---------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    ("size", "out", "box"),
-    [
-        ((1280, 720), (400, 300), (160, 0, 960, 720)),  # 16:9: the sides go
-        ((640, 480), (400, 300), (0, 0, 640, 480)),  # 4:3 already
-        ((1920, 1080), (400, 300), (240, 0, 1440, 1080)),
-        ((1080, 1920), (400, 300), (0, 555, 1080, 810)),  # portrait: top and bottom go
-        ((1280, 800), (400, 300), (120, 10, 1040, 780)),  # 3% tighter than 1066x800: cheap
-        ((320, 240), (400, 300), (0, 0, 320, 240)),  # smaller: enlarged
-    ],
-)
-def test_crop_box(
-    size: tuple[int, int], out: tuple[int, int], box: tuple[int, int, int, int]
-) -> None:
-    assert crop_box(*size, *out) == box
-
-
-@pytest.mark.parametrize("width", [333, 640, 1023, 1280, 1366, 1920, 2592, 4056])
-@pytest.mark.parametrize("height", [240, 480, 720, 768, 1080, 1944, 3040])
-@pytest.mark.parametrize("out", [(400, 300), (160, 120), (401, 299)])
-def test_the_crop_keeps_the_aspect_centred_inside_and_nearly_all(
-    width: int, height: int, out: tuple[int, int]
-) -> None:
-    x, y, crop_width, crop_height = crop_box(width, height, *out)
-    assert x >= 0 and y >= 0 and x + crop_width <= width and y + crop_height <= height
-    assert abs(x - (width - crop_width - x)) <= 1 and abs(y - (height - crop_height - y)) <= 1
-    assert abs(crop_height * out[0] / out[1] - crop_width) <= out[0] / out[1] / 2 + 1e-9
-    widest = min(width, height * out[0] / out[1])
-    assert crop_width >= 0.97 * widest - 1
 
 
 def test_fit_frame_is_the_crop_area_resized() -> None:

@@ -39,6 +39,7 @@ from activeface.cli import main
 from activeface.process import ChildProcess, free_port
 from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
 from activeface.robots import ros2_cdr
+from activeface.robots.frames import fit_frame
 from activeface.robots.ros2 import STAY, StepPlanner, Velocity, ros_key
 from activeface.zenoh_session import ZenohSettings, open_session
 
@@ -120,7 +121,8 @@ def _camera_rgb(cells: NDArray[np.uint8]) -> NDArray[np.uint8]:
 
 
 def _smooth_rgb() -> NDArray[np.uint8]:
-    """A 640x360 gradient: JPEG at quality 95 keeps it within a few levels (noise it would not)."""
+    """A 640x360 gradient: JPEG at quality 90 or 95 keeps it within a few levels (noise would
+    not)."""
     ys, xs = np.mgrid[0:HEIGHT, 0:WIDTH]
     return np.stack([xs * 255 // WIDTH, ys * 255 // HEIGHT, (xs + ys) % 256], axis=2).astype(
         np.uint8
@@ -293,33 +295,20 @@ def test_compressed_jpegs_decode_within_the_pixel_limit() -> None:
         ros2_cdr.decode_compressed_image(_compressed_cdr(_jpeg(rgb, "PNG"), 0), WIDTH * HEIGHT)
 
 
-@pytest.mark.parametrize(
-    ("size", "policy", "box"),
-    [
-        ((1920, 1080), (400, 300), (240, 0, 1440, 1080)),  # left, top, width, height
-        ((640, 480), (400, 300), (0, 0, 640, 480)),
-        ((1279, 719), (400, 300), (161, 1, 956, 717)),  # 239 whole 4:3 units (719 // 3)
-        ((300, 400), (400, 300), (0, 87, 300, 225)),  # portrait: 75 units (300 // 4)
-        ((640, 360), (160, 120), (80, 0, 480, 360)),
-    ],
-)
-def test_centre_crop_keeps_the_policy_aspect(
-    size: tuple[int, int], policy: tuple[int, int], box: tuple[int, int, int, int]
+@pytest.mark.parametrize("encoding", ["bgr8", "rgba8", "mono8"])
+@pytest.mark.parametrize("size", [(1280, 800), (1279, 719), (300, 400)])
+def test_ros_images_are_fitted_as_the_camera_fits_its_frames(
+    encoding: str, size: tuple[int, int]
 ) -> None:
+    """Whatever the layout, the policy frame is the camera's fit (activeface.robots.frames: the
+    same crop, narrowed at 1280x800 to 1040x780, and resize) of the image's RGB."""
     width, height = size
-    # Each pixel holds its own coordinates, so the crop's position is read off its corner.
-    ys, xs = np.mgrid[0:height, 0:width]
-    image = np.stack([ys % 256, xs % 256, (xs // 256) * 16 + ys // 256], axis=2).astype(np.uint8)
-    crop = ros2_cdr.centre_crop(image, *policy)
-    left, top, crop_w, crop_h = box
-    assert crop.shape == (crop_h, crop_w, 3)
-    np.testing.assert_array_equal(crop, image[top : top + crop_h, left : left + crop_w])
-    assert crop_w * policy[1] == crop_h * policy[0]
-
-
-def test_an_image_smaller_than_one_aspect_unit_is_malformed() -> None:
-    with pytest.raises(MessageError, match="aspect unit"):
-        ros2_cdr.centre_crop(np.zeros((2, 3, 3), np.uint8), 400, 300)
+    rgb = np.random.default_rng(width).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    payload = _image_cdr(_as_encoding(rgb, encoding), encoding, STAMP_NS, padding=3)
+    decoded = ros2_cdr.decode_image(payload, max_pixels=width * height)
+    policy = ros2_cdr.policy_frame(decoded, 400, 300)
+    assert policy.shape == (300, 400, 3) and policy.flags.c_contiguous
+    np.testing.assert_array_equal(policy, fit_frame(decoded.rgb(), 400, 300))
 
 
 # -- keys and motion -----------------------------------------------------------------------------
@@ -596,7 +585,7 @@ def test_hires_answers_with_the_full_image(bridge: _Running) -> None:
     image, info = protocol.decode_frame(sample.payload.to_bytes(), attachment)
     assert (info.width, info.height, info.encoding) == (WIDTH, HEIGHT, "jpeg")
     assert (info.frame_id, info.stamp_ns) == (frame_id, STAMP_NS + 100)
-    assert np.abs(image.astype(int) - rgb).mean() < 3  # JPEG at quality 95
+    assert np.abs(image.astype(int) - rgb).mean() < 3  # JPEG at quality 90 (the default)
 
 
 @pytest.mark.integration
