@@ -58,7 +58,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ActivefaceError as error:  # expected trouble: one line (activeface.errors)
         print(f"activeface: error: {error}", file=sys.stderr)
         return USAGE_EXIT_CODE
+    except ModuleNotFoundError as error:
+        if error.name is None or error.name.split(".")[0] in ("activeface", "tests"):
+            raise  # a bug, not a missing extra
+        extra = _EXTRAS.get(args.command, "all")
+        print(
+            f"activeface: error: `activeface {args.command}` needs {error.name}, which is not "
+            f"installed: pip install 'activeface[{extra}]'",
+            file=sys.stderr,
+        )
+        return USAGE_EXIT_CODE
     return result
+
+
+#: The extra that brings what each command imports (pyproject.toml); others: "all".
+_EXTRAS = {
+    "server": "server", "models": "server", "edge": "edge", "demo": "server,sim,edge",
+    "sim": "sim", "humans": "sim", "train": "sim,train", "export": "train",
+    "eval": "sim,train,edge", "camera": "robots", "mavlink": "robots", "ros2": "robots",
+}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+from activeface.cli import main
 from activeface.process import ServerProcess, python_argv
 from activeface.samples import load_photo, variant
 
@@ -73,3 +75,30 @@ def test_service_errors_are_reported_without_a_traceback(server: ServerProcess) 
     assert result.returncode == 2
     assert "403 wrong_api_key" in result.stderr and result.stderr.count("\n") == 1
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "missing", "extra"),
+    [
+        (["sim", "--drone", "d1"], "pybullet", "sim"),
+        (["camera", "--source", "0"], "cv2", "robots"),
+    ],
+)
+def test_a_command_whose_extra_is_missing_names_it_in_one_line(
+    argv: list[str],
+    missing: str,
+    extra: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """As on an install without that extra: importing the module fails."""
+    for name in list(sys.modules):
+        if name == missing or name.startswith(f"{missing}."):
+            monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, missing, None)  # `import missing` raises
+    for name in list(sys.modules):
+        if name.startswith(("activeface.sim", "activeface.robots")):
+            monkeypatch.delitem(sys.modules, name)
+    assert main(argv) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"needs {missing}" in line and f"activeface[{extra}]" in line

@@ -6,8 +6,10 @@ approaches and circles them, written by OpenCV's VideoWriter; four processes run
 ``activeface edge`` with the shipped setup-2 policy commands each frame, ``activeface mavlink``
 turns each command into a setpoint, and the MAVSDK vehicle of tests/mavlink_vehicle.py decodes
 them. The test reads the frames and commands on Zenoh and checks that every command answers a
-published frame, in order, and that the vehicle saw one new setpoint per move, in the order of
-the commands, of the kind each command asked for.
+published frame, in order, and that the vehicle saw one new setpoint per move the adapter
+applied, in the order of the commands, of the kind each command asked for. (On a loaded machine
+two frames may reach the edge back to back; the adapter applies one move per setpoint period
+and refuses the other as ``rate``, which the test accepts and counts, and nothing else.)
 
 The recognition service is left unreachable: a *stay* is then a hover, which the adapter holds.
 """
@@ -21,6 +23,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mavlink_vehicle import MavsdkVehicle, Setpoint
@@ -96,6 +99,11 @@ def _kind(before: Setpoint, after: Setpoint) -> Action:
     return Action.FORWARD if along_m > 0 else Action.BACKWARD
 
 
+def _is_subsequence(part: list[Action], whole: list[Action]) -> bool:
+    remaining = iter(whole)
+    return all(any(a == b for b in remaining) for a in part)
+
+
 def _distinct(setpoints: list[Setpoint]) -> list[Setpoint]:
     targets: list[Setpoint] = []
     for setpoint in setpoints:
@@ -105,9 +113,10 @@ def _distinct(setpoints: list[Setpoint]) -> list[Setpoint]:
 
 
 @pytest.fixture()
-def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle]]:
+def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle, dict[str, Any]]]:
     """The vehicle, the adapter, the camera and the edge started; yields once the edge has
-    flown its mission (exit 0) and the adapter has taken every command."""
+    flown its mission (exit 0) and the adapter has taken every command and stopped (with its
+    summary)."""
     observer = _Observer()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     udp_port = free_port()
@@ -150,13 +159,17 @@ def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle]]:
             assert edge.wait(DEADLINE_S) == 0, edge.log_path.read_text()
         moves = sum(c.action != Action.STAY for c in observer.commands)
         observer.wait_moves(moves)
-        yield observer, vehicle
+        adapter.stop(grace_s=10)
+        log_text = adapter.log_path.read_text()
+        assert adapter.returncode == 0, log_text
+        (summary_line,) = [line for line in log_text.splitlines() if line.startswith('{"mavlink"')]
+        yield observer, vehicle, json.loads(summary_line)["mavlink"]
 
 
 def test_a_video_is_flown_to_mavlink_setpoints_one_per_move_in_order(
-    flight: tuple[_Observer, MavsdkVehicle], tmp_path: Path
+    flight: tuple[_Observer, MavsdkVehicle, dict[str, Any]], tmp_path: Path
 ) -> None:
-    observer, vehicle = flight
+    observer, vehicle, adapter_summary = flight
     mission = json.loads((tmp_path / "missions.jsonl").read_text().splitlines()[-1])
     assert mission["steps"] == STEPS
     commands = observer.commands
@@ -168,10 +181,18 @@ def test_a_video_is_flown_to_mavlink_setpoints_one_per_move_in_order(
 
     state = observer.vehicle
     assert state is not None
-    assert (state.in_control, state.moves_refused, state.commands_malformed) == (True, 0, 0)
+    assert (state.in_control, state.commands_malformed) == (True, 0)
     moves = [Action(c.action) for c in commands if c.action != Action.STAY]
-    assert state.moves_applied == len(moves)
-    # The vehicle decoded the start target, then one new target per move, in command order.
+    refused = adapter_summary["refused"]
+    assert set(refused) <= {"rate"}, refused
+    assert (
+        state.moves_applied
+        == adapter_summary["moves_applied"]
+        == len(moves) - sum(refused.values())
+    )
+    # The vehicle decoded the start target, then one new target per applied move, in command
+    # order (every move, unless the rate limit refused one).
     targets = _distinct(vehicle.setpoints())
-    assert len(targets) == len(moves) + 1, targets
-    assert [_kind(a, b) for a, b in itertools.pairwise(targets)] == moves
+    assert len(targets) == state.moves_applied + 1, targets
+    decoded = [_kind(a, b) for a, b in itertools.pairwise(targets)]
+    assert decoded == moves if not refused else _is_subsequence(decoded, moves)
