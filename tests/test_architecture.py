@@ -8,7 +8,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "docs" / "architecture" / "architecture.dot"
-COMPONENTS = ("activeface", "client", "server", "sim", "training")
+COMPONENTS = ("activeface", "client", "robots", "server", "sim", "training")
 
 
 def test_every_module_the_picture_names_exists() -> None:
