@@ -2,9 +2,14 @@
 ``activeface ros2``), written once for both (docs/robots.md, "Frames").
 
 - **camera/rgb**: :func:`fit_frame` fits a frame of any size and aspect to the policy camera's:
-  the centred crop of :func:`crop_box`, then the area resize the policies were trained with
-  (:func:`activeface.frames.resize_frame`). The channel order is kept: each driver converts to
-  RGB after it, on the small frame (OpenCV gives BGR, ROS images come in several layouts).
+  the centred crop of :func:`crop_box`, then OpenCV's area resize (``INTER_AREA``: each output
+  pixel the mean of the source area it covers, as a lower-resolution sensor would see it). The
+  simulator renders its policy frames at that size, so nothing here has to match a training
+  resize byte for byte (the edge's resize to the policy's input, which must, is
+  :func:`activeface.frames.resize_frame`); OpenCV's is the fast one: ~1.8 ms for 960x720 ->
+  400x300 here, against ~3 ms for the exact integer one. The channel order is kept: each driver
+  converts to RGB after it, on the small frame (OpenCV gives BGR, ROS images come in several
+  layouts).
 - **camera/hires**: :func:`encode_hires` makes a reply (the full frame as a JPEG or raw rgb8,
   with its frame info); :class:`HiresQueryable` answers the queries from its own thread.
 """
@@ -25,7 +30,6 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface import protocol
-from activeface.frames import resize_frame
 from activeface.protocol import FrameInfo
 from activeface.robots.settings import HiresEncoding
 from activeface.samples import to_jpeg
@@ -37,12 +41,6 @@ log = logging.getLogger(__name__)
 
 #: The largest frame side camera/rgb and camera/hires may declare (protocol.FrameInfo's bound).
 MAX_SIDE_PX = 16384
-#: The area resize works on blocks of source pixels that map onto whole output pixels; its cost
-#: grows with the output pixels per block (1066x800 -> 400x300: 200 across, 103 ms here;
-#: 1040x780: 5, 5 ms). A crop whose blocks are larger than this is narrowed, by up to
-#: CROP_SLACK of its side, to one whose blocks are not (or are the smallest within it).
-MAX_BLOCK_PX = 10
-CROP_SLACK = 0.03
 #: Queries waiting for the hires thread; a newer one pushes the oldest out (the asker times out).
 HIRES_QUEUE = 4
 #: The longest a hires reply in progress may hold up a driver's stop (an encoding takes ms).
@@ -54,40 +52,38 @@ NO_FRAME_YET = json.dumps({"error": "no frame published yet"}).encode()
 # -- camera/rgb: the fit to the policy camera ---------------------------------------------------
 
 
-def _block_px(size_in: int, size_out: int) -> int:
-    """Output pixels per block of the area resize along one axis (see :data:`MAX_BLOCK_PX`)."""
-    return size_out // math.gcd(size_in, size_out)
-
-
 @lru_cache(maxsize=16)
 def crop_box(
     width_px: int, height_px: int, out_width_px: int, out_height_px: int
 ) -> tuple[int, int, int, int]:
-    """(x, y, width, height) in pixels: the centred crop of a ``width_px`` x ``height_px``
-    frame with the output's aspect (within half a pixel), so the resize to the output distorts
-    nothing. It is the largest such crop unless its resize blocks are over
-    :data:`MAX_BLOCK_PX`: then the largest up to :data:`CROP_SLACK` smaller whose blocks are
-    not, else the one with the smallest blocks there (1280x720 -> 400x300: 960x720 at x=160;
-    1280x800: 1040x780 rather than 1066x800)."""
+    """(x, y, width, height) in pixels: the largest centred crop of a ``width_px`` x
+    ``height_px`` frame with the output's aspect (within half a pixel), so the resize to the
+    output distorts nothing (1280x720 -> 400x300: 960x720 at x=160)."""
     if min(width_px, height_px, out_width_px, out_height_px) < 1:
         raise ValueError(f"cannot fit {width_px}x{height_px} to {out_width_px}x{out_height_px}")
-    widest = min(width_px, math.floor(height_px * out_width_px / out_height_px))
-    narrowest = max(1, math.ceil(widest * (1 - CROP_SLACK)))
-    crops = []  # (block px, width, height), the widest first
-    for crop_width in range(widest, narrowest - 1, -1):
-        crop_height = min(height_px, max(1, round(crop_width * out_height_px / out_width_px)))
-        block_px = max(_block_px(crop_width, out_width_px), _block_px(crop_height, out_height_px))
-        crops.append((block_px, crop_width, crop_height))
-    fine = [crop for crop in crops if crop[0] <= MAX_BLOCK_PX]
-    _, crop_width, crop_height = fine[0] if fine else min(crops, key=lambda crop: crop[0])
+    crop_width = min(width_px, math.floor(height_px * out_width_px / out_height_px))
+    crop_height = min(height_px, max(1, round(crop_width * out_height_px / out_width_px)))
+    crop_width = max(1, crop_width)
     return (width_px - crop_width) // 2, (height_px - crop_height) // 2, crop_width, crop_height
 
 
 def fit_frame(image: NDArray[np.uint8], out_width_px: int, out_height_px: int) -> NDArray[np.uint8]:
     """``image`` (H, W, C) uint8 centre-cropped (:func:`crop_box`) and area-resized to
-    (out_height_px, out_width_px, C); channel order kept."""
+    (out_height_px, out_width_px, C) (enlarged, bilinear, when smaller); channel order kept."""
+    import cv2
+
     x, y, width, height = crop_box(image.shape[1], image.shape[0], out_width_px, out_height_px)
-    return resize_frame(image[y : y + height, x : x + width], out_width_px, out_height_px, "area")
+    crop = image[y : y + height, x : x + width]
+    if (width, height) == (out_width_px, out_height_px):
+        return np.ascontiguousarray(crop)
+    shrink = width >= out_width_px and height >= out_height_px
+    fitted = cv2.resize(
+        crop,
+        (out_width_px, out_height_px),
+        interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR,
+    )
+    # OpenCV drops a single channel's axis.
+    return np.asarray(fitted.reshape(out_height_px, out_width_px, image.shape[2]), dtype=np.uint8)
 
 
 # -- camera/hires -------------------------------------------------------------------------------

@@ -418,10 +418,13 @@ def test_a_bad_source_is_one_line_and_exit_2_at_once(case: str, tmp_path: Path) 
 
 
 def test_fit_frame_is_the_crop_area_resized() -> None:
+    """The centre crop, each output pixel the mean of the area it covers: within a level of
+    the exact integer area resize of activeface.frames (another implementation)."""
     frame = _frame_bgr(42)
     fitted = fit_frame(frame, 400, 300)
-    assert fitted.shape == (300, 400, 3)
-    assert np.array_equal(fitted, resize_frame(frame[:, 160:1120], 400, 300, "area"))
+    assert fitted.shape == (300, 400, 3) and fitted.dtype == np.uint8
+    exact = resize_frame(frame[:, 160:1120], 400, 300, "area")
+    assert int(np.abs(fitted.astype(np.int16) - exact).max()) <= 1
     assert _near(fitted[200:, :, ::-1], COLOUR_RGB) and _index(fitted, 0, 400) == 42
 
 

@@ -35,7 +35,7 @@ RUN_ID = 1_765_600_000_000_000_000
         ((640, 480), (400, 300), (0, 0, 640, 480)),  # 4:3 already
         ((1920, 1080), (400, 300), (240, 0, 1440, 1080)),
         ((1080, 1920), (400, 300), (0, 555, 1080, 810)),  # portrait: top and bottom go
-        ((1280, 800), (400, 300), (120, 10, 1040, 780)),  # 3% tighter than 1066x800: cheap
+        ((1280, 800), (400, 300), (107, 0, 1066, 800)),
         ((320, 240), (400, 300), (0, 0, 320, 240)),  # smaller: enlarged
     ],
 )
@@ -55,8 +55,7 @@ def test_the_crop_keeps_the_aspect_centred_inside_and_nearly_all(
     assert x >= 0 and y >= 0 and x + crop_width <= width and y + crop_height <= height
     assert abs(x - (width - crop_width - x)) <= 1 and abs(y - (height - crop_height - y)) <= 1
     assert abs(crop_height * out[0] / out[1] - crop_width) <= out[0] / out[1] / 2 + 1e-9
-    widest = min(width, height * out[0] / out[1])
-    assert crop_width >= 0.97 * widest - 1
+    assert crop_width == min(width, height * out[0] // out[1])
 
 
 # -- camera/hires ---------------------------------------------------------------------------------

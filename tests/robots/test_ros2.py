@@ -301,7 +301,7 @@ def test_ros_images_are_fitted_as_the_camera_fits_its_frames(
     encoding: str, size: tuple[int, int]
 ) -> None:
     """Whatever the layout, the policy frame is the camera's fit (activeface.robots.frames: the
-    same crop, narrowed at 1280x800 to 1040x780, and resize) of the image's RGB."""
+    same crop and resize) of the image's RGB."""
     width, height = size
     rgb = np.random.default_rng(width).integers(0, 256, (height, width, 3), dtype=np.uint8)
     payload = _image_cdr(_as_encoding(rgb, encoding), encoding, STAMP_NS, padding=3)
