@@ -4,24 +4,20 @@ Edge processes post what they did (commands with policy and frame -> command lat
 recognitions with their round trip, the latest camera frame) to ``POST /v1/telemetry``; the
 service adds its own pipeline stage timings. The page reads ``GET /v1/telemetry/stream`` (Server-
 Sent Events of :class:`TelemetrySnapshot` deltas). Everything is kept in memory, bounded, and lost
-on restart: the dashboard shows the last minutes, Prometheus keeps the history.
+on restart: the dashboard shows the last minutes, Prometheus keeps the history. The routes are
+in :mod:`activeface.server.routes.dashboard`.
 """
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import binascii
 import io
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
 from importlib import resources
-from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Request, Response
-from fastapi.responses import HTMLResponse, StreamingResponse
 from PIL import Image, UnidentifiedImageError
 
 from activeface.server import schemas
@@ -31,7 +27,9 @@ MAX_POINTS = 20_000
 """Points kept over all series (about 30 minutes of one edge at 10 frames/s)."""
 
 STREAM_PERIOD_S = 0.5
+"""Seconds between two looks of the event stream for new points."""
 KEEPALIVE_S = 15.0
+"""Seconds of silence after which the event stream sends a comment (proxies drop idle ones)."""
 
 
 class NoFrame(ApiError):
@@ -109,7 +107,7 @@ class TelemetryHub:
             return self._frame_jpeg
 
 
-def _decode_frame(frame_jpeg_b64: str) -> bytes:
+def decode_frame(frame_jpeg_b64: str) -> bytes:
     """The JPEG bytes of a posted frame, checked to be a decodable JPEG (422 otherwise)."""
     try:
         data = base64.b64decode(frame_jpeg_b64, validate=True)
@@ -122,78 +120,6 @@ def _decode_frame(frame_jpeg_b64: str) -> bytes:
     return data
 
 
-def _asset(name: str) -> str:
+def asset(name: str) -> str:
+    """A bundled file of the page (``static/NAME``), as text."""
     return (resources.files("activeface.server") / "static" / name).read_text("utf-8")
-
-
-def dashboard_router(hub: TelemetryHub, require_key: Callable[[Request], None]) -> APIRouter:
-    """The dashboard page, its script and the telemetry endpoints, all served by the service."""
-    router = APIRouter()
-    no_cache = {"Cache-Control": "no-store"}
-
-    @router.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
-    async def page() -> HTMLResponse:
-        return HTMLResponse(_asset("dashboard.html"), headers=no_cache)
-
-    @router.get("/dashboard/dashboard.js", include_in_schema=False)
-    async def script() -> Response:
-        return Response(_asset("dashboard.js"), media_type="text/javascript", headers=no_cache)
-
-    @router.post(
-        "/v1/telemetry",
-        status_code=204,
-        dependencies=[Depends(require_key)],
-        tags=["dashboard"],
-        summary="An edge process reports its latest commands, recognitions and camera frame.",
-    )
-    async def post_telemetry(batch: schemas.TelemetryBatch) -> Response:
-        frame = _decode_frame(batch.frame_jpeg_b64) if batch.frame_jpeg_b64 else None
-        hub.add_batch(batch, frame)
-        return Response(status_code=204)
-
-    @router.get("/v1/telemetry", response_model=schemas.TelemetrySnapshot, tags=["dashboard"])
-    async def get_telemetry(
-        after: Annotated[int, Query(ge=0, description="Only points newer than this seq.")] = 0,
-    ) -> schemas.TelemetrySnapshot:
-        return hub.snapshot(after)
-
-    @router.get(
-        "/v1/telemetry/frame.jpg",
-        response_class=Response,
-        responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": schemas.ErrorResponse}},
-        tags=["dashboard"],
-    )
-    async def latest_frame() -> Response:
-        frame = hub.frame()
-        if frame is None:
-            raise NoFrame("no edge has posted a camera frame yet")
-        return Response(frame, media_type="image/jpeg", headers=no_cache)
-
-    @router.get(
-        "/v1/telemetry/stream",
-        response_class=StreamingResponse,
-        responses={200: {"content": {"text/event-stream": {}}}},
-        tags=["dashboard"],
-        summary="Server-Sent Events: a TelemetrySnapshot of what is new, every half second.",
-    )
-    async def stream(
-        request: Request,
-        after: Annotated[int, Query(ge=0, description="Start after this seq.")] = 0,
-    ) -> StreamingResponse:
-        async def events() -> AsyncIterator[str]:
-            seen, first = after, True
-            quiet_since = time.monotonic()
-            while not await request.is_disconnected():
-                if first or hub.seq > seen:
-                    snapshot = hub.snapshot(seen)
-                    seen, first = snapshot.seq, False
-                    yield f"data: {snapshot.model_dump_json()}\n\n"
-                    quiet_since = time.monotonic()
-                elif time.monotonic() - quiet_since > KEEPALIVE_S:
-                    yield ": keep-alive\n\n"  # proxies drop silent connections
-                    quiet_since = time.monotonic()
-                await asyncio.sleep(STREAM_PERIOD_S)
-
-        return StreamingResponse(events(), media_type="text/event-stream", headers=no_cache)
-
-    return router

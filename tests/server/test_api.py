@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import unicodedata
+from typing import Any
 
 import httpx
 import pytest
@@ -366,6 +368,18 @@ def test_metrics_report_routes_stages_and_gallery(http: httpx.Client, hopper_id:
     check_exposition(text, "server")
 
 
+OPS_ROUTES = ("/healthz", "/readyz", "/metrics")
+"""For probes and scrapers: served, but left out of the OpenAPI document."""
+
+
+def _operations(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    return [
+        (method.upper(), path, operation)
+        for path, operations in spec["paths"].items()
+        for method, operation in operations.items()
+    ]
+
+
 def test_openapi_documents_every_route(http: httpx.Client) -> None:
     spec = http.get("/openapi.json").json()
     assert {
@@ -374,10 +388,45 @@ def test_openapi_documents_every_route(http: httpx.Client) -> None:
         "/v1/identities",
         "/v1/identities/{identity_id}",
         "/v1/identities/{identity_id}/images",
-        "/healthz",
-        "/readyz",
-        "/metrics",
+        "/v1/telemetry",
+        "/v1/telemetry/frame.jpg",
+        "/v1/telemetry/stream",
     } <= set(spec["paths"])
     identify_body = spec["paths"]["/v1/identify"]["post"]["requestBody"]["content"]
     assert {"image/jpeg", "image/png", "image/webp", "multipart/form-data"} <= set(identify_body)
     json.dumps(spec)
+
+
+def test_every_operation_has_a_unique_operation_id_and_a_500(http: httpx.Client) -> None:
+    spec = http.get("/openapi.json").json()
+    operations = _operations(spec)
+    assert len(operations) >= 11
+    ids = [operation.get("operationId") for _, _, operation in operations]
+    assert all(isinstance(i, str) and re.fullmatch(r"[a-z][A-Za-z]+", i) for i in ids), ids
+    assert len(set(ids)) == len(ids), ids
+    assert {
+        "identifyFaces",
+        "detectFaces",
+        "enrollIdentity",
+        "listIdentities",
+        "getIdentity",
+        "addIdentityImages",
+        "deleteIdentity",
+    } <= set(ids)
+    error_ref = {"$ref": "#/components/schemas/ErrorResponse"}
+    for method, path, operation in operations:
+        internal = operation["responses"].get("500")
+        assert internal is not None, (method, path)
+        assert internal["content"]["application/json"]["schema"] == error_ref, (method, path)
+
+
+def test_ops_routes_answer_but_are_not_in_the_openapi_document(http: httpx.Client) -> None:
+    spec = http.get("/openapi.json").json()
+    assert not set(OPS_ROUTES) & set(spec["paths"])
+    assert "ops" not in {tag for _, _, op in _operations(spec) for tag in op.get("tags", [])}
+    assert http.get("/healthz").json() == {"status": "ok"}
+    assert http.get("/readyz").json()["status"] == "ready"
+    metrics = http.get("/metrics")
+    assert metrics.status_code == 200
+    assert metrics.headers["content-type"].startswith("text/plain")
+    assert "activeface_build_info" in metrics.text

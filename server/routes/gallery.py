@@ -1,0 +1,100 @@
+"""The gallery (tag ``gallery``): enrolled identities; writes need the gallery key."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
+
+from activeface.server import schemas
+from activeface.server.gallery import validate_name
+from activeface.server.routes.deps import KEY_REQUIRED, GalleryDep, Runtime, Service
+from activeface.server.routes.openapi import DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
+from activeface.server.service import UploadedImage, to_identity
+
+router = APIRouter(tags=["gallery"], responses=INTERNAL_ERROR)
+
+Images = Annotated[list[UploadFile], File(description="Images, exactly one face each.")]
+
+
+async def _read_uploads(images: list[UploadFile]) -> list[UploadedImage]:
+    return [
+        UploadedImage(data=await upload.read(), label=upload.filename or f"#{index}")
+        for index, upload in enumerate(images)
+    ]
+
+
+@router.post(
+    "/v1/identities",
+    operation_id="enrollIdentity",
+    response_model=schemas.Identity,
+    status_code=201,
+    responses={**ERRORS, **DUPLICATE_NAME},
+    dependencies=KEY_REQUIRED,
+)
+async def enroll(
+    name: Annotated[
+        str,
+        Form(
+            description="Display name of the identity, stored in NFC; unique ignoring case "
+            "(case-folded NFC); letters of Latin, Cyrillic or Greek not mixed with another "
+            "script's (docs/api.md, Names)."
+        ),
+    ],
+    images: Images,
+    service: Service,
+    runtime: Runtime,
+) -> schemas.Identity:
+    uploads = await _read_uploads(images)
+    validate_name(name)  # 422 before any waiting or model work
+    pixels = await run_in_threadpool(service.enrollment_pixels, uploads)
+    return await runtime.admitted(pixels, service.enroll, name, uploads)
+
+
+# Plain def: FastAPI runs these in its thread pool, so that waiting for the gallery lock
+# (held while an enrolment commits and fsyncs) never blocks the event loop.
+@router.get("/v1/identities", operation_id="listIdentities", response_model=list[schemas.Identity])
+def list_identities(gallery: GalleryDep) -> list[schemas.Identity]:
+    return [to_identity(record) for record in gallery.list()]
+
+
+@router.get(
+    "/v1/identities/{identity_id}",
+    operation_id="getIdentity",
+    response_model=schemas.Identity,
+    responses=ERRORS,
+)
+def get_identity(identity_id: str, gallery: GalleryDep) -> schemas.Identity:
+    return to_identity(gallery.get(identity_id))
+
+
+@router.post(
+    "/v1/identities/{identity_id}/images",
+    operation_id="addIdentityImages",
+    response_model=schemas.Identity,
+    responses=ERRORS,
+    dependencies=KEY_REQUIRED,
+)
+async def add_images(
+    identity_id: str, images: Images, service: Service, runtime: Runtime
+) -> schemas.Identity:
+    uploads = await _read_uploads(images)
+    await run_in_threadpool(runtime.gallery.get, identity_id)  # 404 before any waiting
+    pixels = await run_in_threadpool(service.enrollment_pixels, uploads)
+    return await runtime.admitted(pixels, service.add_images, identity_id, uploads)
+
+
+@router.delete(
+    "/v1/identities/{identity_id}",
+    operation_id="deleteIdentity",
+    status_code=204,
+    responses=ERRORS,
+    dependencies=KEY_REQUIRED,
+)
+async def delete_identity(identity_id: str, runtime: Runtime) -> Response:
+    # Deleting needs no model: it works while they load (the gauges are set once they are).
+    await run_in_threadpool(runtime.gallery.delete, identity_id)
+    if runtime.service is not None:
+        runtime.service.refresh_gallery_metrics()
+    return Response(status_code=204)

@@ -1,0 +1,54 @@
+"""What the OpenAPI document says about responses and bodies shared by several routes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from activeface.server import schemas
+from activeface.server.imaging import SUPPORTED_TYPES
+
+
+def _error(description: str) -> dict[str, Any]:
+    return {"model": schemas.ErrorResponse, "description": description}
+
+
+INTERNAL_ERROR: dict[int | str, dict[str, Any]] = {
+    500: _error("A server bug (logged server-side; no traceback in the body)")
+}
+"""Declared on every route (each router's ``responses``): any route may meet a bug."""
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    status: _error(description)
+    for status, description in {
+        401: "Missing API key",
+        403: "Wrong API key",
+        404: "Not found",
+        413: "Body or image too large",
+        415: "Unsupported image type",
+        422: "Undecodable image or invalid request",
+        503: "Models still loading",
+    }.items()
+}
+"""The client errors of the recognition and gallery routes, each a JSON error body."""
+
+DUPLICATE_NAME: dict[int | str, dict[str, Any]] = {409: _error("Duplicate identity name")}
+
+IMAGE_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": "The image as the raw body, or as multipart field `image`.",
+        "content": {
+            **{
+                mime: {"schema": {"type": "string", "format": "binary"}} for mime in SUPPORTED_TYPES
+            },
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"image": {"type": "string", "format": "binary"}},
+                    "required": ["image"],
+                }
+            },
+        },
+    }
+}
+"""The request body of identify and detect, which read it themselves (raw or multipart)."""

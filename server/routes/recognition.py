@@ -1,0 +1,60 @@
+"""Recognition (tag ``recognition``): identify and detect the faces of one image.
+
+Both read the image themselves (raw body or multipart field ``image``), so that the declared
+type is checked before the body is read; :data:`.openapi.IMAGE_BODY` documents it.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile as StarletteUploadFile
+
+from activeface.server import schemas
+from activeface.server.errors import UndecodableImage
+from activeface.server.imaging import check_declared_type
+from activeface.server.routes.deps import Runtime, Service, Telemetry
+from activeface.server.routes.openapi import ERRORS, IMAGE_BODY, INTERNAL_ERROR
+
+router = APIRouter(tags=["recognition"], responses={**ERRORS, **INTERNAL_ERROR})
+
+
+async def read_image_body(request: Request) -> bytes:
+    """The image of an identify/detect request: raw body, or multipart field ``image``."""
+    content_type = request.headers.get("content-type", "")
+    if content_type.lower().startswith("multipart/form-data"):
+        form = await request.form()
+        upload = form.get("image")
+        if not isinstance(upload, StarletteUploadFile):
+            raise UndecodableImage("the multipart body has no file field 'image'")
+        return await upload.read()
+    check_declared_type(content_type)
+    return await request.body()
+
+
+@router.post(
+    "/v1/identify",
+    operation_id="identifyFaces",
+    response_model=schemas.IdentifyResponse,
+    openapi_extra=IMAGE_BODY,
+)
+async def identify(
+    request: Request, service: Service, runtime: Runtime, telemetry: Telemetry
+) -> schemas.IdentifyResponse:
+    data = await read_image_body(request)
+    pixels = await run_in_threadpool(service.detection_pixels, data)
+    result = await runtime.admitted(pixels, service.identify, data)
+    telemetry.add_server_stages(result.timing_ms.model_dump())
+    return result
+
+
+@router.post(
+    "/v1/detect",
+    operation_id="detectFaces",
+    response_model=schemas.DetectResponse,
+    openapi_extra=IMAGE_BODY,
+)
+async def detect(request: Request, service: Service, runtime: Runtime) -> schemas.DetectResponse:
+    data = await read_image_body(request)
+    pixels = await run_in_threadpool(service.detection_pixels, data)
+    return await runtime.admitted(pixels, service.detect, data)
