@@ -82,10 +82,10 @@ EDGE_TESTS := tests/test_protocol.py tests/test_frames.py tests/test_decision.py
 EDGE_TESTS_LEFT_OUT := tests/client/test_demo.py tests/client/test_stack.py \
 	tests/client/test_zenoh_faults.py
 
-# The venvs are made and installed one at a time; the tests of both run at once (one core each
-# here), each one's output printed when it ends.
+# One Python after the other: run side by side on two cores, the latency bounds of the edge's
+# process tests (frames commanded within tens of ms) flaked.
 test-pythons: $(OTHER_VENVS:%=%/.deps-edge)
-	$(MAKE) --no-print-directory -j2 --output-sync=target $(OTHER_PYTHONS:%=test-py%)
+	$(MAKE) --no-print-directory $(OTHER_PYTHONS:%=test-py%)
 
 .PHONY: $(OTHER_PYTHONS:%=test-py%)
 $(OTHER_PYTHONS:%=test-py%): test-py%: $(VENV)/py%/.deps-edge

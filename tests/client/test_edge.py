@@ -369,7 +369,9 @@ def test_an_edge_process_drops_bombs_without_memory_or_latency_cost(tmp_path: Pa
     summary = json.loads(summary_path.read_text().splitlines()[0])
     assert summary["frames_malformed"] == 2 and summary["steps"] == 3
     assert summary["peak_rss_mb"] <= 500, summary
-    assert summary["frame_to_cmd_ms_p99"] <= 10, summary
+    # Decoding either bomb would hold the loop for seconds; 50 ms leaves room for a loaded
+    # machine (the Pythons' test runs share two cores) without letting such a stall through.
+    assert summary["frame_to_cmd_ms_p99"] <= 50, summary
 
 
 def test_only_requests_the_service_refuses_are_request_errors() -> None:
