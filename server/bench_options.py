@@ -1,6 +1,6 @@
-"""Options of the service's benchmarks (``activeface bench server|load|memory|recognizer``) and of
-``activeface models convert``. Nothing heavy is imported here: the command line is built from
-these models. The recognizer settings a benchmark hands on to the server it starts are
+"""Options of the service's benchmarks (``activeface bench server|load|memory|recognizer|gallery``)
+and of ``activeface models convert``. Nothing heavy is imported here: the command line is built
+from these models. The recognizer settings a benchmark hands on to the server it starts are
 :class:`~activeface.server.settings.ServerSettings` fields (``RECOGNIZER_FIELDS``)."""
 
 from __future__ import annotations
@@ -75,6 +75,24 @@ class RecognizerBenchOptions(JsonOutput):
         default=0, ge=0, description="Also time ONNX MMOD with this minimum face size (0: no)."
     )
     onnx_threads: int = Field(default=0, ge=0, description="ONNX Runtime threads (0: all).")
+
+
+class GalleryBenchOptions(JsonOutput):
+    """``activeface bench gallery``: the SQLite store and the exact and HNSW indexes at
+    ``identities`` synthetic identities (see docs/gallery.md)."""
+
+    identities: int = Field(
+        default=100_000, ge=10, le=1_000_000, description="Synthetic identities enrolled."
+    )
+    queries: int = Field(default=200, ge=1, le=10_000, description="Single-query matches timed.")
+    writes: int = Field(
+        default=50, ge=1, le=1000, description="Enrolments, deletes and pages timed."
+    )
+    seed: int = Field(default=0, ge=0, description="Seed of the synthetic identities.")
+    cache_dir: Path | None = Field(
+        default=None, description="Cache dir of the real embeddings (default: the user cache)."
+    )
+    progress: bool = Field(default=True, description="Show progress bars (on a terminal).")
 
 
 class ModelsConvertOptions(BaseModel):

@@ -38,6 +38,8 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
          "server RSS under 12 MP JPEG uploads, one at a time then all at once"),
         ("recognizer", bo.RecognizerBenchOptions, run_bench_recognizer, False,
          "ONNX vs dlib-bin: embedding and MMOD detection speed and parity"),
+        ("gallery", bo.GalleryBenchOptions, run_bench_gallery, False,
+         "gallery store and indexes (exact, HNSW) at up to a million identities"),
     ):  # fmt: skip
         parser = add_command(bench_subparsers, name, help_text, run, model)
         if recognizer:
@@ -177,6 +179,20 @@ def run_bench_recognizer(args: argparse.Namespace) -> int:
         runs=options.runs, min_face_px=options.min_face_px, onnx_threads=options.onnx_threads
     )
     print_report(report, as_json=options.json_output)
+    return 0
+
+
+def run_bench_gallery(args: argparse.Namespace) -> int:
+    import sys
+
+    from activeface.config import options_from_args
+    from activeface.reporting import print_report
+    from activeface.server.bench_gallery import run_gallery_benchmark
+    from activeface.server.bench_options import GalleryBenchOptions
+
+    options = options_from_args(GalleryBenchOptions, args)
+    options = options.model_copy(update={"progress": options.progress and sys.stderr.isatty()})
+    print_report(run_gallery_benchmark(options), as_json=options.json_output)
     return 0
 
 

@@ -30,6 +30,7 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "bench load": (["bench", "load", "--clients", "many"], "invalid int"),
         "bench memory": (["bench", "memory", "--settle-s", "soon"], "invalid float"),
         "bench recognizer": (["bench", "recognizer", "--runs", "1.5"], "invalid int"),
+        "bench gallery": (["bench", "gallery", "--identities", "many"], "invalid int"),
         "bench sim": (["bench", "sim", "--steps", "many"], "invalid int"),
         "bench cache": (["bench", "cache", "--humans-seed", "2", "--humans", "1"], "humans"),
         "bench pipeline": (["bench", "pipeline", "--distances-m", "near"], "invalid float"),

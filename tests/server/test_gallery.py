@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import threading
 import unicodedata
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from activeface.server.errors import DuplicateName, IdentityNotFound, InvalidName
-from activeface.server.gallery import Gallery, validate_name
+from activeface.server.gallery import Gallery, IndexChoice, validate_name
 
 MODEL = "model-a"
 
@@ -265,3 +266,246 @@ def test_rows_written_without_a_key_get_one_when_the_gallery_opens(tmp_path: Pat
     db.close()
     with pytest.raises(DuplicateName):
         Gallery(path).enroll("DANA", MODEL, _unit(53)[None, :])
+
+
+# -- the index, the totals, lookups by key, paging -------------------------------------------
+
+
+def _clustered(count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` identities' embeddings and a second view of each (the index tests' recipe)."""
+    from activeface.server.gallery_data import synthetic_identities
+    from tests.server.test_index import clustered_real_set
+
+    synthetic = synthetic_identities(clustered_real_set(), count, seed=seed)
+    return synthetic.enrolled, synthetic.queries
+
+
+def _store_count(path: Path, table: str) -> int:
+    db = sqlite3.connect(path)
+    try:
+        return int(db.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
+    finally:
+        db.close()
+
+
+def test_counts_are_the_stores_after_enrol_add_delete_and_foreign_writes(tmp_path: Path) -> None:
+    path = tmp_path / "g.sqlite3"
+    gallery = Gallery(path)
+    first = gallery.enroll("kim", MODEL, np.stack([_unit(60), _unit(61)]))
+    gallery.enroll("lee", MODEL, _unit(62)[None, :])
+    gallery.add_images(first.id, MODEL, _unit(63)[None, :])
+    gallery.delete(first.id)  # cascades to its 3 embeddings
+    # A writer that knows nothing of the totals (an older server, sqlite3 by hand).
+    db = sqlite3.connect(path)
+    db.execute("INSERT INTO identities (id, name, created_at) VALUES ('m', 'Mo', '2026-01-01')")
+    db.execute(
+        "INSERT INTO embeddings (identity_id, model_id, vector, created_at)"
+        " VALUES ('m', ?, ?, '2026-01-01')",
+        (MODEL, _unit(64).tobytes()),
+    )
+    db.commit()
+    db.close()
+    for _ in range(2):  # and again after reopening
+        assert gallery.count() == _store_count(path, "identities") == 2
+        assert gallery.embedding_count() == _store_count(path, "embeddings") == 2
+        gallery.close()
+        gallery = Gallery(path)
+
+
+def _plan(path: Path, sql: str, *args: object) -> str:
+    db = sqlite3.connect(path)
+    try:
+        return " | ".join(row[3] for row in db.execute(f"EXPLAIN QUERY PLAN {sql}", args))
+    finally:
+        db.close()
+
+
+def test_lookups_page_and_count_use_indexes_not_scans(gallery: Gallery, tmp_path: Path) -> None:
+    from activeface.server.gallery import _IDENTITY_COLUMNS
+
+    path = tmp_path / "gallery.sqlite3"
+    get = _plan(path, f"SELECT {_IDENTITY_COLUMNS} FROM identities i WHERE i.id = ?", "x")
+    assert "USING INDEX sqlite_autoindex_identities_1 (id=?)" in get
+    assert "USING COVERING INDEX embeddings_by_identity (identity_id=?)" in get
+    page = _plan(
+        path,
+        f"SELECT {_IDENTITY_COLUMNS} FROM identities i WHERE (i.created_at, i.id) > (?, ?)"
+        " ORDER BY i.created_at, i.id LIMIT ?",
+        "",
+        "",
+        10,
+    )
+    assert "USING INDEX identities_by_created ((created_at,id)>(?,?))" in page
+    assert "TEMP B-TREE" not in page  # no sort: the index is the order
+    owned = _plan(path, "SELECT model_id, id FROM embeddings WHERE identity_id = ?", "x")
+    assert "USING INDEX embeddings_by_identity (identity_id=?)" in owned
+    assert "USING INDEX" in _plan(path, "SELECT value FROM totals WHERE name = ?", "identities")
+    resolve = _plan(
+        path,
+        "SELECT e.id, i.id, i.name FROM embeddings e JOIN identities i"
+        " ON i.id = e.identity_id WHERE e.id IN (?, ?)",
+        1,
+        2,
+    )
+    assert "USING INTEGER PRIMARY KEY (rowid=?)" in resolve
+    assert "SCAN" not in get + page + owned + resolve
+
+
+def test_paging_returns_every_identity_once_while_enrolments_run(gallery: Gallery) -> None:
+    vectors, _ = _clustered(400)
+    before = {gallery.enroll(f"p{i}", MODEL, vectors[i][None, :]).id for i in range(200)}
+    enrolled_during: set[str] = set()
+    writing = threading.Thread(
+        target=lambda: enrolled_during.update(
+            gallery.enroll(f"p{i}", MODEL, vectors[i][None, :]).id for i in range(200, 400)
+        )
+    )
+    seen: list[str] = []
+    cursor: str | None = None
+    writing.start()
+    while True:
+        page, cursor = gallery.list_page(7, cursor)
+        seen += [record.id for record in page]
+        if cursor is None:
+            break
+    writing.join(timeout=60)
+    assert len(seen) == len(set(seen))  # nothing twice
+    assert before <= set(seen) <= before | enrolled_during  # everything there from the start
+    again: list[str] = []
+    cursor = None
+    while True:  # quiet now: the walk sees exactly the store
+        page, cursor = gallery.list_page(1000 if again else 3, cursor)
+        again += [record.id for record in page]
+        if cursor is None:
+            break
+    assert sorted(again) == sorted(before | enrolled_during) and len(again) == gallery.count()
+
+
+def test_list_page_refuses_bad_limits_and_cursors(gallery: Gallery) -> None:
+    from activeface.server.gallery import InvalidCursor
+
+    gallery.enroll("nia", MODEL, _unit(70)[None, :])
+    assert gallery.list_page(1) == (gallery.list(), None)
+    for limit in (0, 1001):
+        with pytest.raises(ValueError):
+            gallery.list_page(limit)
+    for cursor in ("%%%", "bm90IGEgY3Vyc29y"):  # not base64; base64 without the separator
+        with pytest.raises(InvalidCursor) as refused:
+            gallery.list_page(10, cursor)
+        assert refused.value.status_code == 400
+
+
+@pytest.mark.parametrize("index", ["exact", "hnsw", "auto"])
+def test_deleted_identities_are_never_matched_and_a_rebuild_equals_the_updates(
+    tmp_path: Path, index: IndexChoice
+) -> None:
+    """Enrol, add images, delete; the incrementally updated index answers every query as one
+    rebuilt from the store does, and as a gallery reopened on the file does."""
+    path = tmp_path / "g.sqlite3"
+    gallery = Gallery(path, index=index, exact_max_embeddings=150)
+    vectors, queries = _clustered(300, seed=1)
+    records = gallery.enroll_many([(f"q{i}", vectors[i][None, :]) for i in range(200)], MODEL)
+    for i in range(200, 300):
+        records.append(gallery.enroll(f"q{i}", MODEL, vectors[i][None, :]))
+    gallery.add_images(records[0].id, MODEL, queries[0][None, :])
+    deleted = {records[i].id for i in range(1, 300, 3)}
+    for identity_id in deleted:
+        gallery.delete(identity_id)
+    assert gallery.settle(timeout_s=30)  # "auto" built its HNSW index in the background
+    assert gallery.index_kind(MODEL) == ("exact" if index == "exact" else "hnsw")
+
+    def answers(g: Gallery) -> list[tuple[str, str | None]]:
+        found = [g.match(q, MODEL) for q in np.concatenate([vectors, queries])]
+        return [(m.identity_id, m.runner_up_name) for m in found if m is not None]
+
+    incremental = answers(gallery)
+    assert len(incremental) == 600
+    assert not deleted & {identity_id for identity_id, _ in incremental}
+    kept = [r.id for i, r in enumerate(records) if r.id not in deleted]
+    own = [answer[0] for answer, r in zip(incremental, records, strict=False) if r.id in kept]
+    assert np.mean(np.array(own) == np.array(kept)) >= 0.99  # each finds itself
+    gallery.rebuild_index()
+    rebuilt = answers(gallery)
+    gallery.close()
+    reopened = Gallery(path, index=index, exact_max_embeddings=150)
+    assert reopened.index_kind(MODEL) == gallery.index_kind(MODEL)
+    if index == "exact":
+        assert incremental == rebuilt == answers(reopened)
+    else:
+        # HNSW graphs differ with the insertion order (and threads), and the incremental one
+        # still walks its 100 removed nodes (usearch marks them): near ties may go either way
+        # (measured 98.3-99.5% of the top-1 answers the same).
+        for other in (rebuilt, answers(reopened)):
+            same = np.array(incremental) == np.array(other)  # (queries, [top-1, runner-up])
+            assert same[:, 0].mean() >= 0.97 and same.all(axis=1).mean() >= 0.9
+    assert reopened.count() == 200 and reopened.embedding_count() == 201
+
+
+def test_enroll_many_is_all_or_nothing(gallery: Gallery) -> None:
+    gallery.enroll("ola", MODEL, _unit(71)[None, :])
+    batches = [
+        [("pia", _unit(72)[None, :]), ("OLA", _unit(73)[None, :])],  # one exists already
+        [("pia", _unit(72)[None, :]), ("Pia", _unit(73)[None, :])],  # a name twice
+    ]
+    for batch in batches:
+        with pytest.raises(DuplicateName):
+            gallery.enroll_many(batch, MODEL)
+    assert gallery.count() == 1 and gallery.embedding_count() == 1
+    match = gallery.match(_unit(72), MODEL)
+    assert match is not None and match.name == "ola"
+
+
+def test_reads_do_not_wait_for_a_write_in_progress(gallery: Gallery) -> None:
+    """A match, a get, a page and a count answer while another thread holds the writer lock."""
+    record = gallery.enroll("quinn", MODEL, _unit(74)[None, :])
+    answered = threading.Event()
+
+    def read() -> None:
+        match = gallery.match(_unit(74), MODEL)
+        assert match is not None and match.identity_id == record.id
+        assert gallery.get(record.id).name == "quinn" and gallery.count() == 1
+        assert [r.id for r in gallery.list_page(10)[0]] == [record.id]
+        answered.set()
+
+    with gallery._lock:  # what an enrolment holds while it commits and updates the index
+        reader = threading.Thread(target=read)
+        reader.start()
+        assert answered.wait(timeout=10)
+    reader.join()
+
+
+def test_writes_during_the_background_hnsw_build_reach_the_new_index(gallery: Gallery) -> None:
+    """Past ``exact_max_embeddings`` the HNSW index builds in a thread; enrolments and deletes
+    made meanwhile are replayed onto it before it replaces the exact one."""
+    grown = Gallery(gallery._path, index="auto", exact_max_embeddings=1000)
+    vectors, _ = _clustered(3100, seed=2)
+    batch = grown.enroll_many([(f"r{i}", vectors[i][None, :]) for i in range(900)], MODEL)
+    assert grown.index_kind(MODEL) == "exact" and not grown._changes
+    batch += grown.enroll_many([(f"r{i}", vectors[i][None, :]) for i in range(900, 3000)], MODEL)
+    assert MODEL in grown._changes  # the build runs: these writes go to its log
+    late = [grown.enroll(f"r{i}", MODEL, vectors[i][None, :]) for i in range(3000, 3100)]
+    for record in batch[:100] + late[:10]:
+        grown.delete(record.id)
+    assert grown.index_kind(MODEL) == "exact"  # still building, or just done
+    assert grown.settle(timeout_s=60) and grown.index_kind(MODEL) == "hnsw"
+    deleted = {r.id for r in batch[:100] + late[:10]}
+    for i, record in enumerate(late[10:], start=3010):
+        match = grown.match(vectors[i], MODEL)
+        assert match is not None and match.identity_id == record.id
+    found = {m.identity_id for m in (grown.match(q, MODEL) for q in vectors[:100]) if m}
+    assert not found & deleted
+    assert grown.count() == 2990
+    grown.close()
+
+
+def test_the_runner_up_is_found_past_an_identity_with_many_embeddings(gallery: Gallery) -> None:
+    """The nearest 600 embeddings are all one identity's: the match widens its search (and its
+    store lookup, in slices of bound parameters) until it reaches the runner-up."""
+    centre = _unit(80)
+    rng = np.random.default_rng(80)
+    many = (centre + rng.normal(0.0, 0.001, (600, 128))).astype(np.float32)
+    gallery.enroll("sam", MODEL, many)
+    gallery.enroll("tia", MODEL, (centre + 0.05)[None, :])
+    match = gallery.match(centre, MODEL)
+    assert match is not None and match.name == "sam" and match.runner_up_name == "tia"
+    assert match.runner_up_distance == pytest.approx(float(np.linalg.norm(np.full(128, 0.05))))

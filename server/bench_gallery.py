@@ -1,0 +1,217 @@
+"""``activeface bench gallery``: the gallery's store and indexes at up to a million identities.
+
+Identities: :func:`~activeface.server.gallery_data.synthetic_identities` from the real set
+(the recognizer's embeddings of rendered people, cached; see that module for the recipe), one
+embedding each, enrolled into a SQLite gallery in a temporary folder by ``enroll_many`` batches
+of :data:`BATCH`. Then, for each index kind (exact, hnsw), the gallery is opened with that
+index (``build_s``: reading the store and building the index; ``rss_mb``: the process's
+resident memory growth while it did) and measured, in this order:
+
+- match: ``queries`` single-query :meth:`Gallery.match` calls (index search + store lookup of
+  the candidates), p50/p99; ``recall_at_1``: the fraction whose top-1 identity equals the exact
+  index's top-1 (1.0 for the exact row by definition); ``top1_own``: the fraction whose top-1
+  is the identity the query was made from;
+- enrol: ``writes`` single enrolments (one transaction, ``synchronous=FULL``, and the index
+  update), p50; get by id, p50; ``list_page`` of :data:`PAGE_LIMIT`, p50 over ``writes`` pages
+  walked from the first; ``count``, p50; delete of the enrolled ones, p50 (which restores the
+  store for the next row).
+"""
+
+from __future__ import annotations
+
+import gc
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+from rich.progress import Progress, TaskID
+
+from activeface.machine import describe_machine, process_memory_mb
+from activeface.paths import default_cache_dir
+from activeface.reporting import progress_console
+from activeface.server.bench_options import GalleryBenchOptions
+from activeface.server.gallery import Gallery, IndexChoice
+from activeface.server.gallery_data import (
+    RealSetRecipe,
+    real_embeddings,
+    real_set_path,
+    synthetic_identities,
+)
+from activeface.server.heap import tune_allocator
+from activeface.server.index import IndexKind
+from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
+
+BATCH = 10_000
+PAGE_LIMIT = 100
+INDEX_KINDS: tuple[IndexKind, ...] = ("exact", "hnsw")
+
+_T = TypeVar("_T")
+
+
+def _ms(samples: list[float], q: float) -> float:
+    return round(float(np.percentile(samples, q)) * 1000.0, 3)
+
+
+def _timed(call: Callable[..., _T], *args: Any, **kwargs: Any) -> tuple[float, _T]:
+    """Seconds ``call(*args, **kwargs)`` took, and its result."""
+    start = time.perf_counter()
+    result = call(*args, **kwargs)
+    return time.perf_counter() - start, result
+
+
+def _rss_mb() -> float:
+    rss = process_memory_mb("VmRSS")
+    if rss is None:
+        raise RuntimeError("no VmRSS: bench gallery needs Linux's /proc")
+    return rss
+
+
+@contextmanager
+def _progress(enabled: bool) -> Iterator[Progress]:
+    with Progress(transient=True, console=progress_console(), disable=not enabled) as progress:
+        yield progress
+
+
+def _fill_store(
+    path: Path, enrolled: NDArray[np.float32], progress: Progress
+) -> tuple[list[str], float]:
+    """Enrol one identity per row of ``enrolled`` (n, 128); their ids and the seconds it took."""
+    task = progress.add_task("enrolling identities", total=len(enrolled))
+    ids: list[str] = []
+    start = time.perf_counter()
+    gallery = Gallery(path, index="exact")
+    try:
+        for first in range(0, len(enrolled), BATCH):
+            batch = [
+                (f"synthetic {first + i:07d}", enrolled[first + i][None, :])
+                for i in range(min(BATCH, len(enrolled) - first))
+            ]
+            ids += [r.id for r in gallery.enroll_many(batch, DLIB_RESNET_MODEL_ID)]
+            progress.advance(task, len(batch))
+    finally:
+        gallery.close()
+    progress.remove_task(task)
+    return ids, time.perf_counter() - start
+
+
+def _open(path: Path, kind: IndexKind, progress: Progress) -> tuple[Gallery, float, float]:
+    """The gallery with a ``kind`` index; seconds to open and RSS growth (MiB)."""
+    task: TaskID = progress.add_task(f"building the {kind} index", total=None)
+
+    def report(done: int, total: int) -> None:
+        progress.update(task, completed=done, total=total)
+
+    gc.collect()
+    before = _rss_mb()
+    choice: IndexChoice = kind
+    seconds, gallery = _timed(Gallery, path, index=choice, progress=report)
+    progress.remove_task(task)
+    return gallery, seconds, _rss_mb() - before
+
+
+def _measure(
+    gallery: Gallery,
+    ids: list[str],
+    queries: NDArray[np.float32],
+    extra: NDArray[np.float32],
+    progress: Progress,
+) -> tuple[dict[str, float], list[str]]:
+    """Latencies (module docstring) and the top-1 identity id of each query."""
+    task = progress.add_task("matching", total=len(queries))
+    match_s, top1 = [], []
+    for query in queries:
+        seconds, match = _timed(gallery.match, query, DLIB_RESNET_MODEL_ID)
+        match_s.append(seconds)
+        top1.append(match.identity_id if match else "")
+        progress.advance(task)
+    progress.remove_task(task)
+    enrol_s, new_ids = [], []
+    for i, row in enumerate(extra):
+        seconds, record = _timed(
+            gallery.enroll, f"bench extra {i}", DLIB_RESNET_MODEL_ID, row[None, :]
+        )
+        enrol_s.append(seconds)
+        new_ids.append(record.id)
+    rng = np.random.default_rng(len(ids))
+    get_s = [_timed(gallery.get, ids[int(j)])[0] for j in rng.integers(0, len(ids), 50)]
+    page_s: list[float] = []
+    cursor: str | None = None
+    for _ in range(len(extra)):
+        seconds, (_, cursor) = _timed(gallery.list_page, PAGE_LIMIT, cursor)
+        page_s.append(seconds)
+    count_s = [_timed(gallery.count)[0] for _ in range(20)]
+    delete_s = [_timed(gallery.delete, identity_id)[0] for identity_id in new_ids]
+    return {
+        "match_ms_p50": _ms(match_s, 50),
+        "match_ms_p99": _ms(match_s, 99),
+        "enrol_ms_p50": _ms(enrol_s, 50),
+        "get_ms_p50": _ms(get_s, 50),
+        "list_page_ms_p50": _ms(page_s, 50),
+        "count_ms_p50": _ms(count_s, 50),
+        "delete_ms_p50": _ms(delete_s, 50),
+    }, top1
+
+
+def run_gallery_benchmark(options: GalleryBenchOptions) -> dict[str, Any]:
+    tune_allocator()  # as ``activeface server`` does: rss_mb is then what a server would keep
+    cache_dir = options.cache_dir or default_cache_dir()
+    recipe = RealSetRecipe()
+    real = real_embeddings(cache_dir, recipe)
+    rng = np.random.default_rng(options.seed)
+    synthetic = synthetic_identities(real, options.identities + options.writes, options.seed)
+    enrolled = synthetic.enrolled[: options.identities]
+    extra = synthetic.enrolled[options.identities :]
+    asked = rng.choice(options.identities, min(options.queries, options.identities), replace=False)
+    queries = synthetic.queries[asked]
+    rows: list[dict[str, Any]] = []
+    with (
+        tempfile.TemporaryDirectory(prefix="activeface-bench-gallery-") as folder,
+        _progress(options.progress) as progress,
+    ):
+        path = Path(folder) / "gallery.sqlite3"
+        ids, fill_s = _fill_store(path, enrolled, progress)
+        exact_top1: list[str] = []
+        for kind in INDEX_KINDS:
+            gallery, build_s, rss_mb = _open(path, kind, progress)
+            try:
+                latencies, top1 = _measure(gallery, ids, queries, extra, progress)
+            finally:
+                gallery.close()
+            exact_top1 = exact_top1 or top1  # the exact row comes first
+            rows.append(
+                {
+                    "backend": "sqlite",
+                    "index": kind,
+                    **latencies,
+                    "recall_at_1": float(np.mean(np.array(top1) == np.array(exact_top1))),
+                    "top1_own": float(np.mean(np.array(top1) == np.array(ids)[asked])),
+                    "build_s": round(build_s, 2),
+                    "rss_mb": round(rss_mb, 1),
+                }
+            )
+            del gallery
+        store_mb = sum(p.stat().st_size for p in Path(folder).iterdir()) / 2**20
+    return {
+        "identities": options.identities,
+        "queries": len(queries),
+        "writes": options.writes,
+        "results": rows,
+        "store_fill_s": round(fill_s, 1),
+        "store_mb": round(store_mb, 1),
+        "real_set": {
+            "file": real_set_path(cache_dir, recipe, DLIB_RESNET_MODEL_ID).name,
+            "embeddings": len(real.embeddings),
+            "people": int(real.person.max()) + 1,
+            "between_person_spread": round(synthetic.spread, 5),
+        },
+        "median_genuine_distance": round(
+            float(statistics.median(np.linalg.norm(queries - enrolled[asked], axis=1))), 4
+        ),
+        "machine": describe_machine(),
+    }

@@ -1,0 +1,187 @@
+"""The embedding indexes: exact and HNSW agree with brute force on clustered embeddings, removals
+are never returned, and searches run while writes go on."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from activeface.server.gallery_data import RealSet, synthetic_identities
+from activeface.server.index import NO_LABEL, ExactIndex, HnswIndex, IndexKind, create_index
+
+DIM = 128
+
+
+def clustered_real_set(people: int = 8, views: int = 6, seed: int = 0) -> RealSet:
+    """A stand-in for the rendered real set (same shape, same scales as measured on it:
+    between-person spread ~0.029 and within-person deviation ~0.021 per dimension, the
+    variation concentrated in a few dozen directions)."""
+    rng = np.random.default_rng(seed)
+    basis = np.linalg.qr(rng.normal(size=(DIM, 32)))[0]  # (128, 32): a 32-d subspace
+    means = rng.normal(0.0, 0.029 * 2.0, (people, 32)) @ basis.T
+    rows = means[np.repeat(np.arange(people), views)]
+    rows = rows + rng.normal(0.0, 0.021 * 2.0, (people * views, 32)) @ basis.T
+    rows = rows + rng.normal(0.0, 0.003, rows.shape)  # a little in every direction
+    return RealSet(rows.astype(np.float32), np.repeat(np.arange(people), views).astype(np.int64))
+
+
+def brute_force(vectors: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (m, k) of the k nearest vectors to each query and their distances, in float64."""
+    v, q = vectors.astype(np.float64), queries.astype(np.float64)
+    squared = (q * q).sum(1)[:, None] - 2.0 * q @ v.T + (v * v).sum(1)[None, :]
+    rows = np.argsort(squared, axis=1, kind="stable")[:, :k]
+    return rows, np.sqrt(np.maximum(np.take_along_axis(squared, rows, axis=1), 0.0))
+
+
+@pytest.fixture(scope="module")
+def identities() -> tuple[np.ndarray, np.ndarray]:
+    synthetic = synthetic_identities(clustered_real_set(), 3000, seed=3)
+    return synthetic.enrolled, synthetic.queries[:300]
+
+
+@pytest.mark.parametrize("kind", ["exact", "hnsw"])
+def test_index_top1_agrees_with_brute_force(
+    kind: IndexKind, identities: tuple[np.ndarray, np.ndarray]
+) -> None:
+    enrolled, queries = identities
+    index = create_index(kind, DIM)
+    index.add(np.arange(len(enrolled)) + 1000, enrolled)
+    labels, distances = index.search(queries, 5)
+    rows, true_distances = brute_force(enrolled, queries, 5)
+    recall_at_1 = float(np.mean(labels[:, 0] == rows[:, 0] + 1000))
+    if kind == "exact":
+        assert recall_at_1 == 1.0
+        np.testing.assert_allclose(distances, true_distances, rtol=1e-4, atol=1e-5)
+    else:
+        assert recall_at_1 >= 0.99
+    expected = np.linalg.norm(enrolled[labels[:, 0] - 1000] - queries, axis=1)
+    np.testing.assert_allclose(distances[:, 0], expected, rtol=1e-4, atol=1e-5)
+    assert np.all(np.diff(distances, axis=1) >= -1e-6)  # nearest first
+
+
+@pytest.mark.parametrize("kind", ["exact", "hnsw"])
+def test_removed_labels_are_never_returned(
+    kind: IndexKind, identities: tuple[np.ndarray, np.ndarray]
+) -> None:
+    enrolled, _ = identities
+    index = create_index(kind, DIM)
+    index.add(np.arange(len(enrolled)), enrolled)
+    removed = np.arange(0, len(enrolled), 2)
+    index.remove(removed)
+    index.remove(np.array([10**9]))  # unknown labels are ignored
+    assert len(index) == len(enrolled) - len(removed)
+    labels, _ = index.search(enrolled[:200], 10)  # half of them query their own removed vector
+    assert not np.isin(labels, removed).any()
+    assert np.all(labels[1::2, 0] == np.arange(1, 200, 2))  # the kept ones still find themselves
+
+
+def test_exact_index_compacts_and_pads_short_results() -> None:
+    rng = np.random.default_rng(1)
+    vectors = rng.normal(size=(40, DIM)).astype(np.float32)
+    index = ExactIndex(DIM)
+    index.add(np.arange(40), vectors)
+    index.remove(np.arange(30))  # below half alive: compacted
+    labels, distances = index.search(vectors[35:36], 15)
+    assert labels[0, 0] == 35 and distances[0, 0] == pytest.approx(0.0, abs=1e-6)
+    assert sorted(labels[0, :10].tolist()) == list(range(30, 40))
+    assert np.all(labels[0, 10:] == NO_LABEL) and np.all(np.isinf(distances[0, 10:]))
+    kept_labels, kept_vectors = index.items()
+    assert kept_labels.tolist() == list(range(30, 40))
+    np.testing.assert_array_equal(kept_vectors, vectors[30:])
+    index.add(np.array([99]), vectors[:1])  # appends after compaction
+    assert index.search(vectors[:1], 1)[0][0, 0] == 99
+
+
+@pytest.mark.parametrize("kind", ["exact", "hnsw"])
+def test_searches_run_while_writes_go_on(
+    kind: IndexKind, identities: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """Readers search while a writer adds and removes; every result was in the index at some
+    moment of the search (never a label removed before the search began)."""
+    enrolled, queries = identities
+    index = create_index(kind, DIM)
+    index.add(np.arange(1000), enrolled[:1000])
+    removed_before: set[int] = set()
+    lock = threading.Lock()
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def write() -> None:
+        try:
+            for start in range(1000, len(enrolled), 100):
+                index.add(np.arange(start, start + 100), enrolled[start : start + 100])
+                gone = np.arange(start - 1000, start - 900)
+                index.remove(gone)
+                with lock:
+                    removed_before.update(gone.tolist())
+        except BaseException as error:  # reported by the test thread
+            errors.append(error)
+        finally:
+            done.set()
+
+    def read() -> None:
+        try:
+            while not done.is_set():
+                with lock:
+                    gone = set(removed_before)
+                labels, _ = index.search(queries[:20], 5)
+                assert not gone & set(labels[labels != NO_LABEL].tolist())
+        except BaseException as error:
+            errors.append(error)
+
+    threads = [threading.Thread(target=write)] + [threading.Thread(target=read) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    assert not errors, errors
+    assert done.is_set() and len(index) == 1000
+
+
+def test_hnsw_reports_build_progress(identities: tuple[np.ndarray, np.ndarray]) -> None:
+    enrolled, _ = identities
+    seen: list[tuple[int, int]] = []
+    index = HnswIndex(DIM)
+    index.add(np.arange(len(enrolled)), enrolled, lambda done, total: seen.append((done, total)))
+    assert seen[-1] == (len(enrolled), len(enrolled)) and len(index) == len(enrolled)
+
+
+def test_vectors_of_the_wrong_shape_are_refused() -> None:
+    kinds: tuple[IndexKind, ...] = ("exact", "hnsw")
+    for kind in kinds:
+        index = create_index(kind, DIM)
+        with pytest.raises(ValueError):
+            index.add(np.arange(2), np.zeros((2, 64), np.float32))
+        with pytest.raises(ValueError):
+            index.add(np.arange(3), np.zeros((2, DIM), np.float32))
+
+
+def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> None:
+    """``bench gallery`` on a small gallery, the real set given in the cache (rendering it takes
+    minutes): every figure is there, the exact row is its own reference."""
+    from activeface.server.bench_gallery import run_gallery_benchmark
+    from activeface.server.bench_options import GalleryBenchOptions
+    from activeface.server.gallery_data import RealSetRecipe, real_set_path
+    from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
+
+    real = clustered_real_set()
+    path = real_set_path(tmp_path, RealSetRecipe(), DLIB_RESNET_MODEL_ID)
+    path.parent.mkdir(parents=True)
+    np.savez(path, embeddings=real.embeddings, person=real.person)
+    options = GalleryBenchOptions(
+        identities=300, queries=30, writes=5, cache_dir=tmp_path, progress=False
+    )
+    report = run_gallery_benchmark(options)
+    rows = {row["index"]: row for row in report["results"]}
+    assert set(rows) == {"exact", "hnsw"}
+    figures = ("match_ms_p50", "match_ms_p99", "enrol_ms_p50", "get_ms_p50", "list_page_ms_p50",
+               "count_ms_p50", "delete_ms_p50")  # fmt: skip
+    for row in rows.values():
+        assert all(row[name] > 0 for name in figures), row
+        assert row["match_ms_p50"] <= row["match_ms_p99"] and row["build_s"] >= 0
+        assert "rss_mb" in row
+    assert rows["exact"]["recall_at_1"] == 1.0 and rows["hnsw"]["recall_at_1"] >= 0.9
+    assert report["real_set"]["people"] == 8 and report["identities"] == 300
