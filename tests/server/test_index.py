@@ -3,6 +3,8 @@ are never returned, and searches run while writes go on."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -185,3 +187,14 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
         assert "rss_mb" in row
     assert rows["exact"]["recall_at_1"] == 1.0 and rows["hnsw"]["recall_at_1"] >= 0.9
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
+
+
+def test_onnxruntime_imports_after_usearch() -> None:
+    """The service imports onnxruntime (its recognizer) after a large gallery has built its HNSW
+    index: usearch 2.26's extension made that import segfault (pyproject pins below it)."""
+    script = "import usearch.index, onnxruntime; print(onnxruntime.get_device())"
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "CPU"
