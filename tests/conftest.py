@@ -1,4 +1,5 @@
-"""Shared fixtures: real sample photos and a real server process on a loopback socket."""
+"""Shared fixtures: real sample photos, a real server process on a loopback socket and a private
+PostgreSQL cluster."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
 
 if TYPE_CHECKING:
+    from postgres import PostgresCluster
+
     from activeface.sim.settings import WorldConfig
 
 API_KEY = "test-key-0123456789"
@@ -89,3 +92,23 @@ def small_world() -> WorldConfig:
         max_distance_m=1.0,
         arc_step_deg=60.0,
     )
+
+
+# -- PostgreSQL: one private cluster per test session (tests/postgres.py) -------------------
+
+
+@pytest.fixture(scope="session")
+def postgres_cluster() -> Iterator[PostgresCluster]:
+    """A private PostgreSQL server on 127.0.0.1, started (~1.3 s) by the first test that asks."""
+    from postgres import PostgresCluster
+
+    with PostgresCluster() as cluster:
+        yield cluster
+
+
+@pytest.fixture
+def postgres_url(postgres_cluster: PostgresCluster) -> Iterator[str]:
+    """The URL of a fresh empty database of its own for one test, dropped after it."""
+    url = postgres_cluster.create_database()
+    yield url
+    postgres_cluster.drop_database(url.rsplit("/", 1)[1])
