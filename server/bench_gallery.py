@@ -1,20 +1,21 @@
-"""``activeface bench gallery``: the gallery's store and indexes at up to a million identities.
+"""``activeface bench gallery``: the gallery's stores and indexes at up to a million identities.
 
 Identities: :func:`~activeface.server.gallery_data.synthetic_identities` from the real set
 (the recognizer's embeddings of rendered people, cached; see that module for the recipe), one
-embedding each, enrolled into a SQLite gallery in a temporary folder by ``enroll_many`` batches
-of :data:`BATCH`. Then, for each index kind (exact, hnsw), the gallery is opened with that
-index (``build_s``: reading the store and building the index; ``rss_mb``: the process's
-resident memory growth while it did) and measured, in this order:
+embedding each, enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a
+temporary folder and, with ``--postgres-url``, into that PostgreSQL database (a new one, left
+filled for the user to drop). Then, for each store and index kind (exact, hnsw), the gallery is
+opened with that index (``build_s``: reading the store and building the index; ``rss_mb``: the
+process's resident memory growth while it did) and measured, in this order:
 
 - match: ``queries`` single-query :meth:`Gallery.match` calls (index search + store lookup of
   the candidates), p50/p99; ``recall_at_1``: the fraction whose top-1 identity equals the exact
-  index's top-1 (1.0 for the exact row by definition); ``top1_own``: the fraction whose top-1
-  is the identity the query was made from;
-- enrol: ``writes`` single enrolments (one transaction, ``synchronous=FULL``, and the index
-  update), p50; get by id, p50; ``list_page`` of :data:`PAGE_LIMIT`, p50 over ``writes`` pages
-  walked from the first; ``count``, p50; delete of the enrolled ones, p50 (which restores the
-  store for the next row).
+  SQLite row's top-1 (1.0 there by definition); ``top1_own``: the fraction whose top-1 is the
+  identity the query was made from;
+- enrol: ``writes`` single enrolments (one durable transaction and the index update), p50; get
+  by id, p50; ``list_page`` of :data:`PAGE_LIMIT`, p50 over ``writes`` pages walked from the
+  first; ``count``, p50; delete of the enrolled ones, p50 (which restores the store for the
+  next row).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from activeface.machine import describe_machine, process_memory_mb
 from activeface.paths import default_cache_dir
 from activeface.reporting import progress_console
 from activeface.server.bench_options import GalleryBenchOptions
-from activeface.server.gallery import Gallery, IndexChoice
+from activeface.server.gallery import Gallery, IndexChoice, open_store
 from activeface.server.gallery_data import (
     RealSetRecipe,
     real_embeddings,
@@ -79,13 +80,16 @@ def _progress(enabled: bool) -> Iterator[Progress]:
 
 
 def _fill_store(
-    path: Path, enrolled: NDArray[np.float32], progress: Progress
+    url: str, enrolled: NDArray[np.float32], progress: Progress
 ) -> tuple[list[str], float]:
     """Enrol one identity per row of ``enrolled`` (n, 128); their ids and the seconds it took."""
-    task = progress.add_task("enrolling identities", total=len(enrolled))
+    task = progress.add_task(f"enrolling identities ({url.split(':')[0]})", total=len(enrolled))
     ids: list[str] = []
     start = time.perf_counter()
-    gallery = Gallery(path, index="exact")
+    gallery = Gallery(open_store(url), index="exact")
+    if gallery.count():
+        gallery.close()
+        raise ValueError(f"the benchmark's gallery must be empty: {gallery.store.description}")
     try:
         for first in range(0, len(enrolled), BATCH):
             batch = [
@@ -100,7 +104,7 @@ def _fill_store(
     return ids, time.perf_counter() - start
 
 
-def _open(path: Path, kind: IndexKind, progress: Progress) -> tuple[Gallery, float, float]:
+def _open(url: str, kind: IndexKind, progress: Progress) -> tuple[Gallery, float, float]:
     """The gallery with a ``kind`` index; seconds to open and RSS growth (MiB)."""
     task: TaskID = progress.add_task(f"building the {kind} index", total=None)
 
@@ -110,7 +114,7 @@ def _open(path: Path, kind: IndexKind, progress: Progress) -> tuple[Gallery, flo
     gc.collect()
     before = _rss_mb()
     choice: IndexChoice = kind
-    seconds, gallery = _timed(Gallery, path, index=choice, progress=report)
+    seconds, gallery = _timed(lambda: Gallery(open_store(url), index=choice, progress=report))
     progress.remove_task(task)
     return gallery, seconds, _rss_mb() - before
 
@@ -174,36 +178,44 @@ def run_gallery_benchmark(options: GalleryBenchOptions) -> dict[str, Any]:
         tempfile.TemporaryDirectory(prefix="activeface-bench-gallery-") as folder,
         _progress(options.progress) as progress,
     ):
-        path = Path(folder) / "gallery.sqlite3"
-        ids, fill_s = _fill_store(path, enrolled, progress)
-        exact_top1: list[str] = []
-        for kind in INDEX_KINDS:
-            gallery, build_s, rss_mb = _open(path, kind, progress)
-            try:
-                latencies, top1 = _measure(gallery, ids, queries, extra, progress)
-            finally:
-                gallery.close()
-            exact_top1 = exact_top1 or top1  # the exact row comes first
-            rows.append(
-                {
-                    "backend": "sqlite",
-                    "index": kind,
-                    **latencies,
-                    "recall_at_1": float(np.mean(np.array(top1) == np.array(exact_top1))),
-                    "top1_own": float(np.mean(np.array(top1) == np.array(ids)[asked])),
-                    "build_s": round(build_s, 2),
-                    "rss_mb": round(rss_mb, 1),
-                }
-            )
-            del gallery
+        sqlite_url = f"sqlite:///{Path(folder) / 'gallery.sqlite3'}"
+        stores = [("sqlite", sqlite_url)]
+        if options.postgres_url:
+            stores.append(("postgresql", options.postgres_url))
+        fill_s: dict[str, float] = {}
+        exact_top1: NDArray[np.int64] | None = None  # identity rows, comparable across stores
+        for backend, url in stores:
+            ids, fill_s[backend] = _fill_store(url, enrolled, progress)
+            row_of = {identity_id: row for row, identity_id in enumerate(ids)}
+            for kind in INDEX_KINDS:
+                gallery, build_s, rss_mb = _open(url, kind, progress)
+                try:
+                    latencies, top1 = _measure(gallery, ids, queries, extra, progress)
+                finally:
+                    gallery.close()
+                top1_rows = np.array([row_of.get(identity_id, -1) for identity_id in top1])
+                if exact_top1 is None:  # the first row is SQLite's exact one
+                    exact_top1 = top1_rows
+                rows.append(
+                    {
+                        "backend": backend,
+                        "index": kind,
+                        **latencies,
+                        "recall_at_1": float(np.mean(top1_rows == exact_top1)),
+                        "top1_own": float(np.mean(top1_rows == asked)),
+                        "build_s": round(build_s, 2),
+                        "rss_mb": round(rss_mb, 1),
+                    }
+                )
+                del gallery
         store_mb = sum(p.stat().st_size for p in Path(folder).iterdir()) / 2**20
     return {
         "identities": options.identities,
         "queries": len(queries),
         "writes": options.writes,
         "results": rows,
-        "store_fill_s": round(fill_s, 1),
-        "store_mb": round(store_mb, 1),
+        "store_fill_s": {backend: round(seconds, 1) for backend, seconds in fill_s.items()},
+        "sqlite_store_mb": round(store_mb, 1),
         "real_set": {
             "file": real_set_path(cache_dir, recipe, DLIB_RESNET_MODEL_ID).name,
             "embeddings": len(real.embeddings),

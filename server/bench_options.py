@@ -78,8 +78,8 @@ class RecognizerBenchOptions(JsonOutput):
 
 
 class GalleryBenchOptions(JsonOutput):
-    """``activeface bench gallery``: the SQLite store and the exact and HNSW indexes at
-    ``identities`` synthetic identities (see docs/gallery.md)."""
+    """``activeface bench gallery``: the SQLite store (and a PostgreSQL one, given its URL) with
+    the exact and HNSW indexes at ``identities`` synthetic identities (see docs/gallery.md)."""
 
     identities: int = Field(
         default=100_000, ge=10, le=1_000_000, description="Synthetic identities enrolled."
@@ -91,6 +91,12 @@ class GalleryBenchOptions(JsonOutput):
     seed: int = Field(default=0, ge=0, description="Seed of the synthetic identities.")
     cache_dir: Path | None = Field(
         default=None, description="Cache dir of the real embeddings (default: the user cache)."
+    )
+    postgres_url: str | None = Field(
+        default=None,
+        pattern=r"^postgres(ql)?://",
+        description="Also measure the PostgreSQL store in this database (postgresql://...): a "
+        "new, empty one; the benchmark leaves its identities there (drop the database after).",
     )
     progress: bool = Field(default=True, description="Show progress bars (on a terminal).")
 

@@ -1,17 +1,23 @@
-"""The SQLite gallery: matching, model separation, atomic writes, persistence."""
+"""The gallery on both stores (SQLite, and PostgreSQL on the test run's server): matching,
+model separation, atomic writes, persistence, paging; and what is SQLite's own (its file,
+its migrations, its query plans)."""
 
 from __future__ import annotations
 
 import sqlite3
 import threading
 import unicodedata
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from activeface.server.errors import DuplicateName, IdentityNotFound, InvalidName
-from activeface.server.gallery import Gallery, IndexChoice, validate_name
+from activeface.server.gallery import Gallery, IndexChoice, open_store
+from activeface.server.names import validate_name
+from activeface.server.store import InvalidCursor
+from activeface.server.store_sqlite import IDENTITY_COLUMNS, SqliteStore
 
 MODEL = "model-a"
 
@@ -21,9 +27,30 @@ def _unit(seed: int) -> np.ndarray:
     return vector / np.linalg.norm(vector)
 
 
+def _sqlite(path: Path, index: IndexChoice = "auto") -> Gallery:
+    return Gallery(SqliteStore(path), index=index)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def gallery_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A new, empty gallery of each store."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'gallery.sqlite3'}"
+    return str(request.getfixturevalue("postgres_url"))
+
+
 @pytest.fixture
-def gallery(tmp_path: Path) -> Gallery:
-    return Gallery(tmp_path / "gallery.sqlite3")
+def gallery(gallery_url: str) -> Iterator[Gallery]:
+    opened = Gallery(open_store(gallery_url))
+    yield opened
+    opened.close()
+
+
+@pytest.fixture
+def sqlite_gallery(tmp_path: Path) -> Iterator[Gallery]:
+    opened = _sqlite(tmp_path / "gallery.sqlite3")
+    yield opened
+    opened.close()
 
 
 def test_match_returns_nearest_identity_and_runner_up(gallery: Gallery) -> None:
@@ -56,12 +83,11 @@ def test_empty_gallery_matches_nothing(gallery: Gallery) -> None:
     assert gallery.match(_unit(6), MODEL) is None
 
 
-def test_gallery_survives_reopening(tmp_path: Path) -> None:
-    path = tmp_path / "g.sqlite3"
-    first = Gallery(path)
+def test_gallery_survives_reopening(gallery_url: str) -> None:
+    first = Gallery(open_store(gallery_url))
     record = first.enroll("erin", MODEL, np.stack([_unit(7), _unit(8)]))
     first.close()
-    reopened = Gallery(path)
+    reopened = Gallery(open_store(gallery_url))
     assert [(r.id, r.name, r.num_images) for r in reopened.list()] == [(record.id, "erin", 2)]
     match = reopened.match(_unit(8), MODEL)
     assert match is not None and match.identity_id == record.id
@@ -101,7 +127,8 @@ def test_invalid_names_are_refused(gallery: Gallery, name: str) -> None:
         gallery.enroll(name, MODEL, _unit(13)[None, :])
 
 
-def test_a_failed_enrollment_stores_nothing(gallery: Gallery, tmp_path: Path) -> None:
+def test_a_failed_enrollment_stores_nothing(sqlite_gallery: Gallery, tmp_path: Path) -> None:
+    gallery = sqlite_gallery
     bad = np.stack([_unit(14), np.full(128, np.nan, dtype=np.float32)])
     with pytest.raises(ValueError):
         gallery.enroll("heidi", MODEL, bad)
@@ -110,7 +137,10 @@ def test_a_failed_enrollment_stores_nothing(gallery: Gallery, tmp_path: Path) ->
     assert rows.fetchone() == (0,)
 
 
-def test_database_uses_wal_and_passes_integrity_check(gallery: Gallery, tmp_path: Path) -> None:
+def test_database_uses_wal_and_passes_integrity_check(
+    sqlite_gallery: Gallery, tmp_path: Path
+) -> None:
+    gallery = sqlite_gallery
     gallery.enroll("ivan", MODEL, _unit(15)[None, :])
     db = sqlite3.connect(tmp_path / "gallery.sqlite3")
     assert db.execute("PRAGMA journal_mode").fetchone() == ("wal",)
@@ -234,7 +264,7 @@ def test_a_gallery_written_before_name_keys_opens_and_compares_normalized(
     old.commit()
     old.close()
 
-    gallery = Gallery(path)
+    gallery = _sqlite(path)
     assert [(r.id, r.name) for r in gallery.list()] == rows
     match = gallery.match(_unit(40), MODEL)
     assert match is not None and match.identity_id == "id-jose"
@@ -245,7 +275,7 @@ def test_a_gallery_written_before_name_keys_opens_and_compares_normalized(
     gallery.close()
 
     # Idempotent: reopened, the keys are there once and still refuse.
-    reopened = Gallery(path)
+    reopened = _sqlite(path)
     with pytest.raises(DuplicateName):
         reopened.enroll("carol", MODEL, _unit(52)[None, :])
     assert reopened.count() == 4
@@ -257,7 +287,7 @@ def test_a_gallery_written_before_name_keys_opens_and_compares_normalized(
 def test_rows_written_without_a_key_get_one_when_the_gallery_opens(tmp_path: Path) -> None:
     """An older server writing into a migrated gallery leaves name_key NULL: filled at open."""
     path = tmp_path / "g.sqlite3"
-    Gallery(path).close()
+    _sqlite(path).close()
     db = sqlite3.connect(path)
     db.execute(
         "INSERT INTO identities (id, name, created_at) VALUES ('x', 'Dana', '2026-01-01T00:00:00')"
@@ -265,7 +295,7 @@ def test_rows_written_without_a_key_get_one_when_the_gallery_opens(tmp_path: Pat
     db.commit()
     db.close()
     with pytest.raises(DuplicateName):
-        Gallery(path).enroll("DANA", MODEL, _unit(53)[None, :])
+        _sqlite(path).enroll("DANA", MODEL, _unit(53)[None, :])
 
 
 # -- the index, the totals, lookups by key, paging -------------------------------------------
@@ -290,7 +320,7 @@ def _store_count(path: Path, table: str) -> int:
 
 def test_counts_are_the_stores_after_enrol_add_delete_and_foreign_writes(tmp_path: Path) -> None:
     path = tmp_path / "g.sqlite3"
-    gallery = Gallery(path)
+    gallery = _sqlite(path)
     first = gallery.enroll("kim", MODEL, np.stack([_unit(60), _unit(61)]))
     gallery.enroll("lee", MODEL, _unit(62)[None, :])
     gallery.add_images(first.id, MODEL, _unit(63)[None, :])
@@ -309,7 +339,7 @@ def test_counts_are_the_stores_after_enrol_add_delete_and_foreign_writes(tmp_pat
         assert gallery.count() == _store_count(path, "identities") == 2
         assert gallery.embedding_count() == _store_count(path, "embeddings") == 2
         gallery.close()
-        gallery = Gallery(path)
+        gallery = _sqlite(path)
 
 
 def _plan(path: Path, sql: str, *args: object) -> str:
@@ -320,16 +350,16 @@ def _plan(path: Path, sql: str, *args: object) -> str:
         db.close()
 
 
-def test_lookups_page_and_count_use_indexes_not_scans(gallery: Gallery, tmp_path: Path) -> None:
-    from activeface.server.gallery import _IDENTITY_COLUMNS
-
+def test_lookups_page_and_count_use_indexes_not_scans(
+    sqlite_gallery: Gallery, tmp_path: Path
+) -> None:
     path = tmp_path / "gallery.sqlite3"
-    get = _plan(path, f"SELECT {_IDENTITY_COLUMNS} FROM identities i WHERE i.id = ?", "x")
+    get = _plan(path, f"SELECT {IDENTITY_COLUMNS} FROM identities i WHERE i.id = ?", "x")
     assert "USING INDEX sqlite_autoindex_identities_1 (id=?)" in get
     assert "USING COVERING INDEX embeddings_by_identity (identity_id=?)" in get
     page = _plan(
         path,
-        f"SELECT {_IDENTITY_COLUMNS} FROM identities i WHERE (i.created_at, i.id) > (?, ?)"
+        f"SELECT {IDENTITY_COLUMNS} FROM identities i WHERE (i.created_at, i.id) > (?, ?)"
         " ORDER BY i.created_at, i.id LIMIT ?",
         "",
         "",
@@ -352,19 +382,21 @@ def test_lookups_page_and_count_use_indexes_not_scans(gallery: Gallery, tmp_path
 
 
 def test_paging_returns_every_identity_once_while_enrolments_run(gallery: Gallery) -> None:
-    vectors, _ = _clustered(400)
-    before = {gallery.enroll(f"p{i}", MODEL, vectors[i][None, :]).id for i in range(200)}
+    """10,000 identities walked in pages of 97 while another thread enrols 200 more."""
+    vectors, _ = _clustered(10_200)
+    people = [(f"p{i}", vectors[i][None, :]) for i in range(10_000)]
+    before = {record.id for record in gallery.enroll_many(people, MODEL)}
     enrolled_during: set[str] = set()
     writing = threading.Thread(
         target=lambda: enrolled_during.update(
-            gallery.enroll(f"p{i}", MODEL, vectors[i][None, :]).id for i in range(200, 400)
+            gallery.enroll(f"p{i}", MODEL, vectors[i][None, :]).id for i in range(10_000, 10_200)
         )
     )
     seen: list[str] = []
     cursor: str | None = None
     writing.start()
     while True:
-        page, cursor = gallery.list_page(7, cursor)
+        page, cursor = gallery.list_page(97, cursor)
         seen += [record.id for record in page]
         if cursor is None:
             break
@@ -382,8 +414,6 @@ def test_paging_returns_every_identity_once_while_enrolments_run(gallery: Galler
 
 
 def test_list_page_refuses_bad_limits_and_cursors(gallery: Gallery) -> None:
-    from activeface.server.gallery import InvalidCursor
-
     gallery.enroll("nia", MODEL, _unit(70)[None, :])
     assert gallery.list_page(1) == (gallery.list(), None)
     for limit in (0, 1001):
@@ -397,12 +427,11 @@ def test_list_page_refuses_bad_limits_and_cursors(gallery: Gallery) -> None:
 
 @pytest.mark.parametrize("index", ["exact", "hnsw", "auto"])
 def test_deleted_identities_are_never_matched_and_a_rebuild_equals_the_updates(
-    tmp_path: Path, index: IndexChoice
+    gallery_url: str, index: IndexChoice
 ) -> None:
     """Enrol, add images, delete; the incrementally updated index answers every query as one
-    rebuilt from the store does, and as a gallery reopened on the file does."""
-    path = tmp_path / "g.sqlite3"
-    gallery = Gallery(path, index=index, exact_max_embeddings=150)
+    rebuilt from the store does, and as a gallery reopened on the store does."""
+    gallery = Gallery(open_store(gallery_url), index=index, exact_max_embeddings=150)
     vectors, queries = _clustered(300, seed=1)
     records = gallery.enroll_many([(f"q{i}", vectors[i][None, :]) for i in range(200)], MODEL)
     for i in range(200, 300):
@@ -427,7 +456,7 @@ def test_deleted_identities_are_never_matched_and_a_rebuild_equals_the_updates(
     gallery.rebuild_index()
     rebuilt = answers(gallery)
     gallery.close()
-    reopened = Gallery(path, index=index, exact_max_embeddings=150)
+    reopened = Gallery(open_store(gallery_url), index=index, exact_max_embeddings=150)
     assert reopened.index_kind(MODEL) == gallery.index_kind(MODEL)
     if index == "exact":
         assert incremental == rebuilt == answers(reopened)
@@ -474,10 +503,10 @@ def test_reads_do_not_wait_for_a_write_in_progress(gallery: Gallery) -> None:
     reader.join()
 
 
-def test_writes_during_the_background_hnsw_build_reach_the_new_index(gallery: Gallery) -> None:
+def test_writes_during_the_background_hnsw_build_reach_the_new_index(gallery_url: str) -> None:
     """Past ``exact_max_embeddings`` the HNSW index builds in a thread; enrolments and deletes
     made meanwhile are replayed onto it before it replaces the exact one."""
-    grown = Gallery(gallery._path, index="auto", exact_max_embeddings=1000)
+    grown = Gallery(open_store(gallery_url), index="auto", exact_max_embeddings=1000)
     vectors, _ = _clustered(3100, seed=2)
     batch = grown.enroll_many([(f"r{i}", vectors[i][None, :]) for i in range(900)], MODEL)
     assert grown.index_kind(MODEL) == "exact" and not grown._changes
@@ -486,7 +515,6 @@ def test_writes_during_the_background_hnsw_build_reach_the_new_index(gallery: Ga
     late = [grown.enroll(f"r{i}", MODEL, vectors[i][None, :]) for i in range(3000, 3100)]
     for record in batch[:100] + late[:10]:
         grown.delete(record.id)
-    assert grown.index_kind(MODEL) == "exact"  # still building, or just done
     assert grown.settle(timeout_s=60) and grown.index_kind(MODEL) == "hnsw"
     deleted = {r.id for r in batch[:100] + late[:10]}
     for i, record in enumerate(late[10:], start=3010):

@@ -1,0 +1,196 @@
+"""Where the gallery is kept: the store protocol its backends implement, and their shared types.
+
+A store holds identities and their embeddings, durably; it is the truth.
+:class:`activeface.server.gallery.Gallery` keeps each model's in-memory index in step with it.
+Two backends, chosen by URL (:func:`activeface.server.gallery.open_gallery`):
+
+- ``sqlite:///path`` (:mod:`activeface.server.store_sqlite`): one file, one server process.
+- ``postgresql://...`` (:mod:`activeface.server.store_postgres`): shared by replicas. Every
+  write also appends to a change log, which each replica's gallery follows (``shared``).
+
+Embedding rows carry an int64 id, the label under which the indexes hold their vector.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import uuid
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activeface.server.errors import ApiError
+
+EMBEDDING_DIM = 128
+
+#: Largest ``list_page`` limit.
+MAX_PAGE_LIMIT = 1000
+
+Labels = NDArray[np.int64]
+Vectors = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class IdentityRecord:
+    id: str
+    name: str
+    num_images: int
+    created_at: datetime
+
+
+@dataclass(frozen=True)
+class NewIdentity:
+    """An identity to create: its checked name (NFC), its name key and embeddings (n, 128)."""
+
+    name: str
+    key: str
+    embeddings: Vectors
+
+
+@dataclass(frozen=True)
+class Change:
+    """Committed embeddings of one model: added (``vectors`` (n, 128) under ``labels`` (n,)) or
+    removed (``vectors`` None)."""
+
+    model_id: str
+    labels: Labels
+    vectors: Vectors | None
+
+
+@dataclass(frozen=True)
+class EmbeddingBatch:
+    """Stored embeddings of one model: ``vectors`` (n, 128) under ``labels`` (n,)."""
+
+    model_id: str
+    labels: Labels
+    vectors: Vectors
+
+
+def new_identity_id() -> str:
+    """A new identity's id: 32 hex digits, random (no order, nothing to guess from)."""
+    return uuid.uuid4().hex
+
+
+def batches_by_model(rows: Sequence[tuple[str, int, bytes]]) -> Iterator[EmbeddingBatch]:
+    """(model_id, label, 512-byte float32 vector) rows as one batch per model, in row order.
+
+    Arrays at once: a million 512-byte blobs held as Python objects would leave the allocator's
+    arenas behind.
+    """
+    by_model: dict[str, list[tuple[str, int, bytes]]] = {}
+    for row in rows:
+        by_model.setdefault(row[0], []).append(row)
+    for model_id, model_rows in by_model.items():
+        labels = np.array([label for _, label, _ in model_rows], np.int64)
+        blob = b"".join(vector for _, _, vector in model_rows)
+        vectors = np.frombuffer(blob, np.float32).reshape(-1, EMBEDDING_DIM)
+        yield EmbeddingBatch(model_id, labels, vectors)
+
+
+PageKey = tuple[str, str]
+"""Where a page starts: after the identity with this (created_at ISO 8601, id)."""
+
+
+class GalleryUnavailable(RuntimeError):
+    """The gallery cannot be opened: a bad URL, an unreachable or refusing database, or a
+    schema this version does not know. Its message is one line, without a password."""
+
+
+class InvalidCursor(ApiError):
+    """A ``list_page`` cursor this gallery did not hand out (400)."""
+
+    code = "invalid_cursor"
+
+
+def encode_cursor(created_at: datetime, identity_id: str) -> str:
+    """The opaque cursor of the page after this identity (URL-safe base64)."""
+    return base64.urlsafe_b64encode(f"{created_at.isoformat()}\n{identity_id}".encode()).decode()
+
+
+def decode_cursor(cursor: str) -> PageKey:
+    """The page key of a cursor of :func:`encode_cursor`; InvalidCursor for anything else."""
+    try:
+        created_at, identity_id = base64.urlsafe_b64decode(cursor.encode()).decode().split("\n")
+        datetime.fromisoformat(created_at)
+    except (binascii.Error, UnicodeError, ValueError):
+        raise InvalidCursor(f"not a cursor of this listing: {cursor[:64]!r}") from None
+    return created_at, identity_id
+
+
+class GalleryStore(Protocol):
+    """Durable identities and embeddings (see the module docstring).
+
+    Writes are one transaction each and return the changes they committed (an unshared store's
+    gallery applies them to its indexes; a shared one's follows the log, which orders them among
+    the other writers'); a write that raises has stored nothing. Reads may run in any thread,
+    beside writes.
+    """
+
+    #: Whether other processes write it too: the gallery then follows :meth:`changes_since`.
+    shared: bool
+    #: What the logs call it (no password).
+    description: str
+
+    def enroll(
+        self, people: Sequence[NewIdentity], model_id: str
+    ) -> tuple[list[IdentityRecord], list[Change]]:
+        """Create the identities, all or none; DuplicateName when a name key exists already."""
+        ...
+
+    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
+        """Add embeddings (n, 128) to an identity; IdentityNotFound when there is none."""
+        ...
+
+    def delete(self, identity_id: str) -> list[Change]:
+        """Delete the identity and its embeddings; IdentityNotFound when there is none."""
+        ...
+
+    def get(self, identity_id: str) -> IdentityRecord:
+        """By primary key; IdentityNotFound when there is none."""
+        ...
+
+    def list_all(self) -> list[IdentityRecord]:
+        """Every identity, ordered by (created_at, name)."""
+        ...
+
+    def list_after(self, after: PageKey | None, limit: int) -> list[IdentityRecord]:
+        """Up to ``limit`` identities after ``after`` in (created_at, id) order (keyset)."""
+        ...
+
+    def count(self) -> int:
+        """Identities stored (a kept total, not a scan)."""
+        ...
+
+    def embedding_count(self) -> int:
+        """Embeddings stored, all models (a kept total, not a scan)."""
+        ...
+
+    def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:
+        """(identity id, name) of each label still stored; deleted ones are absent."""
+        ...
+
+    def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
+        """Every stored embedding, in batches, and the change-log position they reflect (0 for
+        an unshared store). The iterator must be drained before the next call."""
+        ...
+
+    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
+        """Changes committed after ``position`` in commit order (a bounded batch: call again
+        until the position stops moving) and the position after them; None when the log no
+        longer reaches back to ``position`` (pruned): the gallery must reload."""
+        ...
+
+    def wait_for_changes(self, timeout_s: float) -> None:
+        """Return when another process may have written, or after ``timeout_s`` seconds."""
+        ...
+
+    def wake(self) -> None:
+        """Make a :meth:`wait_for_changes` in progress return now (the gallery closing)."""
+        ...
+
+    def close(self) -> None: ...

@@ -1,0 +1,315 @@
+"""The embedded gallery store: one SQLite file (WAL), written by one server process.
+
+Writes are single transactions (``BEGIN IMMEDIATE`` takes SQLite's write lock, so the duplicate
+check and the insert see one state) committed with ``synchronous=FULL``: an enrolment is
+all-or-nothing and an acknowledged one survives ``kill -9``. Writes are serialised by one
+connection and a lock; reads go through one connection per thread (WAL readers never wait on
+the writer).
+
+Lookups by id use the primary keys; ``count`` reads a total kept by triggers in the same
+transaction as the rows (``totals``), not a scan; ``list_after`` pages by the key
+``(created_at, id)`` (an index), so a page costs O(log n + limit).
+
+The name key is a column of its own (``name_key``), added to and filled in for galleries
+written before it existed. Its index is not UNIQUE: an old gallery may hold names that only
+differ in case or normalisation; they stay as they are, and ``enroll`` refuses any further one.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from activeface.server.errors import DuplicateName, IdentityNotFound
+from activeface.server.names import name_key
+from activeface.server.store import (
+    Change,
+    EmbeddingBatch,
+    IdentityRecord,
+    NewIdentity,
+    PageKey,
+    Vectors,
+    batches_by_model,
+    new_identity_id,
+)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS identities (
+    id TEXT PRIMARY KEY,
+    name TEXT NOT NULL UNIQUE,
+    created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS embeddings (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    identity_id TEXT NOT NULL REFERENCES identities(id) ON DELETE CASCADE,
+    model_id TEXT NOT NULL,
+    vector BLOB NOT NULL,
+    created_at TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS embeddings_by_identity ON embeddings(identity_id);
+"""
+
+#: Row totals kept by triggers, in the transaction that inserts or deletes the rows (cascaded
+#: deletes fire them too), so ``count`` is one primary-key read. Any writer of the file keeps
+#: them, an older server included, once a server of this version has created them.
+_TOTALS = """
+CREATE TABLE IF NOT EXISTS totals (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+INSERT OR IGNORE INTO totals VALUES ('identities', (SELECT COUNT(*) FROM identities));
+INSERT OR IGNORE INTO totals VALUES ('embeddings', (SELECT COUNT(*) FROM embeddings));
+CREATE TRIGGER IF NOT EXISTS identities_added AFTER INSERT ON identities
+    BEGIN UPDATE totals SET value = value + 1 WHERE name = 'identities'; END;
+CREATE TRIGGER IF NOT EXISTS identities_removed AFTER DELETE ON identities
+    BEGIN UPDATE totals SET value = value - 1 WHERE name = 'identities'; END;
+CREATE TRIGGER IF NOT EXISTS embeddings_added AFTER INSERT ON embeddings
+    BEGIN UPDATE totals SET value = value + 1 WHERE name = 'embeddings'; END;
+CREATE TRIGGER IF NOT EXISTS embeddings_removed AFTER DELETE ON embeddings
+    BEGIN UPDATE totals SET value = value - 1 WHERE name = 'embeddings'; END;
+CREATE INDEX IF NOT EXISTS identities_by_created ON identities(created_at, id);
+"""
+
+IDENTITY_COLUMNS = (
+    "i.id, i.name, i.created_at, (SELECT COUNT(*) FROM embeddings e WHERE e.identity_id = i.id)"
+)
+
+
+class SqliteStore:
+    """The gallery in the SQLite file at ``path`` (see the module docstring)."""
+
+    shared = False
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.description = f"sqlite:///{path}"
+        # The writer connection, used under the writer lock only.
+        self._db = self._connect()
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_SCHEMA)
+        self._lock = threading.Lock()
+        self._local = threading.local()
+        self._readers: list[sqlite3.Connection] = []
+        self._readers_lock = threading.Lock()  # guards the list, taken once per new thread
+        self._migrate()
+
+    def _connect(self) -> sqlite3.Connection:
+        return sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+
+    def close(self) -> None:
+        with self._lock, self._readers_lock:
+            for reader in self._readers:
+                reader.close()
+            self._readers.clear()
+            self._db.close()
+
+    def _reader(self) -> sqlite3.Connection:
+        """This thread's read connection (opened on first use)."""
+        reader: sqlite3.Connection | None = getattr(self._local, "db", None)
+        if reader is None:
+            reader = self._connect()
+            reader.execute("PRAGMA query_only=ON")
+            with self._readers_lock:
+                self._readers.append(reader)
+            self._local.db = reader
+        return reader
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` on the writer connection (ROLLBACK on any error),
+        under the writer lock."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def _migrate(self) -> None:
+        """Give every identity its ``name_key`` (the column is added to a gallery written before
+        it existed, and filled in for rows without one, also rows an older server wrote), and
+        create the totals, their triggers and the paging index."""
+        with self._transaction() as db:
+            columns = {row[1] for row in db.execute("PRAGMA table_info(identities)")}
+            if "name_key" not in columns:
+                db.execute("ALTER TABLE identities ADD COLUMN name_key TEXT")
+            rows = db.execute("SELECT id, name FROM identities WHERE name_key IS NULL").fetchall()
+            db.executemany(
+                "UPDATE identities SET name_key = ? WHERE id = ?",
+                [(name_key(name), id_) for id_, name in rows],
+            )
+            db.execute("CREATE INDEX IF NOT EXISTS identities_by_name_key ON identities(name_key)")
+            # One statement at a time: executescript would commit the open transaction.
+            for statement in _TOTALS.split(";\n"):
+                if statement.strip():
+                    db.execute(statement)
+
+    # -- writes -------------------------------------------------------------------------------
+
+    def enroll(
+        self, people: Sequence[NewIdentity], model_id: str
+    ) -> tuple[list[IdentityRecord], list[Change]]:
+        created_at = datetime.now(timezone.utc)
+        records: list[IdentityRecord] = []
+        labels: list[int] = []
+        try:
+            with self._transaction() as db:
+                for person in people:
+                    _refuse_duplicate(db, person.key)
+                    identity_id = new_identity_id()
+                    db.execute(
+                        "INSERT INTO identities (id, name, name_key, created_at)"
+                        " VALUES (?, ?, ?, ?)",
+                        (identity_id, person.name, person.key, created_at.isoformat()),
+                    )
+                    labels += _insert_embeddings(
+                        db, identity_id, model_id, person.embeddings, created_at
+                    )
+                    records.append(
+                        IdentityRecord(identity_id, person.name, len(person.embeddings), created_at)
+                    )
+        except sqlite3.IntegrityError:  # the UNIQUE name, where name_key did not catch it
+            which = repr(people[0].name) if len(people) == 1 else "one of these names"
+            raise DuplicateName(f"an identity named {which} exists already") from None
+        if not people:
+            return records, []
+        vectors = np.concatenate([person.embeddings for person in people])
+        return records, [Change(model_id, np.array(labels, np.int64), vectors)]
+
+    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
+        created_at = datetime.now(timezone.utc)
+        with self._transaction() as db:
+            if (
+                db.execute("SELECT 1 FROM identities WHERE id = ?", (identity_id,)).fetchone()
+                is None
+            ):
+                raise IdentityNotFound(f"no identity with id {identity_id!r}")
+            labels = _insert_embeddings(db, identity_id, model_id, vectors, created_at)
+        return [Change(model_id, np.array(labels, np.int64), vectors)]
+
+    def delete(self, identity_id: str) -> list[Change]:
+        with self._transaction() as db:
+            owned = db.execute(
+                "SELECT model_id, id FROM embeddings WHERE identity_id = ?", (identity_id,)
+            ).fetchall()
+            if db.execute("DELETE FROM identities WHERE id = ?", (identity_id,)).rowcount == 0:
+                raise IdentityNotFound(f"no identity with id {identity_id!r}")
+        by_model: dict[str, list[int]] = {}
+        for model_id, label in owned:
+            by_model.setdefault(model_id, []).append(label)
+        return [
+            Change(model_id, np.array(labels, np.int64), None)
+            for model_id, labels in by_model.items()
+        ]
+
+    # -- reads --------------------------------------------------------------------------------
+
+    def get(self, identity_id: str) -> IdentityRecord:
+        row = (
+            self._reader()
+            .execute(f"SELECT {IDENTITY_COLUMNS} FROM identities i WHERE i.id = ?", (identity_id,))
+            .fetchone()
+        )
+        if row is None:
+            raise IdentityNotFound(f"no identity with id {identity_id!r}")
+        return _record(row)
+
+    def list_all(self) -> list[IdentityRecord]:
+        rows = self._reader().execute(
+            f"SELECT {IDENTITY_COLUMNS} FROM identities i ORDER BY i.created_at, i.name"
+        )
+        return [_record(row) for row in rows]
+
+    def list_after(self, after: PageKey | None, limit: int) -> list[IdentityRecord]:
+        query = (
+            f"SELECT {IDENTITY_COLUMNS} FROM identities i WHERE (i.created_at, i.id) > (?, ?)"
+            " ORDER BY i.created_at, i.id LIMIT ?"
+        )
+        rows = self._reader().execute(query, (*(after or ("", "")), limit))
+        return [_record(row) for row in rows]
+
+    def count(self) -> int:
+        return self._total("identities")
+
+    def embedding_count(self) -> int:
+        return self._total("embeddings")
+
+    def _total(self, name: str) -> int:
+        row = self._reader().execute("SELECT value FROM totals WHERE name = ?", (name,)).fetchone()
+        return int(row[0])
+
+    def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:
+        owners: dict[int, tuple[str, str]] = {}
+        # In slices: older SQLite builds allow at most 999 parameters in a statement.
+        for start in range(0, len(labels), 500):
+            part = list(labels[start : start + 500])
+            rows = self._reader().execute(
+                "SELECT e.id, i.id, i.name FROM embeddings e JOIN identities i"
+                f" ON i.id = e.identity_id WHERE e.id IN ({','.join('?' * len(part))})",
+                part,
+            )
+            owners.update((label, (identity_id, name)) for label, identity_id, name in rows)
+        return owners
+
+    def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
+        return 0, self._batches(batch_rows)
+
+    def _batches(self, batch_rows: int) -> Iterator[EmbeddingBatch]:
+        # Under the writer lock: no write lands between the read and the caller's index swap.
+        with self._lock:
+            rows = self._db.execute("SELECT model_id, id, vector FROM embeddings ORDER BY id")
+            while batch := rows.fetchmany(batch_rows):
+                yield from batches_by_model(batch)
+
+    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
+        return position, []  # one writer: its changes come back from its writes
+
+    def wait_for_changes(self, timeout_s: float) -> None:
+        raise NotImplementedError("an unshared store has no other writers to wait for")
+
+    def wake(self) -> None:
+        """Nothing waits on an unshared store."""
+
+
+def _refuse_duplicate(db: sqlite3.Connection, key: str) -> None:
+    existing = db.execute(
+        "SELECT name FROM identities WHERE name_key = ? LIMIT 1", (key,)
+    ).fetchone()
+    if existing is not None:
+        raise DuplicateName(
+            f"an identity named {existing[0]!r} exists already (names are compared "
+            "in Unicode NFC, ignoring case)"
+        )
+
+
+def _insert_embeddings(
+    db: sqlite3.Connection,
+    identity_id: str,
+    model_id: str,
+    embeddings: Vectors,
+    created_at: datetime,
+) -> list[int]:
+    """Insert the rows; their row ids (the index labels), in order."""
+    labels = []
+    for vector in embeddings:
+        cursor = db.execute(
+            "INSERT INTO embeddings (identity_id, model_id, vector, created_at)"
+            " VALUES (?, ?, ?, ?)",
+            (identity_id, model_id, vector.astype(np.float32).tobytes(), created_at.isoformat()),
+        )
+        assert cursor.lastrowid is not None
+        labels.append(cursor.lastrowid)
+    return labels
+
+
+def _record(row: tuple[str, str, str, int]) -> IdentityRecord:
+    id_, name, created, count = row
+    return IdentityRecord(id_, name, count, datetime.fromisoformat(created))
