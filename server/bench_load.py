@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -127,7 +128,8 @@ def _reader(
             if response is not None and not response.json()["faces"]:
                 recorder.record(operation, 0.0, "no face found in the benchmark image")
         elif operation == "list_identities":
-            _timed(recorder, operation, partial(client.get, "/v1/identities"), 200)
+            first_page = partial(client.get, "/v1/identities", params={"limit": 100})
+            _timed(recorder, operation, first_page, 200)
         else:
             lookup = partial(client.get, f"/v1/identities/{work.seed_identity_id}")
             _timed(recorder, operation, lookup, 200)
@@ -231,11 +233,23 @@ def _show_progress(
             time.sleep(0.25)
 
 
+def _every_identity(client: httpx.Client) -> list[dict[str, Any]]:
+    """The whole listing, page by page."""
+    identities: list[dict[str, Any]] = []
+    params: dict[str, str | int] = {"limit": 1000}
+    while True:
+        page = client.get("/v1/identities", params=params).json()
+        identities += page["identities"]
+        if page["next_cursor"] is None:
+            return identities
+        params["cursor"] = page["next_cursor"]
+
+
 def _check_and_clean_gallery(
     client: httpx.Client, recorder: _Recorder, work: _Workload
 ) -> dict[str, int]:
     """Acknowledged enrolments missing from the listing, then delete what this run created."""
-    listed = {item["id"]: item for item in client.get("/v1/identities").json()}
+    listed = {item["id"]: item for item in _every_identity(client)}
     lost = sum(
         1
         for identity_id in recorder.acknowledged

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
-from urllib.parse import unquote, urlsplit
+from urllib.parse import unquote
 
 import numpy as np
 from numpy.typing import NDArray
@@ -98,24 +98,24 @@ _Ranked = list[tuple[str, str, float]]
 
 
 def open_store(url: str, *, pool_size: int = 8) -> GalleryStore:
-    """The store a gallery URL names: ``sqlite:///absolute/path`` or ``postgresql://...``
-    (``postgres://`` too). GalleryUnavailable for any other, or one that cannot be opened."""
-    scheme = urlsplit(url).scheme.lower()
+    """The store a gallery URL names: ``sqlite:///`` followed by the file's path (as
+    SQLAlchemy writes it: ``sqlite:////var/lib/g.sqlite3`` is absolute, ``sqlite:///g.sqlite3``
+    relative to the working directory), or ``postgresql://...`` (``postgres://`` too).
+    GalleryUnavailable for any other, or for a store that cannot be opened."""
+    scheme = url.split(":", 1)[0].lower()
     if scheme == "sqlite":
-        parts = urlsplit(url)
-        if parts.netloc or not parts.path:
-            raise GalleryUnavailable(
-                f"a SQLite gallery URL is sqlite:///absolute/path, not {url!r}"
-            )
+        path = url.removeprefix("sqlite:///")
+        if path == url or not path:
+            raise GalleryUnavailable(f"a SQLite gallery URL is sqlite:///PATH, not {url!r}")
         from activeface.server.store_sqlite import SqliteStore
 
-        return SqliteStore(Path(unquote(parts.path)))
+        return SqliteStore(Path(unquote(path)))
     if scheme in ("postgresql", "postgres"):
         from activeface.server.store_postgres import PostgresStore
 
         return PostgresStore(url, pool_size=pool_size)
     raise GalleryUnavailable(
-        f"the gallery URL must start with sqlite:/// or postgresql://, not {url.split(':')[0]!r}"
+        f"the gallery URL must start with sqlite:/// or postgresql://, not {scheme!r}"
     )
 
 

@@ -98,6 +98,16 @@ class Identity(BaseModel):
     created_at: datetime
 
 
+class IdentityPage(BaseModel):
+    """One page of the gallery, in enrolment order ((created_at, id)); docs/api.md, Paging."""
+
+    identities: list[Identity]
+    next_cursor: str | None = Field(
+        description="Pass as ``cursor`` for the next page; null after the last page."
+    )
+    total: int = Field(description="Identities in the gallery now (a kept total, not a scan).")
+
+
 class HealthResponse(BaseModel):
     status: str
 

@@ -542,7 +542,7 @@ def test_any_name_gets_a_typed_answer(http: httpx.Client, auth: dict[str, str], 
 
 def test_rejected_requests_stored_nothing(http: httpx.Client, hopper_id: str) -> None:
     """Runs after the generated enrolments above (file order): only the fixture's identity."""
-    listed = http.get("/v1/identities").json()
+    listed = http.get("/v1/identities").json()["identities"]
     assert [(item["name"], item["num_images"]) for item in listed] == [("grace_hopper", 1)]
 
 

@@ -1,9 +1,11 @@
 """``kill -9`` of the server while several clients enrol, then a restart: nothing acknowledged
-is lost, nothing is half-stored, and the SQLite file is intact.
+is lost, nothing is half-stored, and the store is intact. On both stores: the SQLite file, and
+a PostgreSQL database (the test run's server; the client process is killed, not PostgreSQL).
 
 Writers enrol new identities (one or two real photos) and add photos to identities they own,
 against a real server process; the server is killed with SIGKILL at a random moment while
-requests are in flight. After each kill the database must pass ``PRAGMA integrity_check`` and,
+requests are in flight. After each kill the store must hold no orphan rows (SQLite: and pass
+``PRAGMA integrity_check``) and,
 once restarted, every identity must hold exactly the embeddings of what was acknowledged, plus
 at most the one request that was in flight for it (all of it, or none of it).
 
@@ -19,11 +21,14 @@ import sqlite3
 import threading
 import time
 from collections import Counter
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
+import psycopg
 import pytest
 
 from activeface.process import ServerProcess
@@ -63,10 +68,22 @@ class Ledger:
         """Answers other than the expected success: each one fails the test."""
 
 
-def _server(data_dir: Path, api_key: str) -> ServerProcess:
+def _server(data_dir: Path, api_key: str, gallery_url: str) -> ServerProcess:
     return ServerProcess(
-        data_dir, extra_args=["--detector", "hog"], env={"ACTIVEFACE_API_KEY": api_key}
+        data_dir,
+        extra_args=["--detector", "hog", "--gallery", gallery_url],
+        env={"ACTIVEFACE_API_KEY": api_key},
     )
+
+
+def _rows(gallery_url: str, sql: str) -> list[tuple[Any, ...]]:
+    """A query's rows, read from the store itself (not through the server)."""
+    if gallery_url.startswith("sqlite:"):
+        path = gallery_url.removeprefix("sqlite:///")
+        with closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            return db.execute(sql).fetchall()
+    with psycopg.connect(gallery_url) as conn:
+        return [tuple(row) for row in conn.execute(sql.encode()).fetchall()]
 
 
 def _writer(
@@ -122,36 +139,39 @@ def _writer(
                 ledger.acks_this_round += 1
 
 
-def _reference_embeddings(db_path: Path, photos_by_identity: dict[str, str]) -> dict[str, bytes]:
+def _reference_embeddings(gallery_url: str, photos_by_identity: dict[str, str]) -> dict[str, bytes]:
     """Label -> stored embedding bytes, from identities enrolled with one known photo each."""
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
-        rows = db.execute(
-            "SELECT i.name, e.vector FROM identities i JOIN embeddings e ON e.identity_id = i.id"
-        ).fetchall()
-    return {photos_by_identity[name]: vector for name, vector in rows if name in photos_by_identity}
+    rows = _rows(
+        gallery_url,
+        "SELECT i.name, e.vector FROM identities i JOIN embeddings e ON e.identity_id = i.id",
+    )
+    return {
+        photos_by_identity[name]: bytes(vector)
+        for name, vector in rows
+        if name in photos_by_identity
+    }
 
 
-def _check_database(db_path: Path) -> dict[str, list[bytes]]:
+def _check_store(gallery_url: str) -> dict[str, list[bytes]]:
     """Integrity, no orphan rows; identity name -> its embedding vectors."""
-    db = sqlite3.connect(db_path)
-    try:
-        assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
-        assert db.execute("PRAGMA foreign_key_check").fetchall() == []
-        orphans = db.execute(
-            "SELECT COUNT(*) FROM embeddings WHERE identity_id NOT IN (SELECT id FROM identities)"
-        ).fetchone()
-        assert orphans == (0,)
-        vectors: dict[str, list[bytes]] = {}
-        for name, vector in db.execute(
-            "SELECT i.name, e.vector FROM identities i LEFT JOIN embeddings e"
-            " ON e.identity_id = i.id ORDER BY e.id"
-        ):
-            vectors.setdefault(name, [])
-            if vector is not None:
-                vectors[name].append(vector)
-        return vectors
-    finally:
-        db.close()
+    if gallery_url.startswith("sqlite:"):
+        assert _rows(gallery_url, "PRAGMA integrity_check") == [("ok",)]
+        assert _rows(gallery_url, "PRAGMA foreign_key_check") == []
+    orphans = _rows(
+        gallery_url,
+        "SELECT COUNT(*) FROM embeddings WHERE identity_id NOT IN (SELECT id FROM identities)",
+    )
+    assert orphans == [(0,)]
+    vectors: dict[str, list[bytes]] = {}
+    for name, vector in _rows(
+        gallery_url,
+        "SELECT i.name, e.vector FROM identities i LEFT JOIN embeddings e"
+        " ON e.identity_id = i.id ORDER BY e.id",
+    ):
+        vectors.setdefault(name, [])
+        if vector is not None:
+            vectors[name].append(bytes(vector))
+    return vectors
 
 
 def _labels(vectors: list[bytes], references: dict[str, bytes]) -> Counter[str]:
@@ -213,13 +233,19 @@ def photos() -> dict[str, bytes]:
     }
 
 
+@pytest.fixture(params=["sqlite", "postgresql"])
+def gallery_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'gallery.sqlite3'}"
+    return str(request.getfixturevalue("postgres_url"))
+
+
 def test_kill_during_concurrent_enrolments_loses_nothing_acknowledged(
-    tmp_path: Path, api_key: str, photos: dict[str, bytes]
+    tmp_path: Path, api_key: str, photos: dict[str, bytes], gallery_url: str
 ) -> None:
-    db_path = tmp_path / "gallery.sqlite3"
     ledger = Ledger()
     rng = random.Random(20261213)
-    with _server(tmp_path, api_key) as server:
+    with _server(tmp_path, api_key, gallery_url) as server:
         for label, data in photos.items():
             response = httpx.post(
                 f"{server.url}/v1/identities",
@@ -229,12 +255,12 @@ def test_kill_during_concurrent_enrolments_loses_nothing_acknowledged(
                 timeout=60,
             )
             assert response.status_code == 201, response.text
-    references = _reference_embeddings(db_path, {f"ref-{label}": label for label in photos})
+    references = _reference_embeddings(gallery_url, {f"ref-{label}": label for label in photos})
     assert set(references) == set(photos)
 
     totals = Counter[str]()
     for round_number in range(ROUNDS):
-        server = _server(tmp_path, api_key).start()
+        server = _server(tmp_path, api_key, gallery_url).start()
         ledger.acks_this_round = 0
         threads = [
             threading.Thread(
@@ -269,10 +295,16 @@ def test_kill_during_concurrent_enrolments_loses_nothing_acknowledged(
         totals["acknowledged"] += ledger.acks_this_round
         totals["in_flight_at_kill"] += in_flight
 
-        stored = _check_database(db_path)
-        with _server(tmp_path, api_key) as restarted:
-            listing = httpx.get(f"{restarted.url}/v1/identities", timeout=60).json()
-            listed = {item["name"]: (item["id"], item["num_images"]) for item in listing}
+        stored = _check_store(gallery_url)
+        with _server(tmp_path, api_key, gallery_url) as restarted:
+            page = httpx.get(
+                f"{restarted.url}/v1/identities",
+                params={"limit": 1000},
+                headers={"X-API-Key": api_key},
+                timeout=60,
+            ).json()
+            assert page["next_cursor"] is None
+            listed = {item["name"]: (item["id"], item["num_images"]) for item in page["identities"]}
             assert set(listed) == set(stored)
             ready = httpx.get(f"{restarted.url}/readyz", timeout=60).json()
             assert ready["identities"] == len(listed)
