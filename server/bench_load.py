@@ -2,13 +2,15 @@
 
 Each client is a thread with its own HTTP connection. ``writers`` of them enrol new identities
 (one real sample photo each) as fast as the server answers; the others cycle through identify
-(a 640x480 JPEG with one real face), list the gallery and look one identity up. Every request
-counts once, with its latency, as ok or as an error (a transport failure or an unexpected
-status). After the run the gallery listing is checked against every acknowledged enrolment, and
-the identities this run created are deleted again.
+(a 640x480 JPEG with one real face), list the gallery's first page and look one identity up.
+Every request counts once, with its latency, as ok or as an error (a transport failure or an
+unexpected status). After the run every replica's listing is checked against every
+acknowledged enrolment, and the identities this run created are deleted again.
 
 By default the server is started here as its own process on loopback (a temporary gallery);
-``url`` points the clients at a running server instead (its gallery key is then needed).
+``replicas`` starts several on one shared ``gallery`` (PostgreSQL), client i talking to replica
+i mod n; ``url`` points the clients at a running server (or load balancer) instead (its gallery
+key is then needed).
 """
 
 from __future__ import annotations
@@ -170,27 +172,35 @@ def _summary(recorder: _Recorder, elapsed_s: float) -> dict[str, dict[str, float
 
 
 @contextmanager
-def _server_url(options: LoadBenchOptions) -> Iterator[tuple[str, str]]:
-    """(base URL, gallery key): the server at ``options.url``, or one started here."""
+def _server_urls(options: LoadBenchOptions) -> Iterator[tuple[list[str], str]]:
+    """(base URLs, gallery key): the server at ``options.url``, or ``options.replicas``
+    started here on one gallery."""
     if options.url is not None:
         if options.api_key is None:
             raise ValueError("a server given by --url needs its gallery key (ACTIVEFACE_API_KEY)")
-        yield options.url.rstrip("/"), options.api_key.get_secret_value()
+        yield [options.url.rstrip("/")], options.api_key.get_secret_value()
         return
     key = secrets.token_urlsafe(24)
-    with (
-        tempfile.TemporaryDirectory(prefix="activeface-load-") as data_dir,
-        ServerProcess(
-            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": key}
-        ) as server,
-    ):
-        yield server.url, key
+    gallery = ["--gallery", options.gallery] if options.gallery else []
+    with tempfile.TemporaryDirectory(prefix="activeface-load-") as data_dir, ExitStack() as stack:
+        servers = [
+            stack.enter_context(
+                ServerProcess(
+                    Path(data_dir) / f"replica-{number}",
+                    extra_args=[*options.server_args, *gallery],
+                    env={"ACTIVEFACE_API_KEY": key},
+                )
+            )
+            for number in range(options.replicas)
+        ]
+        yield [server.url for server in servers], key
 
 
 def _run_clients(
-    url: str, key: str, work: _Workload, options: LoadBenchOptions, recorder: _Recorder
+    urls: list[str], key: str, work: _Workload, options: LoadBenchOptions, recorder: _Recorder
 ) -> float:
-    """Run every client until the deadline; the seconds from start until the last one ended."""
+    """Run every client until the deadline (client i talks to ``urls[i % len(urls)]``); the
+    seconds from start until the last one ended."""
     writers = min(options.writer_count, options.clients)
     threads: list[threading.Thread] = []
     with ExitStack() as stack:
@@ -198,7 +208,11 @@ def _run_clients(
         deadline = start + options.seconds
         for index in range(options.clients):
             client = stack.enter_context(
-                httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key})
+                httpx.Client(
+                    base_url=urls[index % len(urls)],
+                    timeout=REQUEST_TIMEOUT_S,
+                    headers={"X-API-Key": key},
+                )
             )
             if index < writers:
                 target, args = _writer, (client, work, recorder, deadline, index)
@@ -246,15 +260,19 @@ def _every_identity(client: httpx.Client) -> list[dict[str, Any]]:
 
 
 def _check_and_clean_gallery(
-    client: httpx.Client, recorder: _Recorder, work: _Workload
+    clients: list[httpx.Client], recorder: _Recorder, work: _Workload
 ) -> dict[str, int]:
-    """Acknowledged enrolments missing from the listing, then delete what this run created."""
-    listed = {item["id"]: item for item in _every_identity(client)}
-    lost = sum(
-        1
-        for identity_id in recorder.acknowledged
-        if identity_id not in listed or listed[identity_id]["num_images"] != 1
-    )
+    """Acknowledged enrolments missing from any replica's listing (an identity missing from two
+    counts twice), then delete (through the first) what this run created."""
+    lost = 0
+    for replica in clients:
+        listed = {item["id"]: item for item in _every_identity(replica)}
+        lost += sum(
+            1
+            for identity_id in recorder.acknowledged
+            if identity_id not in listed or listed[identity_id]["num_images"] != 1
+        )
+    client = clients[0]
     created = [item["id"] for item in listed.values() if str(item["name"]).startswith(work.run_tag)]
     for identity_id in created:
         client.delete(f"/v1/identities/{identity_id}")
@@ -273,10 +291,14 @@ def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
     run_tag = f"load-{secrets.token_hex(4)}"
     recorder = _Recorder()
     started_at = datetime.now(timezone.utc)
-    with (
-        _server_url(options) as (url, key),
-        httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key}) as client,
-    ):
+    with _server_urls(options) as (urls, key), ExitStack() as stack:
+        clients = [
+            stack.enter_context(
+                httpx.Client(base_url=url, timeout=REQUEST_TIMEOUT_S, headers={"X-API-Key": key})
+            )
+            for url in urls
+        ]
+        client = clients[0]
         ready = client.get("/readyz").raise_for_status().json()
         seed = client.post(
             "/v1/identities",
@@ -288,8 +310,8 @@ def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
         client.post(
             "/v1/identify", content=work.query_jpeg, headers={"Content-Type": "image/jpeg"}
         ).raise_for_status()
-        elapsed_s = _run_clients(url, key, work, options, recorder)
-        gallery = _check_and_clean_gallery(client, recorder, work)
+        elapsed_s = _run_clients(urls, key, work, options, recorder)
+        gallery = _check_and_clean_gallery(clients, recorder, work)
     operations = _summary(recorder, elapsed_s)
     return {
         "operations": operations,
@@ -300,6 +322,8 @@ def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
         "writers": min(options.writer_count, options.clients),
         "seconds": round(elapsed_s, 1),
         "server": "external" if options.url else "started here",
+        "replicas": len(urls),
+        "gallery": "external" if options.url else "postgresql" if options.gallery else "sqlite",
         "backend": ready["backend"],
         "detector": ready["detector"],
         "server_args": list(options.server_args),

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, Field, SecretStr
+from pydantic import BaseModel, Field, SecretStr, model_validator
 
 from activeface.config import SERVER_URL_PATTERN, JsonOutput, cli
 
@@ -49,6 +49,27 @@ class LoadBenchOptions(_StartsServer):
     api_key_file: Path | None = Field(default=None, description="Gallery key file for --url.")
     progress: bool = Field(default=True, description="Show a progress bar.")
     api_key: SecretStr | None = Field(default=None, description="The gallery key of --url.")
+    replicas: int = Field(
+        default=1,
+        ge=1,
+        le=8,
+        description="Servers started (not with --url), each client talking to one of them in "
+        "turn; more than one needs a shared --gallery.",
+    )
+    gallery: str | None = Field(
+        default=None,
+        pattern=r"^postgres(ql)?://",
+        description="The started servers' gallery (postgresql://...: a database the run may "
+        "write to; it deletes what it enrolled); default: a temporary SQLite one.",
+    )
+
+    @model_validator(mode="after")
+    def _replicas_share_a_gallery(self) -> LoadBenchOptions:
+        if self.replicas > 1 and self.gallery is None:
+            raise ValueError("--replicas above 1 needs --gallery postgresql://... to share")
+        if self.url is not None and (self.replicas > 1 or self.gallery is not None):
+            raise ValueError("--url names a running server: --replicas and --gallery start them")
+        return self
 
     @property
     def writer_count(self) -> int:

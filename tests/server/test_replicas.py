@@ -5,6 +5,7 @@ restarted while another writes catches up from the change log; a bad gallery URL
 
 from __future__ import annotations
 
+import json
 import subprocess
 import threading
 import time
@@ -165,3 +166,29 @@ def test_a_gallery_that_cannot_be_opened_is_one_line_and_exit_code_2(
     assert len(lines) == 1 and expected in lines[0], done.stderr
     assert "secret" not in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_bench_load_on_two_replicas_loses_nothing(postgres_url: str) -> None:
+    """``bench load`` against 2 replicas of one PostgreSQL gallery, briefly: no errors, and every
+    acknowledged enrolment is on both replicas' listings."""
+    done = subprocess.run(
+        python_argv("-m", "activeface", "bench", "load", "--replicas", "2",
+                    "--gallery", postgres_url, "--clients", "4", "--seconds", "4",
+                    "--no-progress", "--json", "--detector", "hog"),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(done.stdout)
+    assert report["replicas"] == 2 and report["gallery"] == "postgresql"
+    assert report["errors"] == 0, report["error_samples"]
+    assert report["acknowledged_enrolments"] > 0 and report["lost_enrolments"] == 0
+    assert report["operations"]["identify"]["count"] > 0
+
+
+def test_bench_load_refuses_replicas_without_a_shared_gallery() -> None:
+    done = subprocess.run(
+        python_argv("-m", "activeface", "bench", "load", "--replicas", "2"),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1 and "--gallery" in done.stderr
