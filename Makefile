@@ -49,18 +49,19 @@ $(OTHER_VENVS:%=%/.deps-edge): $(VENV)/py%/.deps-edge: pyproject.toml | $(VENV)/
 	touch $@
 
 # Debian tools the tests use, installed once (as root or with sudo): Chromium and ChromeDriver
-# for the browser test; docker-compose (v1: validates compose files without an engine) and
-# promtool for the deploy/ tests; PostgreSQL's server for the tests' private cluster
-# (tests/postgres.py). Re-checked when this Makefile changes, so a tool added here reaches
-# checkouts that installed the earlier ones.
+# for the browser test; docker-compose (v1: validates compose files without an engine), promtool
+# and nginx (nginx -t and a live run of deploy/nginx/nginx.conf; Debian's policy-rc.d keeps the
+# package from starting a server of its own) for the deploy/ tests; PostgreSQL's server for the
+# tests' private cluster (tests/postgres.py). Re-checked when this Makefile changes, so a tool
+# added here reaches checkouts that installed the earlier ones.
 SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
 APT_INSTALL := $(SUDO) apt-get install -y -q
 $(VENV)/.debian-tools: Makefile | $(BIN)/python
-	@if [ "$$(command -v chromium chromedriver docker-compose promtool | wc -l)" -ne 4 ] || \
+	@if [ "$$(PATH=$$PATH:/usr/sbin command -v chromium chromedriver docker-compose promtool nginx | wc -l)" -ne 5 ] || \
 	  ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
 	  $(SUDO) apt-get update -q >/dev/null && \
 	  $(APT_INSTALL) chromium chromium-driver docker-compose postgresql >/dev/null && \
-	  $(APT_INSTALL) --no-install-recommends prometheus >/dev/null; \
+	  $(APT_INSTALL) --no-install-recommends prometheus nginx-light >/dev/null; \
 	fi
 	touch $@
 

@@ -24,12 +24,15 @@ RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
         --no-index --find-links /wheels "$(ls /wheels/activeface-*.whl)[server]" \
     && useradd --system --user-group --uid 10001 --no-log-init \
         --home-dir /var/lib/activeface --no-create-home --shell /usr/sbin/nologin activeface \
-    && install -d -o activeface -g activeface -m 0750 /var/lib/activeface /var/cache/activeface
+    && install -d -o activeface -g activeface -m 0750 /var/lib/activeface /var/cache/activeface \
+        /var/lib/activeface-keys
 COPY deploy/docker/healthcheck.py /opt/activeface/healthcheck.py
 USER 10001:10001
 # Convert dlib's networks to ONNX now, as the service user (the cache holds a lock file it
 # writes), so a container is ready in seconds instead of converting on every fresh start.
 RUN activeface models convert
+# The keys file of compose's replicas lives in /var/lib/activeface-keys (a volume they share);
+# a fresh volume takes this folder's owner, so the service user can write it.
 VOLUME ["/var/lib/activeface"]
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \

@@ -21,6 +21,7 @@ from deploy_files import (
     dockerfile_of,
     env_names,
     image_argv,
+    interpolate,
     parse_dockerfile,
     settings_types,
     substitute,
@@ -72,7 +73,8 @@ def _command_lines() -> list[CommandLine]:
     for name, service in compose_services().items():
         if "build" in service:
             dockerfile = dockerfile_of(service)
-            env = {**dockerfile.env(), **service.get("environment", {})}
+            environment = {k: interpolate(v) for k, v in service.get("environment", {}).items()}
+            env = {**dockerfile.env(), **environment}
             argv = image_argv(dockerfile, service.get("command"))
             lines.append(CommandLine(f"compose {name}", argv, env))
     for unit in UNITS:

@@ -44,12 +44,16 @@ def _healthcheck_module() -> ModuleType:
     return module
 
 
-def _healthcheck_commands() -> list[tuple[str, list[str]]]:
-    commands = [(p.name, healthcheck_argv(parse_dockerfile(p))) for p in DOCKERFILES]
+def _healthcheck_commands() -> list[tuple[str, list[str], str]]:
+    """(origin, argv, the process the image runs) of each check of our images."""
+    commands = [
+        (p.name, healthcheck_argv(parse_dockerfile(p)), p.name.removesuffix(".Dockerfile"))
+        for p in DOCKERFILES
+    ]
     for name, service in compose_services().items():
-        test = service["healthcheck"]["test"]
         if "build" in service:
-            commands.append((f"compose {name}", test[1:]))
+            process = Path(service["build"]["dockerfile"]).name.removesuffix(".Dockerfile")
+            commands.append((f"compose {name}", service["healthcheck"]["test"][1:], process))
     return commands
 
 
@@ -57,9 +61,9 @@ HEALTHCHECK_COMMANDS = _healthcheck_commands()
 
 
 @pytest.mark.parametrize(
-    ("origin", "argv"), HEALTHCHECK_COMMANDS, ids=[origin for origin, _ in HEALTHCHECK_COMMANDS]
+    ("origin", "argv", "process"), HEALTHCHECK_COMMANDS, ids=[c[0] for c in HEALTHCHECK_COMMANDS]
 )
-def test_healthcheck_commands_parse(origin: str, argv: list[str]) -> None:
+def test_healthcheck_commands_parse(origin: str, argv: list[str], process: str) -> None:
     """Our images' checks run healthcheck.py where the Dockerfiles copy it, with valid args."""
     assert argv[0] == "python", origin
     copies = [
@@ -70,7 +74,6 @@ def test_healthcheck_commands_parse(origin: str, argv: list[str]) -> None:
     ]
     assert argv[1] in copies, origin
     args = _healthcheck_module().build_parser().parse_args(argv[2:])
-    process = origin.split()[-1].removesuffix(".Dockerfile")
     assert args.check == process
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ from deploy_files import (
     DASHBOARDS,
     PROMETHEUS,
     PROMETHEUS_TARGET_LABELS,
+    compose_file,
     compose_services,
     find_tool,
     load_yaml,
@@ -23,6 +25,9 @@ from deploy_files import (
 )
 
 pytestmark = pytest.mark.integration
+
+# Where compose mounts the scrape key of the replicas (its secret prometheus_metrics_key).
+SERVER_KEY_FILE = "/run/secrets/prometheus_metrics_key"
 
 
 def _promtool() -> str:
@@ -32,9 +37,22 @@ def _promtool() -> str:
     return promtool
 
 
-def test_prometheus_config_passes_promtool() -> None:
-    result = run_tool([_promtool(), "check", "config", str(PROMETHEUS)])
+def test_prometheus_config_passes_promtool(tmp_path: Path) -> None:
+    """On a copy beside its rule file whose key file is a temporary one: promtool checks that
+    the files it names exist, and the key is compose's secret, made when deploying."""
+    text = PROMETHEUS.read_text()
+    key = tmp_path / "metrics.key"
+    key.write_text("a-metrics-key\n")
+    assert SERVER_KEY_FILE in text
+    config = tmp_path / PROMETHEUS.name
+    config.write_text(text.replace(SERVER_KEY_FILE, str(key)))
+    shutil.copy(ALERTS, tmp_path / ALERTS.name)
+    result = run_tool([_promtool(), "check", "config", str(config)])
     assert result.returncode == 0, result.stdout + result.stderr
+    # It really checks: a missing key file is an error.
+    key.unlink()
+    result = run_tool([_promtool(), "check", "config", str(config)])
+    assert result.returncode != 0 and "metrics.key" in result.stdout + result.stderr
 
 
 def test_alert_rules_pass_their_unit_tests() -> None:
@@ -43,17 +61,29 @@ def test_alert_rules_pass_their_unit_tests() -> None:
 
 
 def test_prometheus_targets_are_the_compose_services() -> None:
+    """Both replicas (every service of the server image) and the edge."""
     services = compose_services()
     jobs = {j["job_name"]: j for j in load_yaml(PROMETHEUS)["scrape_configs"]}
-    ports = {
-        "activeface-server": ("server", services["server"]["environment"]["ACTIVEFACE_PORT"]),
-        "activeface-edge": ("edge", services["edge"]["environment"]["ACTIVEFACE_METRICS_PORT"]),
+    replicas = [
+        f"{name}:{s['environment']['ACTIVEFACE_PORT']}"
+        for name, s in services.items()
+        if s.get("build", {}).get("dockerfile", "").endswith("server.Dockerfile")
+    ]
+    assert len(replicas) == 2
+    expected = {
+        "activeface-server": replicas,
+        "activeface-edge": [f"edge:{services['edge']['environment']['ACTIVEFACE_METRICS_PORT']}"],
     }
-    assert set(jobs) == set(ports)
-    for job_name, (service, port) in ports.items():
-        targets = [t for c in jobs[job_name]["static_configs"] for t in c["targets"]]
-        assert targets == [f"{service}:{port}"]
+    assert set(jobs) == set(expected)
+    for job_name, targets in expected.items():
+        assert [t for c in jobs[job_name]["static_configs"] for t in c["targets"]] == targets
         assert jobs[job_name].get("metrics_path", "/metrics") == "/metrics"
+    # The replicas' /metrics needs a metrics-scope key: compose's secret, as a Bearer token.
+    authorization = jobs["activeface-server"]["authorization"]
+    assert authorization == {"type": "Bearer", "credentials_file": SERVER_KEY_FILE}
+    secret = Path(SERVER_KEY_FILE).name
+    assert secret in services["prometheus"]["secrets"]
+    assert secret in compose_file()["secrets"]
     prometheus = services["prometheus"]
     mounted = {v.split(":")[0]: v.split(":")[1] for v in prometheus["volumes"]}
     assert mounted["./prometheus/prometheus.yml"] in " ".join(prometheus["command"])
