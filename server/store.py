@@ -53,6 +53,15 @@ class NewIdentity:
 
 
 @dataclass(frozen=True)
+class StoredIdentity:
+    """An identity with everything a store holds of it, for copying between stores:
+    ``embeddings`` as (model id, 512-byte float32 vector), in the order they were added."""
+
+    record: IdentityRecord
+    embeddings: tuple[tuple[str, bytes], ...]
+
+
+@dataclass(frozen=True)
 class Change:
     """Committed embeddings of one model: added (``vectors`` (n, 128) under ``labels`` (n,)) or
     removed (``vectors`` None)."""
@@ -150,6 +159,11 @@ class GalleryStore(Protocol):
         """Delete the identity and its embeddings; IdentityNotFound when there is none."""
         ...
 
+    def restore(self, identities: Sequence[StoredIdentity]) -> None:
+        """Insert identities copied from another store (ids, names and times kept), in one
+        transaction; DuplicateName when an id or name key exists already."""
+        ...
+
     def get(self, identity_id: str) -> IdentityRecord:
         """By primary key; IdentityNotFound when there is none."""
         ...
@@ -168,6 +182,10 @@ class GalleryStore(Protocol):
 
     def embedding_count(self) -> int:
         """Embeddings stored, all models (a kept total, not a scan)."""
+        ...
+
+    def embeddings_of(self, identity_ids: Sequence[str]) -> dict[str, list[tuple[str, bytes]]]:
+        """Each identity's (model id, 512-byte vector) rows in the order they were added."""
         ...
 
     def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:

@@ -38,6 +38,7 @@ from psycopg.conninfo import conninfo_to_dict
 from psycopg_pool import ConnectionPool
 
 from activeface.server.errors import DuplicateName, IdentityNotFound
+from activeface.server.names import name_key
 from activeface.server.store import (
     Change,
     EmbeddingBatch,
@@ -45,6 +46,7 @@ from activeface.server.store import (
     IdentityRecord,
     NewIdentity,
     PageKey,
+    StoredIdentity,
     Vectors,
     batches_by_model,
     new_identity_id,
@@ -263,6 +265,44 @@ class PostgresStore:
                 _log_changes(conn, position, "", np.empty(0, np.int64), added=False, identities=-1)
         return changes
 
+    def restore(self, identities: Sequence[StoredIdentity]) -> None:
+        try:
+            with self._pool.connection() as conn, conn.transaction():
+                position = _lock_state(conn)
+                conn.execute(
+                    "INSERT INTO identities (id, name, name_key, created_at) SELECT * FROM"
+                    " unnest(%s::text[], %s::text[], %s::text[], %s::timestamptz[])",
+                    (
+                        [i.record.id for i in identities],
+                        [i.record.name for i in identities],
+                        [name_key(i.record.name) for i in identities],
+                        [i.record.created_at for i in identities],
+                    ),
+                )
+                by_model: dict[str, tuple[list[str], list[bytes]]] = {}
+                for identity in identities:
+                    for model_id, vector in identity.embeddings:
+                        owners, vectors = by_model.setdefault(model_id, ([], []))
+                        owners.append(identity.record.id)
+                        vectors.append(vector)
+                added = len(identities)
+                for model_id, (owners, vectors) in by_model.items():
+                    rows = np.frombuffer(b"".join(vectors), np.float32).reshape(len(vectors), -1)
+                    labels = _insert_embeddings(conn, owners, model_id, rows)
+                    position = _log_changes(
+                        conn, position, model_id, labels, added=True, identities=added
+                    )
+                    added = 0
+                if added:  # identities without embeddings: the total still moves
+                    _log_changes(
+                        conn, position, "", np.empty(0, np.int64), added=True, identities=added
+                    )
+        except psycopg.errors.UniqueViolation as error:
+            detail = error.diag.message_detail or str(error)
+            raise DuplicateName(
+                f"the target gallery holds one of these already: {detail}"
+            ) from None
+
     # -- reads --------------------------------------------------------------------------------
 
     def get(self, identity_id: str) -> IdentityRecord:
@@ -309,6 +349,20 @@ class PostgresStore:
             row = conn.execute(f"SELECT {column} FROM gallery_state").fetchone()
         assert row is not None
         return int(row[0])
+
+    def embeddings_of(self, identity_ids: Sequence[str]) -> dict[str, list[tuple[str, bytes]]]:
+        found: dict[str, list[tuple[str, bytes]]] = {
+            identity_id: [] for identity_id in identity_ids
+        }
+        with self._pool.connection() as conn:
+            rows = conn.execute(
+                "SELECT identity_id, model_id, vector FROM embeddings"
+                " WHERE identity_id = ANY(%s) ORDER BY id",
+                (list(identity_ids),),
+            ).fetchall()
+        for identity_id, model_id, vector in rows:
+            found[identity_id].append((model_id, bytes(vector)))
+        return found
 
     def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:
         with self._pool.connection() as conn:

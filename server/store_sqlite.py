@@ -34,6 +34,7 @@ from activeface.server.store import (
     IdentityRecord,
     NewIdentity,
     PageKey,
+    StoredIdentity,
     Vectors,
     batches_by_model,
     new_identity_id,
@@ -210,6 +211,28 @@ class SqliteStore:
             for model_id, labels in by_model.items()
         ]
 
+    def restore(self, identities: Sequence[StoredIdentity]) -> None:
+        try:
+            with self._transaction() as db:
+                for identity in identities:
+                    record = identity.record
+                    db.execute(
+                        "INSERT INTO identities (id, name, name_key, created_at)"
+                        " VALUES (?, ?, ?, ?)",
+                        (record.id, record.name, name_key(record.name),
+                         record.created_at.isoformat()),
+                    )  # fmt: skip
+                    db.executemany(
+                        "INSERT INTO embeddings (identity_id, model_id, vector, created_at)"
+                        " VALUES (?, ?, ?, ?)",
+                        [
+                            (record.id, model_id, vector, record.created_at.isoformat())
+                            for model_id, vector in identity.embeddings
+                        ],
+                    )
+        except sqlite3.IntegrityError as error:
+            raise DuplicateName(f"the target gallery holds one of these already: {error}") from None
+
     # -- reads --------------------------------------------------------------------------------
 
     def get(self, identity_id: str) -> IdentityRecord:
@@ -245,6 +268,21 @@ class SqliteStore:
     def _total(self, name: str) -> int:
         row = self._reader().execute("SELECT value FROM totals WHERE name = ?", (name,)).fetchone()
         return int(row[0])
+
+    def embeddings_of(self, identity_ids: Sequence[str]) -> dict[str, list[tuple[str, bytes]]]:
+        found: dict[str, list[tuple[str, bytes]]] = {
+            identity_id: [] for identity_id in identity_ids
+        }
+        for start in range(0, len(identity_ids), 500):  # SQLite's bound-parameter limit
+            part = list(identity_ids[start : start + 500])
+            rows = self._reader().execute(
+                "SELECT identity_id, model_id, vector FROM embeddings"
+                f" WHERE identity_id IN ({','.join('?' * len(part))}) ORDER BY id",
+                part,
+            )
+            for identity_id, model_id, vector in rows:
+                found[identity_id].append((model_id, bytes(vector)))
+        return found
 
     def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:
         owners: dict[int, tuple[str, str]] = {}
