@@ -1,0 +1,118 @@
+"""What is PostgreSQL's own (the test run's server): schema versions checked at open, replicas'
+galleries following the change log (also after their listener's connection is killed, and
+after the log was pruned past them), and a password never shown."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import psycopg
+import pytest
+
+from activeface.server.gallery import Gallery, open_store
+from activeface.server.store import GalleryUnavailable
+from activeface.server.store_postgres import MIGRATIONS, describe
+
+MODEL = "model-a"
+
+
+def _within(seconds: float, condition: Callable[[], bool]) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, f"not within {seconds} s"
+        time.sleep(0.01)
+
+
+def _vectors(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(n, 128)).astype(np.float32)
+
+
+def _named(gallery: Gallery, vector: np.ndarray) -> str | None:
+    match = gallery.match(vector, MODEL)
+    return match.name if match is not None else None
+
+
+def test_two_galleries_on_one_database_follow_each_other(postgres_url: str) -> None:
+    a, b = Gallery(open_store(postgres_url)), Gallery(open_store(postgres_url))
+    vectors = _vectors(3)
+    alice = a.enroll("alice", MODEL, vectors[:1])
+    _within(1.0, lambda: _named(b, vectors[0]) == "alice")
+    bob = b.enroll("bob", MODEL, vectors[1:2])
+    b.add_images(bob.id, MODEL, vectors[2:3])
+    _within(1.0, lambda: _named(a, vectors[2]) == "bob")
+    a.delete(alice.id)
+    _within(1.0, lambda: _named(b, vectors[0]) == "bob")  # alice gone: bob is the nearest
+    assert a.count() == b.count() == 1 and a.embedding_count() == b.embedding_count() == 2
+    a.close()
+    b.close()
+
+
+def test_a_follower_whose_listener_was_killed_catches_up(postgres_url: str) -> None:
+    a, b = Gallery(open_store(postgres_url)), Gallery(open_store(postgres_url))
+    vectors = _vectors(2, seed=1)
+    with psycopg.connect(postgres_url, autocommit=True) as admin:
+        killed = admin.execute(
+            "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity"
+            " WHERE query LIKE 'LISTEN%%' AND pid <> pg_backend_pid()"
+        ).fetchone()
+    assert killed is not None and killed[0] == 2  # both galleries' listeners
+    a.enroll("carol", MODEL, vectors[:1])
+    _within(10.0, lambda: _named(b, vectors[0]) == "carol")  # by the poll, then a new listener
+    b.enroll("dan", MODEL, vectors[1:2])
+    _within(10.0, lambda: _named(a, vectors[1]) == "dan")
+    a.close()
+    b.close()
+
+
+def test_a_replica_behind_a_pruned_log_reloads(postgres_url: str) -> None:
+    a = Gallery(open_store(postgres_url))
+    b = Gallery(open_store(postgres_url))
+    b.close()  # b stops following; its indexes keep what it had
+    vectors = _vectors(3, seed=2)
+    erin = a.enroll("erin", MODEL, vectors[:1])
+    a.enroll("fay", MODEL, vectors[1:2])
+    a.delete(erin.id)
+    with psycopg.connect(postgres_url, autocommit=True) as admin:  # a prune of every row
+        admin.execute("UPDATE gallery_state SET pruned_through = last_seq")
+        admin.execute("DELETE FROM gallery_changes")
+    behind = Gallery(open_store(postgres_url))
+    behind._position = 0  # as a replica that had loaded before those writes
+    behind.catch_up()
+    assert behind._position > 0 and _named(behind, vectors[0]) == "fay"
+    assert [r.name for r in behind.list()] == ["fay"]
+    a.close()
+    behind.close()
+
+
+def test_a_newer_or_foreign_schema_is_refused(postgres_url: str) -> None:
+    Gallery(open_store(postgres_url)).close()  # migrated
+    newer = MIGRATIONS[-1].version + 1
+    with psycopg.connect(postgres_url, autocommit=True) as admin:
+        admin.execute("INSERT INTO schema_migrations VALUES (%s, 'future', now())", (newer,))
+    with pytest.raises(GalleryUnavailable, match=f"schema version {newer}, written by a newer"):
+        open_store(postgres_url)
+    with psycopg.connect(postgres_url, autocommit=True) as admin:
+        admin.execute("DELETE FROM schema_migrations WHERE version = %s", (newer,))
+        admin.execute("UPDATE schema_migrations SET name = 'other' WHERE version = 1")
+    with pytest.raises(GalleryUnavailable, match="not an activeface gallery"):
+        open_store(postgres_url)
+
+
+def test_migrations_are_applied_once(postgres_url: str) -> None:
+    for _ in range(2):
+        Gallery(open_store(postgres_url)).close()
+    with psycopg.connect(postgres_url) as admin:
+        rows = admin.execute("SELECT version, name FROM schema_migrations").fetchall()
+    assert rows == [(m.version, m.name) for m in MIGRATIONS]
+
+
+def test_an_unreachable_database_is_one_line_without_the_password() -> None:
+    url = "postgresql://alice:s3cret@127.0.0.1:1/gallery"
+    with pytest.raises(GalleryUnavailable) as refused:
+        open_store(url)
+    message = str(refused.value)
+    assert message.startswith("cannot open postgresql://alice@127.0.0.1:1/gallery: ")
+    assert "s3cret" not in message and "\n" not in message
+    assert describe(url) == "postgresql://alice@127.0.0.1:1/gallery"
