@@ -68,6 +68,8 @@ STATEMENT_TIMEOUT_MS = 30_000
 
 CONNECT_TIMEOUT_S = 5
 
+_SESSION_OPTIONS = f"-c statement_timeout={STATEMENT_TIMEOUT_MS} -c TimeZone=UTC"
+
 # pg_advisory_xact_lock key of the migrations ("afmg").
 _MIGRATION_LOCK = 0x61666D67
 
@@ -146,27 +148,28 @@ class PostgresStore:
     def __init__(self, url: str, *, pool_size: int = 8) -> None:
         self._url = url
         self.description = describe(url)
-        self._options = {
-            "connect_timeout": CONNECT_TIMEOUT_S,
-            "options": f"-c statement_timeout={STATEMENT_TIMEOUT_MS} -c TimeZone=UTC",
-        }
         try:
             with self._connect() as conn:
                 migrate(conn)
                 _prune(conn)
-        except psycopg.OperationalError as error:
+            # Listening from the start: a commit after this (after the gallery's load, too)
+            # notifies.
+            self._listener: psycopg.Connection[Any] | None = self._listen()
+        except psycopg.Error as error:
             message = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
             raise GalleryUnavailable(f"cannot open {self.description}: {message}") from None
         self._pool: ConnectionPool[psycopg.Connection[Any]] = ConnectionPool(
             url,
             min_size=1,
             max_size=pool_size,
-            kwargs={**self._options, "autocommit": True},
+            kwargs={
+                "autocommit": True,
+                "connect_timeout": CONNECT_TIMEOUT_S,
+                "options": _SESSION_OPTIONS,
+            },
             open=True,
             name="gallery",
         )
-        # Listening from the start: a commit after this (after the gallery's load, too) notifies.
-        self._listener: psycopg.Connection[Any] | None = self._listen()
 
     def _listen(self) -> psycopg.Connection[Any]:
         listener = self._connect()
@@ -174,7 +177,12 @@ class PostgresStore:
         return listener
 
     def _connect(self, *, autocommit: bool = True) -> psycopg.Connection[Any]:
-        return psycopg.connect(self._url, autocommit=autocommit, **self._options)
+        return psycopg.connect(
+            self._url,
+            autocommit=autocommit,
+            connect_timeout=CONNECT_TIMEOUT_S,
+            options=_SESSION_OPTIONS,
+        )
 
     def close(self) -> None:
         self._pool.close()
@@ -312,7 +320,7 @@ class PostgresStore:
             ).fetchone()
         if row is None:
             raise IdentityNotFound(f"no identity with id {identity_id!r}")
-        return IdentityRecord(*row[:2], int(row[3]), row[2])
+        return IdentityRecord(row[0], row[1], int(row[3]), row[2])
 
     def list_all(self) -> list[IdentityRecord]:
         with self._pool.connection() as conn:
