@@ -85,6 +85,16 @@ def new_identity_id() -> str:
     return uuid.uuid4().hex
 
 
+def removals(owned: Sequence[tuple[str, int]]) -> list[Change]:
+    """(model id, label) rows of deleted embeddings as one removal per model."""
+    by_model: dict[str, list[int]] = {}
+    for model_id, label in owned:
+        by_model.setdefault(model_id, []).append(label)
+    return [
+        Change(model_id, np.array(labels, np.int64), None) for model_id, labels in by_model.items()
+    ]
+
+
 def batches_by_model(rows: Sequence[tuple[str, int, bytes]]) -> Iterator[EmbeddingBatch]:
     """(model_id, label, 512-byte float32 vector) rows as one batch per model, in row order.
 

@@ -50,6 +50,7 @@ from activeface.server.store import (
     Vectors,
     batches_by_model,
     new_identity_id,
+    removals,
 )
 
 log = logging.getLogger(__name__)
@@ -253,13 +254,7 @@ class PostgresStore:
             ).fetchall()
             if conn.execute("DELETE FROM identities WHERE id = %s", (identity_id,)).rowcount == 0:
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")
-            by_model: dict[str, list[int]] = {}
-            for model_id, label in owned:
-                by_model.setdefault(model_id, []).append(label)
-            changes = [
-                Change(model_id, np.array(labels, np.int64), None)
-                for model_id, labels in by_model.items()
-            ]
+            changes = removals(owned)
             for number, change in enumerate(changes):
                 position = _log_changes(
                     conn,

@@ -38,6 +38,7 @@ from activeface.server.store import (
     Vectors,
     batches_by_model,
     new_identity_id,
+    removals,
 )
 
 _SCHEMA = """
@@ -203,13 +204,7 @@ class SqliteStore:
             ).fetchall()
             if db.execute("DELETE FROM identities WHERE id = ?", (identity_id,)).rowcount == 0:
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")
-        by_model: dict[str, list[int]] = {}
-        for model_id, label in owned:
-            by_model.setdefault(model_id, []).append(label)
-        return [
-            Change(model_id, np.array(labels, np.int64), None)
-            for model_id, labels in by_model.items()
-        ]
+        return removals(owned)
 
     def restore(self, identities: Sequence[StoredIdentity]) -> None:
         try:

@@ -452,7 +452,10 @@ def test_deleted_identities_are_never_matched_and_a_rebuild_equals_the_updates(
     assert not deleted & {identity_id for identity_id, _ in incremental}
     kept = [r.id for i, r in enumerate(records) if r.id not in deleted]
     own = [answer[0] for answer, r in zip(incremental, records, strict=False) if r.id in kept]
-    assert np.mean(np.array(own) == np.array(kept)) >= 0.99  # each finds itself
+    # Each finds itself: always with the exact index; HNSW is approximate (its graph of 300
+    # nodes, 100 of them removed but still walked, missed 3 of 200 in some runs).
+    found_self = np.mean(np.array(own) == np.array(kept))
+    assert found_self == 1.0 if index == "exact" else found_self >= 0.97
     gallery.rebuild_index()
     rebuilt = answers(gallery)
     gallery.close()

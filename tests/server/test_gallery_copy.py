@@ -27,6 +27,14 @@ def _answers(gallery: Gallery, queries: np.ndarray) -> list[tuple[str, str | Non
     return [(m.identity_id, m.runner_up_name) for m in found if m is not None]
 
 
+def _copy_command(source_url: str, target_url: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        python_argv("-m", "activeface", "gallery", "copy", "--source", source_url,
+                    "--target", target_url, "--no-progress"),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
 def test_a_copy_there_and_back_keeps_identities_and_matches(
     tmp_path: Path, postgres_url: str
 ) -> None:
@@ -63,11 +71,7 @@ def test_copying_into_a_gallery_that_holds_identities_is_refused(
         gallery = Gallery(open_store(url))
         gallery.enroll("dana", MODEL, np.ones((1, 128), np.float32))
         gallery.close()
-    done = subprocess.run(
-        python_argv("-m", "activeface", "gallery", "copy", "--source", sqlite_url,
-                    "--target", postgres_url, "--no-progress"),
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    done = _copy_command(sqlite_url, postgres_url)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "holds 1 identities" in lines[0] and "Traceback" not in done.stderr
@@ -81,11 +85,7 @@ def test_the_command_copies_and_says_what(tmp_path: Path, postgres_url: str) -> 
     gallery = Gallery(open_store(sqlite_url))
     gallery.enroll("erin", MODEL, np.ones((2, 128), np.float32))
     gallery.close()
-    done = subprocess.run(
-        python_argv("-m", "activeface", "gallery", "copy", "--source", sqlite_url,
-                    "--target", postgres_url, "--no-progress"),
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    done = _copy_command(sqlite_url, postgres_url)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("copied 1 identities (2 embeddings)")
     assert "postgresql://postgres@127.0.0.1" in done.stdout
