@@ -120,6 +120,13 @@ class GalleryUnavailable(RuntimeError):
     schema this version does not know. Its message is one line, without a password."""
 
 
+class StoreUnavailable(ApiError):
+    """The gallery's database cannot be reached now (503): the request may be retried."""
+
+    status_code = 503
+    code = "gallery_unavailable"
+
+
 class InvalidCursor(ApiError):
     """A ``list_page`` cursor this gallery did not hand out (400)."""
 

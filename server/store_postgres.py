@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 import psycopg
 from psycopg.conninfo import conninfo_to_dict
-from psycopg_pool import ConnectionPool
+from psycopg_pool import ConnectionPool, PoolTimeout
 
 from activeface.server.errors import DuplicateName, IdentityNotFound
 from activeface.server.names import name_key
@@ -47,6 +48,7 @@ from activeface.server.store import (
     NewIdentity,
     PageKey,
     StoredIdentity,
+    StoreUnavailable,
     Vectors,
     batches_by_model,
     new_identity_id,
@@ -68,6 +70,14 @@ CHANGES_PER_READ = 10_000
 STATEMENT_TIMEOUT_MS = 30_000
 
 CONNECT_TIMEOUT_S = 5
+
+#: A request waits this long for a pooled connection before it is refused with a 503.
+POOL_WAIT_S = 3.0
+
+#: The pool's reconnection attempts (1 s, then doubling) give up after this; the next request
+#: then starts a fresh one at once, so a database back after a long outage is used within
+#: seconds, not after a backoff grown through the outage.
+RECONNECT_GIVE_UP_S = 5.0
 
 _SESSION_OPTIONS = f"-c statement_timeout={STATEMENT_TIMEOUT_MS} -c TimeZone=UTC"
 
@@ -170,7 +180,23 @@ class PostgresStore:
             },
             open=True,
             name="gallery",
+            # A connection the database dropped (a restart) is replaced, not handed out.
+            check=ConnectionPool.check_connection,
+            reconnect_timeout=RECONNECT_GIVE_UP_S,
         )
+
+    @contextmanager
+    def _connection(self) -> Iterator[psycopg.Connection[Any]]:
+        """A pooled connection; the database unreachable (down, restarting, the pool's wait
+        over) is :class:`StoreUnavailable` (503), not an internal error."""
+        try:
+            with self._pool.connection(timeout=POOL_WAIT_S) as conn:
+                yield conn
+        except (psycopg.OperationalError, PoolTimeout) as error:
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            raise StoreUnavailable(
+                f"the gallery database is unavailable ({first_line or type(error).__name__})"
+            ) from None
 
     def _listen(self) -> psycopg.Connection[Any]:
         listener = self._connect()
@@ -201,7 +227,7 @@ class PostgresStore:
             raise DuplicateName("two of these names are one name (NFC, ignoring case)")
         ids = [new_identity_id() for _ in people]
         counts = [len(person.embeddings) for person in people]
-        with self._pool.connection() as conn, conn.transaction():
+        with self._connection() as conn, conn.transaction():
             position = _lock_state(conn)
             existing = conn.execute(
                 "SELECT name FROM identities WHERE name_key = ANY(%s) LIMIT 1", (keys,)
@@ -234,7 +260,7 @@ class PostgresStore:
         return records, [Change(model_id, labels, vectors)]
 
     def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
-        with self._pool.connection() as conn, conn.transaction():
+        with self._connection() as conn, conn.transaction():
             position = _lock_state(conn)
             if (
                 conn.execute("SELECT 1 FROM identities WHERE id = %s", (identity_id,)).fetchone()
@@ -246,7 +272,7 @@ class PostgresStore:
         return [Change(model_id, labels, vectors)]
 
     def delete(self, identity_id: str) -> list[Change]:
-        with self._pool.connection() as conn, conn.transaction():
+        with self._connection() as conn, conn.transaction():
             position = _lock_state(conn)
             owned = conn.execute(
                 "DELETE FROM embeddings WHERE identity_id = %s RETURNING model_id, id",
@@ -270,7 +296,7 @@ class PostgresStore:
 
     def restore(self, identities: Sequence[StoredIdentity]) -> None:
         try:
-            with self._pool.connection() as conn, conn.transaction():
+            with self._connection() as conn, conn.transaction():
                 position = _lock_state(conn)
                 conn.execute(
                     "INSERT INTO identities (id, name, name_key, created_at) SELECT * FROM"
@@ -309,7 +335,7 @@ class PostgresStore:
     # -- reads --------------------------------------------------------------------------------
 
     def get(self, identity_id: str) -> IdentityRecord:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             row = conn.execute(
                 f"SELECT {_IDENTITY_COLUMNS} FROM identities i WHERE i.id = %s", (identity_id,)
             ).fetchone()
@@ -318,14 +344,14 @@ class PostgresStore:
         return IdentityRecord(row[0], row[1], int(row[3]), row[2])
 
     def list_all(self) -> list[IdentityRecord]:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             rows = conn.execute(
                 f"SELECT {_IDENTITY_COLUMNS} FROM identities i ORDER BY i.created_at, i.name"
             ).fetchall()
         return [IdentityRecord(row[0], row[1], int(row[3]), row[2]) for row in rows]
 
     def list_after(self, after: PageKey | None, limit: int) -> list[IdentityRecord]:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             if after is None:
                 rows = conn.execute(
                     f"SELECT {_IDENTITY_COLUMNS} FROM identities i"
@@ -348,7 +374,7 @@ class PostgresStore:
         return self._state("embeddings")
 
     def _state(self, column: str) -> int:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             row = conn.execute(f"SELECT {column} FROM gallery_state").fetchone()
         assert row is not None
         return int(row[0])
@@ -357,7 +383,7 @@ class PostgresStore:
         found: dict[str, list[tuple[str, bytes]]] = {
             identity_id: [] for identity_id in identity_ids
         }
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             rows = conn.execute(
                 "SELECT identity_id, model_id, vector FROM embeddings"
                 " WHERE identity_id = ANY(%s) ORDER BY id",
@@ -368,7 +394,7 @@ class PostgresStore:
         return found
 
     def owners(self, labels: Sequence[int]) -> dict[int, tuple[str, str]]:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             rows = conn.execute(
                 "SELECT e.id, i.id, i.name FROM embeddings e JOIN identities i"
                 " ON i.id = e.identity_id WHERE e.id = ANY(%s)",
@@ -396,7 +422,7 @@ class PostgresStore:
             conn.close()
 
     def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             rows = conn.execute(
                 "SELECT c.seq, c.model_id, c.added, c.embedding_id, e.vector"
                 " FROM gallery_changes c LEFT JOIN embeddings e"
@@ -414,7 +440,7 @@ class PostgresStore:
         return int(rows[-1][0]), _grouped(rows)
 
     def wake(self) -> None:
-        with self._pool.connection() as conn:
+        with self._connection() as conn:
             conn.execute("SELECT pg_notify(%s, 'wake')", (CHANNEL,))
 
     def wait_for_changes(self, timeout_s: float) -> None:

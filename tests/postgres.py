@@ -132,7 +132,8 @@ class PostgresCluster:
         if not self.data_dir.exists():
             self._initdb()
         for attempt in range(START_ATTEMPTS):
-            self.port = free_port()
+            # A restart keeps its port (clients reconnect to the same URL) while it is free.
+            self.port = self.port if attempt == 0 and self.port else free_port()
             options = {
                 "listen_addresses": "'127.0.0.1'",
                 "port": str(self.port),

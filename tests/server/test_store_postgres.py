@@ -12,7 +12,7 @@ import psycopg
 import pytest
 
 from activeface.server.gallery import Gallery, open_store
-from activeface.server.store import GalleryUnavailable
+from activeface.server.store import GalleryUnavailable, StoreUnavailable
 from activeface.server.store_postgres import MIGRATIONS, describe
 
 MODEL = "model-a"
@@ -116,3 +116,29 @@ def test_an_unreachable_database_is_one_line_without_the_password() -> None:
     assert message.startswith("cannot open postgresql://alice@127.0.0.1:1/gallery: ")
     assert "s3cret" not in message and "\n" not in message
     assert describe(url) == "postgresql://alice@127.0.0.1:1/gallery"
+
+
+def test_a_database_restart_is_a_503_then_served_again() -> None:
+    """While the database is down, reads and writes are StoreUnavailable (503, retryable), not
+    internal errors; once it is back, the pool reconnects and the follower catches up."""
+    from postgres import PostgresCluster
+
+    with PostgresCluster() as cluster:
+        url = cluster.create_database()
+        gallery, other = Gallery(open_store(url)), Gallery(open_store(url))
+        vectors = _vectors(2, seed=3)
+        gina = gallery.enroll("gina", MODEL, vectors[:1])
+        cluster.stop()
+        for attempt in (
+            lambda: gallery.get(gina.id),
+            lambda: gallery.enroll("hal", MODEL, vectors),
+        ):
+            with pytest.raises(StoreUnavailable) as refused:
+                attempt()
+            assert refused.value.status_code == 503
+        cluster.start()
+        _within(15.0, lambda: gallery.get(gina.id).name == "gina")
+        other.enroll("hal", MODEL, vectors[1:2])
+        _within(15.0, lambda: _named(gallery, vectors[1]) == "hal")
+        gallery.close()
+        other.close()
