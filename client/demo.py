@@ -94,13 +94,11 @@ def _run_to_end(
         raise DemoError(f"`activeface {' '.join(args)}` failed ({status}); see {log_path}")
 
 
-def _telemetry_p50(server_url: str, series: str) -> float | None:
+def _telemetry_p50(local: LocalStack, series: str) -> float | None:
     """The p50 of a dashboard series (all points of this run: the server started with it)."""
-    import httpx
-
-    snapshot = httpx.get(f"{server_url}/v1/telemetry", timeout=10.0).json()
-    values = snapshot["series"].get(series, {}).get("value", [])
-    return round(float(np.percentile(values, 50)), 3) if values else None
+    with local.client(timeout_s=10.0) as client:
+        found = client.telemetry().series.get(series)
+    return round(float(np.percentile(found.value, 50)), 3) if found and found.value else None
 
 
 def run(settings: DemoSettings) -> int:
@@ -139,7 +137,8 @@ def run(settings: DemoSettings) -> int:
                         )
                     )
                 )
-            console.print(f"dashboard: [bold]{local.server_url}/dashboard[/bold]")
+            # One line, never wrapped: tests and scripts read the link from the output.
+            console.print(f"dashboard: [bold]{local.dashboard_url()}[/bold]", soft_wrap=True)
             rng = np.random.default_rng(settings.seed)
             for index in range(settings.episodes):
                 person_index = int(rng.integers(len(people)))
@@ -163,8 +162,8 @@ def run(settings: DemoSettings) -> int:
                     f"({mission.confidence:.2f}) in {mission.steps} steps, {mission.wall_s:.1f} s"
                 )
             latency = {
-                "frame_to_cmd_ms_p50": _telemetry_p50(local.server_url, "frame_to_cmd_ms"),
-                "recognition_ms_p50": _telemetry_p50(local.server_url, "recognition_ms"),
+                "frame_to_cmd_ms_p50": _telemetry_p50(local, "frame_to_cmd_ms"),
+                "recognition_ms_p50": _telemetry_p50(local, "recognition_ms"),
             }
             dashboard_url = f"{local.server_url}/dashboard"
     except KeyboardInterrupt:

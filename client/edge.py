@@ -497,16 +497,23 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
 
     from activeface.zenoh_session import open_session
 
+    # A key of scope recognize: identify, detect and telemetry all need one.
+    api_key = settings.resolve_api_key()
+    if api_key is None:
+        log.warning("no API key (ACTIVEFACE_API_KEY or --api-key-file): the service refuses "
+                    "identify and detect")  # fmt: skip
     client = RecognitionClient(
-        settings.server_url, timeout_s=settings.http_timeout_s, retries=settings.http_retries
+        settings.server_url,
+        api_key=api_key,
+        timeout_s=settings.http_timeout_s,
+        retries=settings.http_retries,
     )
     with ExitStack() as stack:
         stack.callback(client.close)
         telemetry = None
         if settings.dashboard:
-            api_key = settings.resolve_api_key()
             if api_key is None:
-                raise ValueError("--dashboard needs the gallery key: ACTIVEFACE_API_KEY or a file")
+                raise ValueError("--dashboard needs a recognize key: ACTIVEFACE_API_KEY or a file")
             # Its own client, no retries: a slow dashboard must never delay identify calls.
             feed = stack.enter_context(
                 RecognitionClient(settings.server_url, api_key=api_key, timeout_s=2.0, retries=0)

@@ -30,6 +30,7 @@ from activeface.server.schemas import (
     Identity,
     ReadyResponse,
     TelemetryBatch,
+    TelemetrySnapshot,
     UploadLimits,
 )
 
@@ -242,7 +243,7 @@ class RecognitionClient:
         return ReadyResponse.model_validate_json(response.content)
 
     def post_telemetry(self, batch: TelemetryBatch) -> None:
-        """Report an edge's latest numbers to the dashboard (needs the gallery key)."""
+        """Report an edge's latest numbers to the dashboard (needs a ``recognize`` key)."""
         self._request(
             "POST",
             "/v1/telemetry",
@@ -250,6 +251,18 @@ class RecognitionClient:
             content=batch.model_dump_json(exclude_none=True),
             headers={"Content-Type": "application/json"},
         )
+
+    def telemetry(self, after: int = 0) -> TelemetrySnapshot:
+        """The dashboard's numbers newer than ``after`` (needs a ``view`` key)."""
+        response = self._request("GET", "/v1/telemetry", idempotent=True, params={"after": after})
+        return TelemetrySnapshot.model_validate_json(response.content)
+
+    def dashboard_url(self) -> str:
+        """A dashboard link for a browser, valid for minutes (needs a ``view`` key): the
+        browser that opens it gets a session cookie, and the page never holds a key."""
+        response = self._request("POST", "/v1/dashboard/tokens", idempotent=False)
+        path = str(response.json()["path"])
+        return f"{str(self._http.base_url).rstrip('/')}{path}"
 
     def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> ReadyResponse:
         """Poll ``/readyz`` until the models are loaded; raise ServiceUnavailable after timeout."""

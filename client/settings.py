@@ -18,14 +18,16 @@ UploadEncoding = Literal["jpeg", "png"]
 
 
 class ApiKeySettings(BaseSettings):
-    """Where a client finds the service's gallery key (also needed to post telemetry)."""
+    """Where a client finds its API key: the edge needs one of scope ``recognize``, the gallery
+    commands an ``admin`` one (``activeface keys add``; docs/api.md, Keys)."""
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
     api_key: SecretStr | None = None
     api_key_file: Path | None = Field(
         default=None,
-        description="File holding the gallery key; default: the local server's data_dir/api_key.",
+        description="File holding the API key; default: the local server's admin key, "
+        "data_dir/api_key.",
     )
 
     def resolve_api_key(self) -> str | None:
@@ -119,7 +121,7 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
         json_schema_extra=cli(aliases=["--summary"]),
     )
     dashboard: bool = Field(
-        default=False, description="Feed the server's /dashboard (needs the gallery key)."
+        default=False, description="Feed the server's /dashboard (needs a recognize key)."
     )
 
     shipped_policy_name = field_validator("policy")(resolve_optional_policy)

@@ -2,7 +2,7 @@
 
 What the demo, the evaluation's Zenoh transport and the pipeline benchmark share:
 
-1. ``activeface server --people simulated`` with a fresh SQLite gallery and a random key;
+1. ``activeface server --people simulated`` with a fresh SQLite gallery and a random admin key;
 2. every person enrolled over HTTP from their ``gallery.png`` (frontal, 1 m; written first where
    it is missing);
 3. ``activeface sim`` (lockstep or realtime) listening on a free loopback Zenoh endpoint;
@@ -84,8 +84,18 @@ class LocalStack:
 
     @property
     def child_env(self) -> dict[str, str]:
-        """Environment of a child that talks to the server (its gallery key)."""
+        """Environment of a child that talks to the server (its admin key)."""
         return {"ACTIVEFACE_API_KEY": self.api_key}
+
+    def client(self, timeout_s: float = 120.0) -> RecognitionClient:
+        """A client of the stack's server, with its admin key."""
+        return RecognitionClient(self.server_url, api_key=self.api_key, timeout_s=timeout_s)
+
+    def dashboard_url(self) -> str:
+        """A link that opens the server's dashboard in a browser (for minutes; the browser then
+        keeps a session cookie)."""
+        with self.client(timeout_s=10.0) as client:
+            return client.dashboard_url()
 
     @property
     def server_url(self) -> str:
@@ -151,7 +161,7 @@ class LocalStack:
             from activeface.sim.settings import WorldConfig
 
             write_gallery_images(missing, WorldConfig())
-        with RecognitionClient(self.server_url, api_key=self.api_key, timeout_s=120.0) as client:
+        with self.client() as client:
             for person in self.options.people:
                 client.enroll(person.name, [person / "gallery.png"])
 

@@ -30,7 +30,7 @@ from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
 from activeface.server.routes import ROUTERS
 from activeface.server.routes.deps import ServiceRuntime
-from activeface.server.security import load_or_create_api_key
+from activeface.server.security import RedactTokens, load_key_ring
 from activeface.server.service import RecognitionService
 from activeface.server.settings import ServerSettings
 
@@ -145,14 +145,20 @@ def _install_middleware(app: FastAPI, settings: ServerSettings, metrics: ServerM
         body_timeout_s=settings.body_timeout_s,
     )
     if settings.cors_origins:
-        # Only the configured origins; a page there may write with the key like any client.
+        # Only the configured origins; a page there may use a key like any client.
         app.add_middleware(
             JsonCorsMiddleware,
             allow_origins=settings.cors_origins,
             allow_methods=["GET", "POST", "DELETE"],
-            allow_headers=["X-API-Key", "Content-Type"],
+            allow_headers=["X-API-Key", "Authorization", "Content-Type"],
         )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+
+
+def _redact_tokens_in_access_log() -> None:
+    access_log = logging.getLogger("uvicorn.access")
+    if not any(isinstance(f, RedactTokens) for f in access_log.filters):
+        access_log.addFilter(RedactTokens())
 
 
 def create_app(
@@ -164,8 +170,10 @@ def create_app(
     """
     metrics = ServerMetrics()
     gallery = Gallery(settings.gallery_path)
-    api_key = load_or_create_api_key(
-        settings.api_key.get_secret_value() if settings.api_key else None, settings.api_key_path
+    keys = load_key_ring(
+        settings.api_key.get_secret_value() if settings.api_key else None,
+        settings.keys_path,
+        settings.api_key_path,
     )
     admission = PixelAdmission(
         settings.max_inflight_pixels, settings.max_queued_images, settings.queue_timeout_s
@@ -175,7 +183,7 @@ def create_app(
         settings=settings,
         metrics=metrics,
         gallery=gallery,
-        api_key=api_key,
+        keys=keys,
         admission=admission,
     )
     app = FastAPI(
@@ -185,6 +193,7 @@ def create_app(
         lifespan=_lifespan(runtime, backend_factory or (lambda: create_backend(settings))),
     )
     app.state.runtime = runtime  # what the route dependencies read (routes/deps.py)
+    _redact_tokens_in_access_log()
     app.state.metrics = metrics  # the HTTP protocol counts the connections it refuses there
     _install_error_handlers(app)
     _install_middleware(app, settings, metrics)

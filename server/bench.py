@@ -23,6 +23,9 @@ from activeface.samples import framed, load_photo, to_jpeg
 from activeface.server.bench_options import ServerBenchOptions
 
 IMAGE_SIZE = (640, 480)
+BENCH_KEY = "bench"
+"""The admin key of the servers the benchmarks start (each on a throw-away data dir)."""
+_AUTH = {"X-API-Key": BENCH_KEY}
 
 
 def benchmark_image() -> bytes:
@@ -45,9 +48,9 @@ def run_server_benchmark(options: ServerBenchOptions) -> dict[str, object]:
     with (
         tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,
         ServerProcess(
-            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": "bench"}
+            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": BENCH_KEY}
         ) as server,
-        httpx.Client(base_url=server.url, timeout=120.0) as client,
+        httpx.Client(base_url=server.url, timeout=120.0, headers=_AUTH) as client,
     ):
         ready = client.get("/readyz").json()
         _identify(client, image)  # warm-up: first-call allocations
@@ -61,7 +64,8 @@ def run_server_benchmark(options: ServerBenchOptions) -> dict[str, object]:
             )
         ]
         clients = [
-            httpx.Client(base_url=server.url, timeout=120.0) for _ in range(options.concurrency)
+            httpx.Client(base_url=server.url, timeout=120.0, headers=_AUTH)
+            for _ in range(options.concurrency)
         ]
         try:
             start = time.perf_counter()

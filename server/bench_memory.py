@@ -21,6 +21,7 @@ import httpx
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg
+from activeface.server.bench import BENCH_KEY
 from activeface.server.bench_options import MemoryBenchOptions
 
 IMAGE_SIZE = (4000, 3000)
@@ -77,7 +78,10 @@ def _identify(url: str, image: bytes) -> tuple[int, float, bool]:
     """(status, latency ms, whether a 503 carried Retry-After) of one request."""
     start = time.perf_counter()
     response = httpx.post(
-        f"{url}/v1/identify", content=image, headers={"Content-Type": "image/jpeg"}, timeout=300.0
+        f"{url}/v1/identify",
+        content=image,
+        headers={"Content-Type": "image/jpeg", "X-API-Key": BENCH_KEY},
+        timeout=300.0,
     )
     latency_ms = (time.perf_counter() - start) * 1000.0
     if response.status_code == 200 and len(response.json()["faces"]) != 1:
@@ -90,7 +94,7 @@ def run_memory_benchmark(options: MemoryBenchOptions) -> dict[str, object]:
     with (
         tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,
         ServerProcess(
-            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": "bench"}
+            Path(data_dir), extra_args=options.server_args, env={"ACTIVEFACE_API_KEY": BENCH_KEY}
         ) as server,
     ):
         ready = httpx.get(f"{server.url}/readyz").json()

@@ -58,6 +58,9 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     from activeface import policies
 
     policies.register(actions)
+    from activeface.server import keys_commands
+
+    keys_commands.register(subparsers)
 
 
 def run_server(args: argparse.Namespace) -> int:

@@ -5,7 +5,8 @@ recognitions with their round trip, the latest camera frame) to ``POST /v1/telem
 service adds its own pipeline stage timings. The page reads ``GET /v1/telemetry/stream`` (Server-
 Sent Events of :class:`TelemetrySnapshot` deltas). Everything is kept in memory, bounded, and lost
 on restart: the dashboard shows the last minutes, Prometheus keeps the history. The routes are
-in :mod:`activeface.server.routes.dashboard`.
+in :mod:`activeface.server.routes.dashboard`; who may read them, :mod:`activeface.server.security`
+(a browser holds no key: it opens a link token once and then keeps a session cookie).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from collections import deque
 from importlib import resources
 
 from PIL import Image, UnidentifiedImageError
+from pydantic import BaseModel, Field
 
 from activeface.server import schemas
 from activeface.server.errors import ApiError, UndecodableImage
@@ -30,6 +32,15 @@ STREAM_PERIOD_S = 0.5
 """Seconds between two looks of the event stream for new points."""
 KEEPALIVE_S = 15.0
 """Seconds of silence after which the event stream sends a comment (proxies drop idle ones)."""
+
+
+class DashboardToken(BaseModel):
+    """A dashboard link: open ``path`` on this server (once the browser has it, the cookie
+    takes over) before ``expires_at``."""
+
+    token: str = Field(description="The link token (also in `path`).")
+    path: str = Field(description="`/dashboard?token=...`: relative to the server's URL.")
+    expires_at: int = Field(description="When the link stops working (Unix seconds).")
 
 
 class NoFrame(ApiError):

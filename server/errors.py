@@ -62,6 +62,25 @@ class WrongApiKey(ApiError):
     code = "wrong_api_key"
 
 
+class InsufficientScope(ApiError):
+    """A valid key of a scope that does not cover the route."""
+
+    status_code = 403
+    code = "insufficient_scope"
+
+
+class WrongToken(ApiError):
+    """A dashboard token or cookie that is tampered, foreign, or of a revoked key."""
+
+    status_code = 403
+    code = "wrong_token"
+
+
+class ExpiredToken(ApiError):
+    status_code = 401
+    code = "expired_token"
+
+
 class IdentityNotFound(ApiError):
     status_code = 404
     code = "identity_not_found"

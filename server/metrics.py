@@ -41,6 +41,13 @@ class ServerMetrics:
             ["reason"],
             registry=self.registry,
         )
+        self.auth_refusals = Counter(
+            "activeface_auth_refusals",
+            "Requests refused for their key, token or cookie, by reason (missing, wrong, scope, "
+            "expired) and route template.",
+            ["reason", "route"],
+            registry=self.registry,
+        )
         self.images_waiting = Gauge(
             "activeface_images_waiting",
             "Requests waiting for the pixel budget to decode and detect.",

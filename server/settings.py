@@ -34,7 +34,27 @@ class ServerSettings(BaseSettings):
     )
     api_key: SecretStr | None = Field(
         default=None,
-        description="Key for gallery writes; when unset a random key is kept in data_dir/api_key.",
+        description="One admin key; when unset, data_dir/api_key is (generated there when the "
+        "keys file has no admin key).",
+    )
+    keys_file: Path | None = Field(
+        default=None,
+        description="The scoped keys (hashed; docs/api.md, Keys), re-read when it changes; "
+        "default data_dir/keys.json.",
+    )
+    dashboard_link_ttl_s: int = Field(
+        default=300, gt=0, le=86_400, description="A dashboard link token expires after this."
+    )
+    dashboard_session_ttl_s: int = Field(
+        default=12 * 3600,
+        gt=0,
+        le=30 * 86_400,
+        description="The dashboard's session cookie expires after this.",
+    )
+    cookie_secure: bool = Field(
+        default=False,
+        description="Mark the dashboard cookie Secure (set it behind a TLS load balancer; "
+        "requests that arrive over https get it anyway).",
     )
     cache_dir: Path = Field(
         default_factory=default_cache_dir,
@@ -150,6 +170,10 @@ class ServerSettings(BaseSettings):
     @property
     def api_key_path(self) -> Path:
         return self.data_dir / "api_key"
+
+    @property
+    def keys_path(self) -> Path:
+        return self.keys_file or self.data_dir / "keys.json"
 
     @model_validator(mode="after")
     def _simulated_defaults(self) -> ServerSettings:

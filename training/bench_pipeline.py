@@ -45,7 +45,9 @@ def _episode(
         server_url=local.server_url, target=person_dir.name, target_confidence=0.3,
         max_steps=max_steps, missions=1, zenoh_connect=[local.endpoint],
     )  # fmt: skip
-    with RecognitionClient(local.server_url, timeout_s=30.0, retries=1) as client:
+    with RecognitionClient(
+        local.server_url, api_key=local.api_key, timeout_s=30.0, retries=1
+    ) as client:
         edge = EdgeNode(edge_settings, build_controller(edge_settings, client), client)
         with open_session(edge_settings) as edge_session:
             (summary,) = edge.run(edge_session)

@@ -1,7 +1,9 @@
 """The dashboard (tag ``dashboard``): the live page, its script and the telemetry endpoints.
 
 The page and its script are left out of the OpenAPI document (they are no API); the telemetry
-store is :class:`activeface.server.dashboard.TelemetryHub`, one per app.
+store is :class:`activeface.server.dashboard.TelemetryHub`, one per app. Edges post telemetry
+with a ``recognize`` key; the page and what it reads need ``view``: a key, or the session cookie
+that ``GET /dashboard?token=`` sets from a link made by ``POST /v1/dashboard/tokens``.
 """
 
 from __future__ import annotations
@@ -11,23 +13,40 @@ import time
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
-from fastapi.responses import HTMLResponse, StreamingResponse
+from fastapi import APIRouter, Query, Request, Response, Security
+from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
+from fastapi.security import SecurityScopes
 
 from activeface.server import schemas
 from activeface.server.dashboard import (
     KEEPALIVE_S,
     STREAM_PERIOD_S,
+    DashboardToken,
     NoFrame,
     asset,
     decode_frame,
 )
-from activeface.server.routes.deps import KEY_REQUIRED, Telemetry
-from activeface.server.routes.openapi import INTERNAL_ERROR
+from activeface.server.keys import KeyRecord
+from activeface.server.routes.deps import (
+    SESSION_COOKIE_NAME,
+    BearerKey,
+    CookieSession,
+    HeaderKey,
+    Runtime,
+    Telemetry,
+    counted,
+    key_of,
+    requires,
+    viewer_of,
+)
+from activeface.server.routes.openapi import AUTH_ERRORS, INTERNAL_ERROR
+from activeface.server.security import mint_token, verify_token
 
-router = APIRouter(tags=["dashboard"], responses=INTERNAL_ERROR)
+router = APIRouter(tags=["dashboard"], responses={**AUTH_ERRORS, **INTERNAL_ERROR})
 
 _NO_CACHE = {"Cache-Control": "no-store"}
+# The page's URL may hold a link token: no Referer for anything it loads or links to.
+_PAGE_HEADERS = {**_NO_CACHE, "Referrer-Policy": "no-referrer"}
 
 
 @router.get(
@@ -36,20 +55,66 @@ _NO_CACHE = {"Cache-Control": "no-store"}
     response_class=HTMLResponse,
     include_in_schema=False,
 )
-async def page() -> HTMLResponse:
-    return HTMLResponse(asset("dashboard.html"), headers=_NO_CACHE)
+async def page(
+    request: Request,
+    runtime: Runtime,
+    header: HeaderKey = None,
+    bearer: BearerKey = None,
+    session: CookieSession = None,
+    token: Annotated[str | None, Query(description="A link token (createDashboardToken).")] = None,
+) -> Response:
+    """The page for a ``view`` key or session; with ``?token=``, the link's exchange: a session
+    cookie (HttpOnly, SameSite=Strict) and a redirect to the URL without the token."""
+    if token is None:
+        await viewer_of(SecurityScopes(["view"]), request, runtime, header, bearer, session)
+        return HTMLResponse(asset("dashboard.html"), headers=_PAGE_HEADERS)
+    minted_by = counted(request, runtime, lambda: verify_token(runtime.keys, "link", token))
+    settings = runtime.settings
+    cookie = mint_token(runtime.keys, "session", minted_by, settings.dashboard_session_ttl_s)
+    response = RedirectResponse("/dashboard", status_code=303, headers=_PAGE_HEADERS)
+    response.set_cookie(
+        SESSION_COOKIE_NAME,
+        cookie.text,
+        max_age=settings.dashboard_session_ttl_s,
+        path="/",
+        httponly=True,
+        samesite="strict",
+        secure=settings.cookie_secure or request.url.scheme == "https",
+    )
+    return response
 
 
-@router.get("/dashboard/dashboard.js", operation_id="getDashboardScript", include_in_schema=False)
+@router.get(
+    "/dashboard/dashboard.js",
+    operation_id="getDashboardScript",
+    include_in_schema=False,
+    dependencies=requires("view", cookie=True),
+)
 async def script() -> Response:
     return Response(asset("dashboard.js"), media_type="text/javascript", headers=_NO_CACHE)
+
+
+@router.post(
+    "/v1/dashboard/tokens",
+    operation_id="createDashboardToken",
+    status_code=201,
+    response_model=DashboardToken,
+    summary="A dashboard link for a browser: open its path within minutes (docs/api.md).",
+)
+async def create_token(
+    runtime: Runtime, caller: Annotated[KeyRecord, Security(key_of, scopes=["view"])]
+) -> DashboardToken:
+    link = mint_token(runtime.keys, "link", caller, runtime.settings.dashboard_link_ttl_s)
+    return DashboardToken(
+        token=link.text, path=f"/dashboard?token={link.text}", expires_at=link.expires_at
+    )
 
 
 @router.post(
     "/v1/telemetry",
     operation_id="reportTelemetry",
     status_code=204,
-    dependencies=KEY_REQUIRED,
+    dependencies=requires("recognize"),
     summary="An edge process reports its latest commands, recognitions and camera frame.",
 )
 async def post_telemetry(batch: schemas.TelemetryBatch, telemetry: Telemetry) -> Response:
@@ -58,7 +123,12 @@ async def post_telemetry(batch: schemas.TelemetryBatch, telemetry: Telemetry) ->
     return Response(status_code=204)
 
 
-@router.get("/v1/telemetry", operation_id="getTelemetry", response_model=schemas.TelemetrySnapshot)
+@router.get(
+    "/v1/telemetry",
+    operation_id="getTelemetry",
+    response_model=schemas.TelemetrySnapshot,
+    dependencies=requires("view", cookie=True),
+)
 async def get_telemetry(
     telemetry: Telemetry,
     after: Annotated[int, Query(ge=0, description="Only points newer than this seq.")] = 0,
@@ -71,6 +141,7 @@ async def get_telemetry(
     operation_id="getTelemetryFrame",
     response_class=Response,
     responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": schemas.ErrorResponse}},
+    dependencies=requires("view", cookie=True),
 )
 async def latest_frame(telemetry: Telemetry) -> Response:
     frame = telemetry.frame()
@@ -85,6 +156,7 @@ async def latest_frame(telemetry: Telemetry) -> Response:
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}},
     summary="Server-Sent Events: a TelemetrySnapshot of what is new, every half second.",
+    dependencies=requires("view", cookie=True),
 )
 async def stream(
     request: Request,

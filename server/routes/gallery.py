@@ -1,4 +1,4 @@
-"""The gallery (tag ``gallery``): enrolled identities; writes need the gallery key."""
+"""The gallery (tag ``gallery``): enrolled identities; reads and writes need an admin key."""
 
 from __future__ import annotations
 
@@ -9,11 +9,16 @@ from fastapi.concurrency import run_in_threadpool
 
 from activeface.server import schemas
 from activeface.server.gallery import validate_name
-from activeface.server.routes.deps import KEY_REQUIRED, GalleryDep, Runtime, Service
-from activeface.server.routes.openapi import DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
+from activeface.server.routes.deps import GalleryDep, Runtime, Service, requires
+from activeface.server.routes.openapi import AUTH_ERRORS, DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
 from activeface.server.service import UploadedImage, to_identity
 
-router = APIRouter(tags=["gallery"], responses=INTERNAL_ERROR)
+# The names and faces of the watch list are biometric personal data: admin keys only.
+router = APIRouter(
+    tags=["gallery"],
+    responses={**AUTH_ERRORS, **INTERNAL_ERROR},
+    dependencies=requires("admin"),
+)
 
 Images = Annotated[list[UploadFile], File(description="Images, exactly one face each.")]
 
@@ -31,7 +36,6 @@ async def _read_uploads(images: list[UploadFile]) -> list[UploadedImage]:
     response_model=schemas.Identity,
     status_code=201,
     responses={**ERRORS, **DUPLICATE_NAME},
-    dependencies=KEY_REQUIRED,
 )
 async def enroll(
     name: Annotated[
@@ -74,7 +78,6 @@ def get_identity(identity_id: str, gallery: GalleryDep) -> schemas.Identity:
     operation_id="addIdentityImages",
     response_model=schemas.Identity,
     responses=ERRORS,
-    dependencies=KEY_REQUIRED,
 )
 async def add_images(
     identity_id: str, images: Images, service: Service, runtime: Runtime
@@ -90,7 +93,6 @@ async def add_images(
     operation_id="deleteIdentity",
     status_code=204,
     responses=ERRORS,
-    dependencies=KEY_REQUIRED,
 )
 async def delete_identity(identity_id: str, runtime: Runtime) -> Response:
     # Deleting needs no model: it works while they load (the gauges are set once they are).

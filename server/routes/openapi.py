@@ -17,11 +17,16 @@ INTERNAL_ERROR: dict[int | str, dict[str, Any]] = {
 }
 """Declared on every route (each router's ``responses``): any route may meet a bug."""
 
+AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: _error("No API key (`missing_api_key`), or an expired dashboard session"),
+    403: _error("A key nobody holds (`wrong_api_key`), or one of another scope "
+                "(`insufficient_scope`)"),
+}  # fmt: skip
+"""Declared by every router that needs a key (docs/api.md, Keys)."""
+
 ERRORS: dict[int | str, dict[str, Any]] = {
     status: _error(description)
     for status, description in {
-        401: "Missing API key",
-        403: "Wrong API key",
         404: "Not found",
         413: "Body or image too large",
         415: "Unsupported image type",
@@ -29,7 +34,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         503: "Models still loading",
     }.items()
 }
-"""The client errors of the recognition and gallery routes, each a JSON error body."""
+"""The other client errors of the recognition and gallery routes, each a JSON error body."""
 
 DUPLICATE_NAME: dict[int | str, dict[str, Any]] = {409: _error("Duplicate identity name")}
 

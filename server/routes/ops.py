@@ -1,7 +1,9 @@
 """Operations (tag ``ops``): liveness, readiness and Prometheus metrics.
 
 These are for probes and scrapers, not API clients: they are left out of the OpenAPI document
-(docs/api.md, Operations, describes them) and answer like any route.
+(docs/api.md, Operations, describes them) and answer like any route. The probes need no key
+(they tell only that the service is up and ready); ``/metrics`` needs a ``metrics`` key: it
+counts the watch list and who is refused.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from activeface.server import schemas
-from activeface.server.routes.deps import Runtime, Service
+from activeface.server.routes.deps import Runtime, Service, requires
 
 router = APIRouter(tags=["ops"], include_in_schema=False)
 
@@ -37,6 +39,11 @@ async def readyz(runtime: Runtime, service: Service) -> schemas.ReadyResponse:
     )
 
 
-@router.get("/metrics", operation_id="getMetrics", response_class=Response)
+@router.get(
+    "/metrics",
+    operation_id="getMetrics",
+    response_class=Response,
+    dependencies=requires("metrics"),
+)
 async def prometheus_metrics(runtime: Runtime) -> Response:
     return Response(generate_latest(runtime.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,7 +1,8 @@
 """Recognition (tag ``recognition``): identify and detect the faces of one image.
 
-Both read the image themselves (raw body or multipart field ``image``), so that the declared
-type is checked before the body is read; :data:`.openapi.IMAGE_BODY` documents it.
+Both need a ``recognize`` key (an edge's) or an admin one. Both read the image themselves (raw
+body or multipart field ``image``), so that the declared type is checked before the body is
+read; :data:`.openapi.IMAGE_BODY` documents it.
 """
 
 from __future__ import annotations
@@ -13,10 +14,14 @@ from starlette.datastructures import UploadFile as StarletteUploadFile
 from activeface.server import schemas
 from activeface.server.errors import UndecodableImage
 from activeface.server.imaging import check_declared_type
-from activeface.server.routes.deps import Runtime, Service, Telemetry
-from activeface.server.routes.openapi import ERRORS, IMAGE_BODY, INTERNAL_ERROR
+from activeface.server.routes.deps import Runtime, Service, Telemetry, requires
+from activeface.server.routes.openapi import AUTH_ERRORS, ERRORS, IMAGE_BODY, INTERNAL_ERROR
 
-router = APIRouter(tags=["recognition"], responses={**ERRORS, **INTERNAL_ERROR})
+router = APIRouter(
+    tags=["recognition"],
+    responses={**AUTH_ERRORS, **ERRORS, **INTERNAL_ERROR},
+    dependencies=requires("recognize"),
+)
 
 
 async def read_image_body(request: Request) -> bytes:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -45,17 +46,19 @@ def browser() -> Iterator[webdriver.Chrome]:
         driver.quit()
 
 
-def _wait_for_page(url: str, demo: ChildProcess, timeout_s: float = 300.0) -> None:
+def _wait_for_link(demo: ChildProcess, timeout_s: float = 300.0) -> str:
+    """The dashboard link the demo prints (a token in the URL: the page holds no key)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert demo.returncode is None, f"the demo exited early; see {demo.log_path}"
-        try:
-            if httpx.get(url, timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
+        if demo.log_path.exists():
+            found = re.search(
+                r"dashboard: (http://\S+/dashboard\?token=\S+)", demo.log_path.read_text()
+            )
+            if found:
+                return found.group(1)
         time.sleep(0.2)
-    raise AssertionError(f"no dashboard at {url} within {timeout_s} s")
+    raise AssertionError(f"no dashboard link in {demo.log_path} within {timeout_s} s")
 
 
 def _chart_points(driver: webdriver.Chrome) -> dict[str, int]:
@@ -79,9 +82,12 @@ def test_demo_flies_missions_and_the_dashboard_fills_live(
         tmp_path / "demo.log",
     )  # fmt: skip
     with demo:
-        url = f"http://127.0.0.1:{port}/dashboard"
-        _wait_for_page(url, demo)
-        browser.get(url)
+        link = _wait_for_link(demo)
+        assert link.startswith(f"http://127.0.0.1:{port}/dashboard?token=")
+        assert httpx.get(f"http://127.0.0.1:{port}/dashboard").status_code == 401  # no key
+        browser.get(link)
+        # The link was exchanged for a session cookie, and the address bar lost the token.
+        assert browser.current_url == f"http://127.0.0.1:{port}/dashboard"
         first = _chart_points(browser)  # before the sim is up: no mission has flown yet
         deadline = time.monotonic() + 300
         while demo.returncode is None and time.monotonic() < deadline:

@@ -91,7 +91,7 @@ class _Drone:
 
 @contextmanager
 def _running_edge(
-    server_url: str, breaker_reset_s: float = 0.3, hires: np.ndarray | None = None
+    server_url: str, api_key: str, breaker_reset_s: float = 0.3, hires: np.ndarray | None = None
 ) -> Iterator[tuple[EdgeNode, _Drone]]:
     """A static-controller edge loop in a thread against ``server_url``, and the test's drone
     peered with it; the loop is stopped (its summaries written) on exit."""
@@ -101,7 +101,7 @@ def _running_edge(
         http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=breaker_reset_s,
         zenoh_connect=[endpoint],
     )  # fmt: skip
-    with RecognitionClient(server_url, timeout_s=5.0, retries=0) as client:
+    with RecognitionClient(server_url, api_key=api_key, timeout_s=5.0, retries=0) as client:
         node = EdgeNode(settings, StaticController(), client)
         with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
             drone = _Drone(drone_session)
@@ -118,8 +118,8 @@ def _running_edge(
 
 
 @pytest.fixture()
-def edge_and_drone(hopper_server: ServerProcess) -> Iterator[tuple[EdgeNode, _Drone]]:
-    with _running_edge(hopper_server.url) as running:
+def edge_and_drone(hopper_server: ServerProcess, api_key: str) -> Iterator[tuple[EdgeNode, _Drone]]:
+    with _running_edge(hopper_server.url, api_key) as running:
         yield running
 
 
@@ -259,7 +259,7 @@ def test_a_request_the_service_refuses_is_not_an_outage(tmp_path: Path, api_key:
     args = ["--detector", "hog"]
     first = ServerProcess(tmp_path / "server", port=port, extra_args=args, env=env).start()
     try:
-        with _running_edge(first.url, breaker_reset_s=30.0) as (node, drone):
+        with _running_edge(first.url, api_key, breaker_reset_s=30.0) as (node, drone):
             assert drone.send(_frame(), 1).frame_id == 1
             assert drone.last_event().error is None  # limits read: 40 MP
             first.stop()
@@ -309,7 +309,10 @@ def test_a_4k_hires_frame_is_fitted_to_the_service_limits_and_recognized(
         with RecognitionClient(server.url, api_key=api_key) as client:
             client.enroll("grace", [to_array(load_photo("grace_hopper"))])
         hires = to_array(framed(load_photo("grace_hopper"), 3840, 2160))
-        with _running_edge(server.url, breaker_reset_s=30.0, hires=hires) as (node, drone):
+        with _running_edge(server.url, api_key, breaker_reset_s=30.0, hires=hires) as (
+            node,
+            drone,
+        ):
             assert drone.send(_frame(), frame_id=1).frame_id == 1
             event = drone.last_event()
             assert event.error is None and event.identity == "grace", event

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-from activeface.client.http import RecognitionClient
 from activeface.client.stack import LocalStack, StackError, StackOptions
 from activeface.process import ChildProcess
 
@@ -36,7 +35,7 @@ def test_a_stack_enrols_everyone_resets_the_sim_and_flies_an_edge(
     people = [root / p.name for p in people[:count]]
     last = count - 1
     with LocalStack(StackOptions(people=people, setup=2, log_dir=tmp_path / "logs")) as local:
-        with RecognitionClient(local.server_url) as client:
+        with local.client() as client:
             enrolled = sorted(identity.name for identity in client.list_identities())
         assert enrolled == sorted(p.name for p in people)
         state = local.reset(last, distance_m=2.0, arc_deg=60.0, seed=3)

@@ -16,7 +16,15 @@ def auth(api_key: str) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def http(server: ServerProcess) -> Iterator[httpx.Client]:
+def http(server: ServerProcess, auth: dict[str, str]) -> Iterator[httpx.Client]:
+    """A client of ``server`` that sends its admin key (a request's own X-API-Key wins)."""
+    with httpx.Client(base_url=server.url, timeout=120.0, headers=auth) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def anonymous(server: ServerProcess) -> Iterator[httpx.Client]:
+    """A client of ``server`` without a key."""
     with httpx.Client(base_url=server.url, timeout=120.0) as client:
         yield client
 

@@ -160,7 +160,7 @@ def test_unknown_face_names_nobody(
 
 
 def test_gallery_listing_and_lookup(http: httpx.Client, hopper_id: str) -> None:
-    listed = http.get("/v1/identities").json()
+    listed = http.get("/v1/identities").json()["identities"]
     entry = next(item for item in listed if item["id"] == hopper_id)
     assert set(entry) == {"id", "name", "num_images", "created_at"}
     assert http.get(f"/v1/identities/{hopper_id}").json()["name"] == "grace_hopper"
@@ -228,7 +228,7 @@ def test_names_equal_in_nfc_are_a_conflict(
             "duplicate_name",
         )
         assert "José" in str(error["message"])
-        names = [item["name"] for item in http.get("/v1/identities").json()]
+        names = [item["name"] for item in http.get("/v1/identities").json()["identities"]]
         assert names.count(nfc) == 1 and nfd not in names
     finally:
         http.delete(f"/v1/identities/{created.json()['id']}", headers=auth)
@@ -265,26 +265,32 @@ def test_names_mixing_scripts_are_refused(
     assert http.get("/v1/identities").json() == before
 
 
-def test_gallery_writes_need_the_key(
-    http: httpx.Client, hopper_id: str, hopper_jpeg: bytes
+def test_the_gallery_and_recognition_need_a_key(
+    http: httpx.Client, anonymous: httpx.Client, hopper_id: str, hopper_jpeg: bytes
 ) -> None:
     files = [("images", ("h.jpg", hopper_jpeg, "image/jpeg"))]
     _assert_error(
-        http.post("/v1/identities", data={"name": "x"}, files=files), 401, "missing_api_key"
+        anonymous.post("/v1/identities", data={"name": "x"}, files=files), 401, "missing_api_key"
     )
     _assert_error(
         http.post("/v1/identities", data={"name": "x"}, files=files, headers={"X-API-Key": "no"}),
         403,
         "wrong_api_key",
     )
-    _assert_error(http.delete(f"/v1/identities/{hopper_id}"), 401, "missing_api_key")
+    _assert_error(anonymous.delete(f"/v1/identities/{hopper_id}"), 401, "missing_api_key")
     _assert_error(
         http.post(f"/v1/identities/{hopper_id}/images", files=files, headers={"X-API-Key": "no"}),
         403,
         "wrong_api_key",
     )
     # An unauthenticated request is refused before its form is validated.
-    _assert_error(http.post("/v1/identities", files=files), 401, "missing_api_key")
+    _assert_error(anonymous.post("/v1/identities", files=files), 401, "missing_api_key")
+    # Reading the watch list, and matching faces against it, need a key too.
+    _assert_error(anonymous.get("/v1/identities"), 401, "missing_api_key")
+    _assert_error(anonymous.get(f"/v1/identities/{hopper_id}"), 401, "missing_api_key")
+    image = {"content": hopper_jpeg, "headers": {"Content-Type": "image/jpeg"}}
+    _assert_error(anonymous.post("/v1/identify", **image), 401, "missing_api_key")
+    _assert_error(anonymous.post("/v1/detect", **image), 401, "missing_api_key")
     assert http.get(f"/v1/identities/{hopper_id}").status_code == 200
 
 

@@ -101,12 +101,21 @@ def test_a_head_that_never_completes_is_408_after_the_timeout(server: ServerProc
     _assert_json_error(headers, body, "request_timeout")
 
 
-def test_a_stalled_body_is_408_and_closed_after_the_timeout(server: ServerProcess) -> None:
+def _key_line(api_key: str) -> bytes:
+    return f"X-API-Key: {api_key}\r\n".encode()
+
+
+def test_a_stalled_body_is_408_and_closed_after_the_timeout(
+    server: ServerProcess, api_key: str
+) -> None:
     with _connect(server) as sock:
         started = time.monotonic()
         sock.sendall(
             b"POST /v1/identify HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n"
-            b"Content-Length: 100000\r\n\r\n" + b"\xff\xd8\xff" + b"\x00" * 100
+            + _key_line(api_key)
+            + b"Content-Length: 100000\r\n\r\n"
+            + b"\xff\xd8\xff"
+            + b"\x00" * 100
         )
         status, headers, body = _read_response(sock)  # returns once the server closes
         elapsed_s = time.monotonic() - started
@@ -132,34 +141,43 @@ def test_malformed_requests_get_a_json_400(server: ServerProcess, request_bytes:
     _assert_json_error(headers, body, "bad_request")
 
 
-def _metric_lines(server: ServerProcess, name: str) -> list[str]:
-    text = httpx.get(f"{server.url}/metrics").text
+def _metric_lines(server: ServerProcess, api_key: str, name: str) -> list[str]:
+    text = httpx.get(f"{server.url}/metrics", headers={"X-API-Key": api_key}).text
     return [line for line in text.splitlines() if line.startswith(name)]
 
 
-def test_a_client_abort_mid_upload_is_no_5xx_and_no_traceback(server: ServerProcess) -> None:
+def test_a_client_abort_mid_upload_is_no_5xx_and_no_traceback(
+    server: ServerProcess, api_key: str
+) -> None:
     with _connect(server) as sock:
         sock.sendall(
             b"POST /v1/identify HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n"
-            b"Content-Length: 100000\r\n\r\n" + b"\xff\xd8\xff" + b"\x00" * 5000
+            + _key_line(api_key)
+            + b"Content-Length: 100000\r\n\r\n"
+            + b"\xff\xd8\xff"
+            + b"\x00" * 5000
         )
         time.sleep(0.3)  # the app is reading the body
     deadline = time.monotonic() + 5
-    while not any('status="499"' in line for line in _metric_lines(server, "activeface_http_req")):
+    while not any(
+        'status="499"' in line for line in _metric_lines(server, api_key, "activeface_http_req")
+    ):
         assert time.monotonic() < deadline, "the abort was not counted"
         time.sleep(0.1)
-    requests = _metric_lines(server, 'activeface_http_requests_total{method="POST"')
+    requests = _metric_lines(server, api_key, 'activeface_http_requests_total{method="POST"')
     assert not [line for line in requests if 'status="5' in line], requests
     assert "Traceback" not in server.log_path.read_text()
 
 
-def test_when_the_queue_is_full_requests_get_503_with_retry_after(server: ServerProcess) -> None:
+def test_when_the_queue_is_full_requests_get_503_with_retry_after(
+    server: ServerProcess, api_key: str
+) -> None:
     image = to_jpeg(framed(load_photo("grace_hopper"), 1600, 1200))
 
     def identify(_: int) -> httpx.Response:
         return httpx.post(
-            f"{server.url}/v1/identify", content=image, headers={"Content-Type": "image/jpeg"},
-            timeout=60,
+            f"{server.url}/v1/identify", content=image,
+            headers={"Content-Type": "image/jpeg", "X-API-Key": api_key}, timeout=60,
         )  # fmt: skip
 
     with ThreadPoolExecutor(6) as pool:
@@ -205,7 +223,9 @@ def test_sigterm_with_event_streams_and_a_stalled_upload_exits_within_10_s(
         with _connect(server) as upload:
             upload.sendall(
                 b"POST /v1/identify HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n"
-                b"Content-Length: 100000\r\n\r\n" + b"\xff\xd8\xff"
+                + _key_line(api_key)
+                + b"Content-Length: 100000\r\n\r\n"
+                + b"\xff\xd8\xff"
             )
             time.sleep(0.3)
             started = time.monotonic()

@@ -43,12 +43,13 @@ def test_acknowledged_enrollment_survives_kill_and_restart(
     db.close()
 
     with _server(tmp_path, api_key) as second:
-        listed = httpx.get(f"{second.url}/v1/identities").json()
+        page = httpx.get(f"{second.url}/v1/identities", headers={"X-API-Key": api_key}).json()
+        listed = page["identities"]
         assert [(i["name"], i["num_images"]) for i in listed] == [("grace_hopper", 1)]
         face = httpx.post(
             f"{second.url}/v1/identify",
             content=hopper_variant_jpeg,
-            headers={"Content-Type": "image/jpeg"},
+            headers={"Content-Type": "image/jpeg", "X-API-Key": api_key},
             timeout=60,
         ).json()["faces"][0]
         assert face["identity"] == "grace_hopper"

@@ -30,7 +30,8 @@ def test_readyz_is_503_until_the_models_are_loaded(tmp_path: Path) -> None:
         response = client.get("/readyz")
         assert response.status_code == 503
         assert response.json()["error"]["code"] == "not_ready"
-        assert client.post("/v1/identify", content=b"x").status_code == 503
+        identify = client.post("/v1/identify", content=b"x", headers={"X-API-Key": "k"})
+        assert identify.status_code == 503
         assert client.get("/healthz").status_code == 200
         release.set()
         for _ in range(300):

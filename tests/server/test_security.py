@@ -1,8 +1,8 @@
-"""Security of the service over real HTTP: the gallery key, its absence from logs, CORS, and
-that nothing a request names as a path is ever opened or written.
+"""Security of the service over real HTTP: the keys, their absence from logs, CORS, and that
+nothing a request names as a path is ever opened or written.
 
-The write operations are taken from the served OpenAPI document (every operation that is not a
-GET and not a recognition computation), so a new write route is covered without editing here.
+The operations are taken from the served OpenAPI document, so a new route is covered without
+editing here (tests/server/test_keys.py checks every route and scope on the app itself).
 """
 
 from __future__ import annotations
@@ -19,10 +19,6 @@ from activeface.process import ServerProcess
 from activeface.samples import photo_path
 
 pytestmark = pytest.mark.integration
-
-SAFE_METHODS = {"get", "head", "options"}
-READ_ONLY_TAGS = {"recognition"}
-"""Non-GET operations that only compute (identify, detect) and store nothing."""
 
 OPS_ORIGIN = "https://ops.example"
 FOREIGN_ORIGIN = "https://evil.example"
@@ -80,14 +76,12 @@ def victim_id(http: httpx.Client, secret_key: str, hopper_jpeg: bytes) -> str:
     return str(response.json()["id"])
 
 
-def _write_operations(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
-    writes = []
-    for path, operations in spec["paths"].items():
-        for method, operation in operations.items():
-            if method in SAFE_METHODS or READ_ONLY_TAGS & set(operation.get("tags", [])):
-                continue
-            writes.append((method.upper(), path, operation))
-    return writes
+def _operations(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    return [
+        (method.upper(), path, operation)
+        for path, operations in spec["paths"].items()
+        for method, operation in operations.items()
+    ]
 
 
 def _resolve(spec: dict[str, Any], schema: dict[str, Any]) -> dict[str, Any]:
@@ -131,52 +125,66 @@ def _build_request(
     return request
 
 
-def test_openapi_marks_every_write_as_needing_the_key(http: httpx.Client) -> None:
+def test_openapi_marks_every_operation_with_the_scope_it_needs(http: httpx.Client) -> None:
     spec = http.get("/openapi.json").json()
     schemes = spec["components"]["securitySchemes"]
-    assert schemes["APIKeyHeader"] == {
-        "type": "apiKey",
-        "in": "header",
-        "name": "X-API-Key",
-        "description": "The gallery key.",
-    }
-    writes = _write_operations(spec)
-    assert {(m, p) for m, p, _ in writes} >= {
+    assert schemes["APIKeyHeader"]["type"] == "apiKey"
+    assert schemes["APIKeyHeader"]["in"] == "header"
+    assert schemes["APIKeyHeader"]["name"] == "X-API-Key"
+    assert schemes["HTTPBearer"]["scheme"] == "bearer"
+    assert schemes["APIKeyCookie"]["in"] == "cookie"
+    operations = _operations(spec)
+    assert {(m, p) for m, p, _ in operations} >= {
+        ("POST", "/v1/identify"),
+        ("GET", "/v1/identities"),
         ("POST", "/v1/identities"),
         ("POST", "/v1/identities/{identity_id}/images"),
         ("DELETE", "/v1/identities/{identity_id}"),
+        ("GET", "/v1/telemetry/stream"),
     }
-    for method, path, operation in writes:
-        assert {"APIKeyHeader": []} in operation.get("security", []), (method, path)
+    for method, path, operation in operations:
+        security = operation.get("security", [])
+        # The key (as X-API-Key or bearer token), each with the one scope the operation needs.
+        (scope,) = {tuple(scopes) for requirement in security for scopes in requirement.values()}
+        assert {"APIKeyHeader": list(scope)} in security, (method, path, security)
+        assert {"HTTPBearer": list(scope)} in security, (method, path, security)
+        if path.startswith("/v1/identities"):
+            assert scope == ("admin",), (method, path)
+        assert {"401", "403"} <= set(operation["responses"]), (method, path)
 
 
-def test_every_write_refuses_a_missing_or_wrong_key(
+def test_every_operation_refuses_a_missing_or_wrong_key(
     http: httpx.Client, secret_key: str, victim_id: str, hopper_jpeg: bytes, subtests: Any
 ) -> None:
+    auth = {"X-API-Key": secret_key}
     spec = http.get("/openapi.json").json()
-    before = http.get("/v1/identities").json()
+    before = http.get("/v1/identities", headers=auth).json()
     refusals: list[tuple[dict[str, str], dict[str, str], int, str]] = [
         ({}, {}, 401, "missing_api_key"),
         ({"X-API-Key": ""}, {}, 401, "missing_api_key"),
-        ({"Authorization": f"Bearer {secret_key}"}, {}, 401, "missing_api_key"),
+        ({"Authorization": f"Basic {secret_key}"}, {}, 401, "missing_api_key"),
         # (Not the key in a query string: access logs keep URLs, so that would log it.)
-        ({}, {"api_key": "a-query-parameter-is-no-key"}, 401, "missing_api_key"),
+        ({}, {"api_key": secret_key}, 401, "missing_api_key"),
         ({"X-API-Key": "wrong"}, {}, 403, "wrong_api_key"),
         ({"X-API-Key": secret_key[:-1]}, {}, 403, "wrong_api_key"),
         ({"X-API-Key": secret_key + "x"}, {}, 403, "wrong_api_key"),
         ({"X-API-Key": secret_key.upper()}, {}, 403, "wrong_api_key"),
         ({"X-API-Key": f"Bearer {secret_key}"}, {}, 403, "wrong_api_key"),
+        ({"Authorization": f"Bearer {secret_key}x"}, {}, 403, "wrong_api_key"),
     ]
-    for method, path, operation in _write_operations(spec):
+    for method, path, operation in _operations(spec):
         request = _build_request(spec, method, path, operation, victim_id, hopper_jpeg)
         with subtests.test(operation=f"{method} {path}"):
             for headers, params, status, code in refusals:
                 response = http.request(**request, headers=headers, params=params)
                 assert_json_error(response, status, code)
-    assert http.get("/v1/identities").json() == before
+    assert http.get("/v1/identities", headers=auth).json() == before
+    # The key also works as a bearer token (what Prometheus sends).
+    bearer = http.get("/v1/identities", headers={"Authorization": f"Bearer {secret_key}"})
+    assert bearer.status_code == 200
 
 
-def test_cors_is_closed_by_default(http: httpx.Client, victim_id: str) -> None:
+def test_cors_is_closed_by_default(http: httpx.Client, secret_key: str, victim_id: str) -> None:
     preflight = http.options(
         "/v1/identities",
         headers={
@@ -188,7 +196,9 @@ def test_cors_is_closed_by_default(http: httpx.Client, victim_id: str) -> None:
     assert "access-control-allow-origin" not in preflight.headers
     assert_json_error(preflight, 405, "method_not_allowed")
     for origin in (FOREIGN_ORIGIN, OPS_ORIGIN, "null"):
-        response = http.get(f"/v1/identities/{victim_id}", headers={"Origin": origin})
+        response = http.get(
+            f"/v1/identities/{victim_id}", headers={"Origin": origin, "X-API-Key": secret_key}
+        )
         assert response.status_code == 200
         assert not any(name.startswith("access-control-") for name in response.headers)
 
@@ -215,7 +225,8 @@ def test_cors_opens_only_to_configured_origins(tmp_path: Path, secret_key: str) 
             assert allowed.headers["access-control-allow-origin"] == OPS_ORIGIN
             assert method in allowed.headers["access-control-allow-methods"]
             assert "x-api-key" in allowed.headers["access-control-allow-headers"].lower()
-        simple = http.get("/v1/identities", headers={"Origin": OPS_ORIGIN})
+        auth = {"X-API-Key": secret_key}
+        simple = http.get("/v1/identities", headers={"Origin": OPS_ORIGIN, **auth})
         assert simple.headers["access-control-allow-origin"] == OPS_ORIGIN
 
         refused = http.options(
@@ -224,7 +235,7 @@ def test_cors_opens_only_to_configured_origins(tmp_path: Path, secret_key: str) 
         )
         assert_json_error(refused, 400, "cors_refused")
         assert "access-control-allow-origin" not in refused.headers
-        foreign = http.get("/v1/identities", headers={"Origin": FOREIGN_ORIGIN})
+        foreign = http.get("/v1/identities", headers={"Origin": FOREIGN_ORIGIN, **auth})
         assert foreign.status_code == 200
         assert "access-control-allow-origin" not in foreign.headers
         # A header outside the allowed ones is refused even from the configured origin.
@@ -272,7 +283,8 @@ def test_paths_in_requests_are_never_opened_or_written(
         )
         assert response.status_code == 201, response.text
         assert response.json()["name"] == name
-    listed = {item["name"] for item in http.get("/v1/identities").json()}
+    page = http.get("/v1/identities", headers=auth, params={"limit": 1000}).json()
+    listed = {item["name"] for item in page["identities"]}
     assert {"../../etc/passwd", f"/tmp/{token}", "..\\..\\boot.ini", "a/b/../../c"} <= listed
 
     for filename in filenames:
@@ -285,7 +297,7 @@ def test_paths_in_requests_are_never_opened_or_written(
         # A file name is a label for error messages only, never a place to read from.
         sample = str(photo_path("grace_hopper"))
         response = http.post(
-            "/v1/identify", files={"image": (sample, b"not an image", "image/jpeg")}
+            "/v1/identify", files={"image": (sample, b"not an image", "image/jpeg")}, headers=auth
         )
         assert_json_error(response, 422, "undecodable_image")
 
@@ -294,7 +306,9 @@ def test_paths_in_requests_are_never_opened_or_written(
     for body in (sample_path, f"file://{sample_path}", "/etc/passwd", "../../../etc/passwd"):
         for content_type in ("image/jpeg", "image/png"):
             response = http.post(
-                "/v1/identify", content=body.encode(), headers={"Content-Type": content_type}
+                "/v1/identify",
+                content=body.encode(),
+                headers={"Content-Type": content_type, **auth},
             )
             assert_json_error(response, 422, "undecodable_image")
         response = http.post(
@@ -305,18 +319,20 @@ def test_paths_in_requests_are_never_opened_or_written(
         )
         assert_json_error(response, 422, "undecodable_image")
     for identity_id in ("..%2F..%2Fetc%2Fpasswd", "..", "%2Fetc%2Fpasswd"):
-        assert http.get(f"/v1/identities/{identity_id}").status_code == 404
+        assert http.get(f"/v1/identities/{identity_id}", headers=auth).status_code == 404
         assert http.delete(f"/v1/identities/{identity_id}", headers=auth).status_code == 404
 
     for path in planted:
         assert not path.exists(), path
-    # The data dir holds the SQLite database, its WAL files and the server's lock, nothing else.
+    # The data dir holds the SQLite database, its WAL files, the keys file and the server's
+    # lock, nothing else.
     written = {entry.name for entry in server.data_dir.iterdir()}
-    assert {"gallery.sqlite3", "server.lock"} <= written
+    assert {"gallery.sqlite3", "server.lock", "keys.json"} <= written
     assert written <= {
         "gallery.sqlite3",
         "gallery.sqlite3-wal",
         "gallery.sqlite3-shm",
+        "keys.json",
         "server.lock",
     }, written
 
@@ -335,7 +351,12 @@ def test_key_from_the_environment_is_never_logged(
         f"/v1/identities/{victim_id}/images", files=files, headers={"X-API-Key": secret_key}
     )
     assert accepted.status_code == 200
+    link = http.post("/v1/dashboard/tokens", headers={"X-API-Key": secret_key}).json()
+    assert http.get(link["path"], follow_redirects=False).status_code == 303
     log = log_path.read_text()
+    # A link token in the access log would be a dashboard for whoever reads it.
+    assert "GET /dashboard?token=<redacted>" in log
+    assert link["token"] not in log
     # The log is being written (requests are logged), and holds neither key.
     assert f"POST /v1/identities/{victim_id}/images" in log
     assert "403" in log and "401" in log
