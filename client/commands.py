@@ -26,6 +26,12 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("delete", DeleteOptions, "delete an identity by id"),
     ):
         add_command(actions, action, help_text, run_gallery, model)
+    from activeface.server.settings import GalleryCopyOptions
+
+    add_command(
+        actions, "copy", "copy a gallery store into another, empty one (SQLite -> PostgreSQL)",
+        _run_gallery_copy, GalleryCopyOptions,
+    )  # fmt: skip
     add_command(
         subparsers, "identify", "identify the faces in an image", run_identify, IdentifyOptions
     )
@@ -84,6 +90,12 @@ def _readable(images: list[Path]) -> list[Path]:
         if not image.is_file():
             raise CommandError(f"cannot read {image}: no such file")
     return images
+
+
+def _run_gallery_copy(args: argparse.Namespace) -> int:
+    from activeface.server.gallery_copy import run_gallery_copy
+
+    return run_gallery_copy(args)
 
 
 def run_gallery(args: argparse.Namespace) -> int:

@@ -28,6 +28,7 @@ from activeface.server.schemas import (
     ErrorResponse,
     IdentifyResponse,
     Identity,
+    IdentityPage,
     ReadyResponse,
     TelemetryBatch,
     TelemetrySnapshot,
@@ -225,9 +226,25 @@ class RecognitionClient:
         )
         return Identity.model_validate_json(response.content)
 
+    def list_page(self, limit: int = 100, cursor: str | None = None) -> IdentityPage:
+        """One page of identities (``limit`` 1-1000) after ``cursor`` (a page's
+        ``next_cursor``; None for the first)."""
+        params: dict[str, str | int] = {"limit": limit}
+        if cursor is not None:
+            params["cursor"] = cursor
+        response = self._request("GET", "/v1/identities", idempotent=True, params=params)
+        return IdentityPage.model_validate_json(response.content)
+
     def list_identities(self) -> list[Identity]:
-        response = self._request("GET", "/v1/identities", idempotent=True)
-        return [Identity.model_validate(item) for item in response.json()]
+        """Every identity, walked page by page (1000 a request)."""
+        identities: list[Identity] = []
+        cursor: str | None = None
+        while True:
+            page = self.list_page(1000, cursor)
+            identities += page.identities
+            if page.next_cursor is None:
+                return identities
+            cursor = page.next_cursor
 
     def get_identity(self, identity_id: str) -> Identity:
         response = self._request("GET", f"/v1/identities/{identity_id}", idempotent=True)

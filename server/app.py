@@ -24,7 +24,7 @@ from activeface import __version__
 from activeface.server import schemas
 from activeface.server.admission import PixelAdmission
 from activeface.server.errors import ApiError
-from activeface.server.gallery import Gallery
+from activeface.server.gallery import open_gallery
 from activeface.server.metrics import ServerMetrics
 from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
@@ -169,7 +169,7 @@ def create_app(
     ``backend_factory`` replaces the backend named by the settings (tests use it).
     """
     metrics = ServerMetrics()
-    gallery = Gallery(settings.gallery_path)
+    gallery = open_gallery(settings.gallery_url, pool_size=settings.gallery_pool_size)
     keys = load_key_ring(
         settings.api_key.get_secret_value() if settings.api_key else None,
         settings.keys_path,

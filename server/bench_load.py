@@ -8,7 +8,7 @@ unexpected status). After the run every replica's listing is checked against eve
 acknowledged enrolment, and the identities this run created are deleted again.
 
 By default the server is started here as its own process on loopback (a temporary gallery);
-``replicas`` starts several on one shared ``gallery`` (PostgreSQL), client i talking to replica
+``replicas`` starts several on one ``shared_gallery`` (PostgreSQL), client i talking to replica
 i mod n; ``url`` points the clients at a running server (or load balancer) instead (its gallery
 key is then needed).
 """
@@ -181,7 +181,7 @@ def _server_urls(options: LoadBenchOptions) -> Iterator[tuple[list[str], str]]:
         yield [options.url.rstrip("/")], options.api_key.get_secret_value()
         return
     key = secrets.token_urlsafe(24)
-    gallery = ["--gallery", options.gallery] if options.gallery else []
+    gallery = ["--gallery", options.shared_gallery] if options.shared_gallery else []
     with tempfile.TemporaryDirectory(prefix="activeface-load-") as data_dir, ExitStack() as stack:
         servers = [
             stack.enter_context(
@@ -323,7 +323,11 @@ def run_load_benchmark(options: LoadBenchOptions) -> dict[str, object]:
         "seconds": round(elapsed_s, 1),
         "server": "external" if options.url else "started here",
         "replicas": len(urls),
-        "gallery": "external" if options.url else "postgresql" if options.gallery else "sqlite",
+        "gallery": "external"
+        if options.url
+        else "postgresql"
+        if options.shared_gallery
+        else "sqlite",
         "backend": ready["backend"],
         "detector": ready["detector"],
         "server_args": list(options.server_args),

@@ -54,9 +54,9 @@ class LoadBenchOptions(_StartsServer):
         ge=1,
         le=8,
         description="Servers started (not with --url), each client talking to one of them in "
-        "turn; more than one needs a shared --gallery.",
+        "turn; more than one needs a --shared-gallery.",
     )
-    gallery: str | None = Field(
+    shared_gallery: str | None = Field(
         default=None,
         pattern=r"^postgres(ql)?://",
         description="The started servers' gallery (postgresql://...: a database the run may "
@@ -65,10 +65,12 @@ class LoadBenchOptions(_StartsServer):
 
     @model_validator(mode="after")
     def _replicas_share_a_gallery(self) -> LoadBenchOptions:
-        if self.replicas > 1 and self.gallery is None:
-            raise ValueError("--replicas above 1 needs --gallery postgresql://... to share")
-        if self.url is not None and (self.replicas > 1 or self.gallery is not None):
-            raise ValueError("--url names a running server: --replicas and --gallery start them")
+        if self.replicas > 1 and self.shared_gallery is None:
+            raise ValueError("--replicas above 1 needs --shared-gallery postgresql://...")
+        if self.url is not None and (self.replicas > 1 or self.shared_gallery is not None):
+            raise ValueError(
+                "--url names a running server: --replicas and --shared-gallery start them"
+            )
         return self
 
     @property

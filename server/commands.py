@@ -71,10 +71,12 @@ def run_server(args: argparse.Namespace) -> int:
 
     settings = options_from_args(ServerSettings, args)
     # One server per SQLite gallery: taken before the gallery, the key file or the models are
-    # touched, and held until this process exits (the kernel drops it on any exit).
+    # touched, and held until this process exits (the kernel drops it on any exit). Replicas
+    # of a PostgreSQL gallery may share a data dir.
     lock = DataDirLock(settings.data_dir)
     try:
-        lock.acquire()
+        if settings.gallery_url.startswith("sqlite:"):
+            lock.acquire()
     except DataDirLocked as error:
         raise CommandError(str(error)) from None
     except OSError as error:
@@ -85,9 +87,13 @@ def run_server(args: argparse.Namespace) -> int:
         from activeface.server.app import create_app
         from activeface.server.heap import tune_allocator
         from activeface.server.http_protocol import guarded_protocol
+        from activeface.server.store import GalleryUnavailable
 
         tune_allocator()
-        app = create_app(settings)
+        try:
+            app = create_app(settings)
+        except GalleryUnavailable as error:
+            raise CommandError(str(error)) from None
         refused = app.state.metrics.connections_refused
         protocol = guarded_protocol(
             settings.max_header_bytes,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import BaseModel, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.config import cli
@@ -16,6 +16,9 @@ from activeface.decision import (
     SIMULATED_UPSAMPLE,
 )
 from activeface.paths import default_cache_dir, default_data_dir
+
+#: What a gallery URL starts with (open_store in server/gallery.py reads the rest).
+GALLERY_URL_PATTERN = r"^sqlite:///.|^postgres(ql)?://"
 
 BackendName = Literal["onnx", "dlib"]
 DetectorName = Literal["mmod", "hog", "hog+mmod"]
@@ -55,6 +58,20 @@ class ServerSettings(BaseSettings):
         default=False,
         description="Mark the dashboard cookie Secure (set it behind a TLS load balancer; "
         "requests that arrive over https get it anyway).",
+    )
+    gallery: str = Field(
+        default="",
+        pattern=f"^$|{GALLERY_URL_PATTERN}",
+        description="Where the gallery is kept: sqlite:///PATH (one server process; "
+        "sqlite:////var/lib/g.sqlite3 is absolute) or "
+        "postgresql://user:password@host:port/dbname (shared by replicas, docs/gallery.md); "
+        "empty: sqlite:///<data_dir>/gallery.sqlite3.",
+    )
+    gallery_pool_size: int = Field(
+        default=8,
+        ge=1,
+        le=100,
+        description="PostgreSQL gallery: connections this process keeps for reads and writes.",
     )
     cache_dir: Path = Field(
         default_factory=default_cache_dir,
@@ -164,8 +181,9 @@ class ServerSettings(BaseSettings):
     )
 
     @property
-    def gallery_path(self) -> Path:
-        return self.data_dir / "gallery.sqlite3"
+    def gallery_url(self) -> str:
+        """The gallery's URL: ``gallery``, else the SQLite file in the data dir."""
+        return self.gallery or f"sqlite:///{(self.data_dir / 'gallery.sqlite3').absolute()}"
 
     @property
     def api_key_path(self) -> Path:
@@ -187,3 +205,18 @@ class ServerSettings(BaseSettings):
                 if name not in self.model_fields_set:
                     setattr(self, name, value)
         return self
+
+
+class GalleryCopyOptions(BaseModel):
+    """``activeface gallery copy``: one gallery store into another, empty one (docs/gallery.md)."""
+
+    source: str = Field(
+        pattern=GALLERY_URL_PATTERN,
+        description="The gallery copied from: sqlite:///PATH or postgresql://USER@HOST/DB.",
+    )
+    target: str = Field(
+        pattern=GALLERY_URL_PATTERN,
+        description="The gallery copied into (it must hold no identities): sqlite:///PATH or "
+        "postgresql://USER@HOST/DB.",
+    )
+    progress: bool = Field(default=True, description="Show a progress bar.")

@@ -52,6 +52,7 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "gallery enroll": (["gallery", "enroll", "someone", missing], "cannot read"),
         "gallery list": (["gallery", "list", "--server", "ftp://example"], "server_url"),
         "gallery delete": (["gallery", "delete", "x", "--server", "nowhere"], "server_url"),
+        "gallery copy": (["gallery", "copy", "--source", "mysql://x", "--target", "y"], "source"),
         "identify": (["identify", missing], "cannot read"),
         "demo": (["demo", "--setup", "3"], "invalid choice"),
         "edge": (["edge", "--controller", "oracle"], "invalid choice"),

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 
 from activeface.server import schemas
-from activeface.server.gallery import validate_name
+from activeface.server.names import validate_name
 from activeface.server.routes.deps import GalleryDep, Runtime, Service, requires
 from activeface.server.routes.openapi import AUTH_ERRORS, DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
 from activeface.server.service import UploadedImage, to_identity
+from activeface.server.store import MAX_PAGE_LIMIT
+
+#: Identities on a page when the request names no ``limit``.
+DEFAULT_PAGE_LIMIT = 100
 
 # The names and faces of the watch list are biometric personal data: admin keys only.
 router = APIRouter(
@@ -56,11 +60,35 @@ async def enroll(
     return await runtime.admitted(pixels, service.enroll, name, uploads)
 
 
-# Plain def: FastAPI runs these in its thread pool, so that waiting for the gallery lock
-# (held while an enrolment commits and fsyncs) never blocks the event loop.
-@router.get("/v1/identities", operation_id="listIdentities", response_model=list[schemas.Identity])
-def list_identities(gallery: GalleryDep) -> list[schemas.Identity]:
-    return [to_identity(record) for record in gallery.list()]
+# Plain def: FastAPI runs these in its thread pool, so that a store read (SQLite, or a
+# round trip to PostgreSQL) never blocks the event loop.
+@router.get(
+    "/v1/identities",
+    operation_id="listIdentities",
+    response_model=schemas.IdentityPage,
+    responses=ERRORS,
+)
+def list_identities(
+    gallery: GalleryDep,
+    limit: Annotated[
+        int, Query(ge=1, le=MAX_PAGE_LIMIT, description="Identities on this page, at most.")
+    ] = DEFAULT_PAGE_LIMIT,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=512,
+            description="``next_cursor`` of the previous page; absent for the first page.",
+        ),
+    ] = None,
+) -> schemas.IdentityPage:
+    """Cursor paging: an identity that exists for the whole walk is on exactly one page,
+    whatever is enrolled or deleted meanwhile."""
+    records, next_cursor = gallery.list_page(limit, cursor)
+    return schemas.IdentityPage(
+        identities=[to_identity(record) for record in records],
+        next_cursor=next_cursor,
+        total=gallery.count(),
+    )
 
 
 @router.get(

@@ -48,7 +48,10 @@ def test_retryable_statuses_are_retried_until_success() -> None:
         status = answers[len(seen)]
         seen.append(status)
         return httpx.Response(
-            status, json=[] if status == 200 else {"error": {"code": "x", "message": "busy"}}
+            status,
+            json={"identities": [], "next_cursor": None, "total": 0}
+            if status == 200
+            else {"error": {"code": "x", "message": "busy"}},
         )
 
     client = RecognitionClient(

@@ -173,7 +173,7 @@ def test_bench_load_on_two_replicas_loses_nothing(postgres_url: str) -> None:
     acknowledged enrolment is on both replicas' listings."""
     done = subprocess.run(
         python_argv("-m", "activeface", "bench", "load", "--replicas", "2",
-                    "--gallery", postgres_url, "--clients", "4", "--seconds", "4",
+                    "--shared-gallery", postgres_url, "--clients", "4", "--seconds", "4",
                     "--no-progress", "--json", "--detector", "hog"),
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
@@ -191,4 +191,4 @@ def test_bench_load_refuses_replicas_without_a_shared_gallery() -> None:
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 2
-    assert len(done.stderr.strip().splitlines()) == 1 and "--gallery" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "--shared-gallery" in done.stderr
