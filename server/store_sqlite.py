@@ -97,18 +97,18 @@ class SqliteStore:
         self._db.executescript(_SCHEMA)
         self._lock = threading.Lock()
         self._local = threading.local()
-        self._readers: list[sqlite3.Connection] = []
-        self._readers_lock = threading.Lock()  # guards the list, taken once per new thread
         self._migrate()
 
     def _connect(self) -> sqlite3.Connection:
         return sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
 
     def close(self) -> None:
-        with self._lock, self._readers_lock:
-            for reader in self._readers:
-                reader.close()
-            self._readers.clear()
+        """Close the writer; let the readers go. A reader is not closed here: another thread
+        may be in the middle of a query on it (the model loader's count at shut-down did
+        that), and closing a connection under a running query crashes the process. Each is
+        closed when the last reference to it goes: its thread's, once the query is done."""
+        with self._lock:
+            self._local = threading.local()
             self._db.close()
 
     def _reader(self) -> sqlite3.Connection:
@@ -117,8 +117,6 @@ class SqliteStore:
         if reader is None:
             reader = self._connect()
             reader.execute("PRAGMA query_only=ON")
-            with self._readers_lock:
-                self._readers.append(reader)
             self._local.db = reader
         return reader
 

@@ -5,6 +5,7 @@ its migrations, its query plans)."""
 from __future__ import annotations
 
 import sqlite3
+import subprocess
 import threading
 import unicodedata
 from collections.abc import Iterator
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from activeface.process import python_argv
 from activeface.server.errors import DuplicateName, IdentityNotFound, InvalidName
 from activeface.server.gallery import Gallery, IndexChoice, open_store
 from activeface.server.names import validate_name
@@ -540,3 +542,32 @@ def test_the_runner_up_is_found_past_an_identity_with_many_embeddings(gallery: G
     match = gallery.match(centre, MODEL)
     assert match is not None and match.name == "sam" and match.runner_up_name == "tia"
     assert match.runner_up_distance == pytest.approx(float(np.linalg.norm(np.full(128, 0.05))))
+
+
+def test_closing_while_other_threads_read_never_crashes(tmp_path: Path) -> None:
+    """The server closes its gallery at shut-down while the model loader may still be counting
+    identities: closing must not pull a connection from under a running query (that crashed
+    the process). In a child process, so that a crash fails this test, not the run."""
+    script = f"""
+import threading, numpy as np
+from pathlib import Path
+from activeface.server.gallery import Gallery
+from activeface.server.store_sqlite import SqliteStore
+for round in range(20):
+    gallery = Gallery(SqliteStore(Path({str(tmp_path)!r}) / f"g{{round}}.sqlite3"))
+    record = gallery.enroll("ann", "m", np.ones((1, 128), np.float32))
+    stop = threading.Event()
+    def read():
+        while not stop.is_set():
+            gallery.count(); gallery.get(record.id); gallery.list_page(10)
+    readers = [threading.Thread(target=read) for _ in range(4)]
+    for thread in readers:
+        thread.start()
+    gallery.close()
+    stop.set()
+    for thread in readers:
+        thread.join()
+print("ok")
+"""
+    done = subprocess.run(python_argv("-c", script), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
