@@ -4,9 +4,10 @@ Identities: :func:`~activeface.server.gallery_data.synthetic_identities` from th
 (the recognizer's embeddings of rendered people, cached; see that module for the recipe), one
 embedding each, enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a
 temporary folder and, with ``--postgres-url``, into that PostgreSQL database (a new one, left
-filled for the user to drop). Then, for each store and index kind (exact, hnsw), the gallery is
-opened with that index (``build_s``: reading the store and building the index; ``rss_mb``: the
-process's resident memory growth while it did) and measured, in this order:
+filled for the user to drop; after the fill it is vacuumed, analysed and checkpointed, so the
+timings are of a settled database). Then, for each store and index kind (exact, hnsw), the
+gallery is opened with that index (``build_s``: reading the store and building the index;
+``rss_mb``: the process's resident memory growth while it did) and measured, in this order:
 
 - match: ``queries`` single-query :meth:`Gallery.match` calls (index search + store lookup of
   the candidates), p50/p99; ``recall_at_1``: the fraction whose top-1 identity equals the exact
@@ -20,6 +21,7 @@ process's resident memory growth while it did) and measured, in this order:
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import statistics
 import tempfile
@@ -104,6 +106,20 @@ def _fill_store(
     return ids, time.perf_counter() - start
 
 
+def _settle(url: str) -> None:
+    """After the bulk fill, what a PostgreSQL database does in its first minutes (statistics
+    of the new rows, the checkpoint of the load's WAL) is done before the timing starts."""
+    if not url.startswith("postgres"):
+        return
+    import psycopg
+
+    with psycopg.connect(url, autocommit=True) as conn:
+        conn.execute("VACUUM ANALYZE")
+        # A user without the pg_checkpoint role skips it.
+        with contextlib.suppress(psycopg.errors.InsufficientPrivilege):
+            conn.execute("CHECKPOINT")
+
+
 def _open(url: str, kind: IndexKind, progress: Progress) -> tuple[Gallery, float, float]:
     """The gallery with a ``kind`` index; seconds to open and RSS growth (MiB)."""
     task: TaskID = progress.add_task(f"building the {kind} index", total=None)
@@ -186,6 +202,7 @@ def run_gallery_benchmark(options: GalleryBenchOptions) -> dict[str, Any]:
         exact_top1: NDArray[np.int64] | None = None  # identity rows, comparable across stores
         for backend, url in stores:
             ids, fill_s[backend] = _fill_store(url, enrolled, progress)
+            _settle(url)
             row_of = {identity_id: row for row, identity_id in enumerate(ids)}
             for kind in INDEX_KINDS:
                 gallery, build_s, rss_mb = _open(url, kind, progress)

@@ -423,21 +423,21 @@ class PostgresStore:
 
     def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
         with self._connection() as conn:
+            # One statement, one snapshot: the prune mark and the log rows agree.
             rows = conn.execute(
-                "SELECT c.seq, c.model_id, c.added, c.embedding_id, e.vector"
-                " FROM gallery_changes c LEFT JOIN embeddings e"
-                " ON c.added AND e.id = c.embedding_id"
-                " WHERE c.seq > %s ORDER BY c.seq LIMIT %s",
+                "SELECT s.pruned_through, c.seq, c.model_id, c.added, c.embedding_id, c.vector"
+                " FROM gallery_state s LEFT JOIN LATERAL ("
+                " SELECT l.seq, l.model_id, l.added, l.embedding_id, e.vector"
+                " FROM gallery_changes l LEFT JOIN embeddings e"
+                " ON l.added AND e.id = l.embedding_id"
+                " WHERE l.seq > %s ORDER BY l.seq LIMIT %s) c ON true ORDER BY c.seq",
                 (position, CHANGES_PER_READ),
             ).fetchall()
-            # Read after the rows: a prune that removed any of them has moved it by now.
-            state = conn.execute("SELECT pruned_through FROM gallery_state").fetchone()
-        assert state is not None
-        if state[0] > position:
+        if rows[0][0] > position:
             return None
-        if not rows:
+        if rows[0][1] is None:  # the state row alone: nothing past the position
             return position, []
-        return int(rows[-1][0]), _grouped(rows)
+        return int(rows[-1][1]), _grouped([row[1:] for row in rows])
 
     def wake(self) -> None:
         with self._connection() as conn:
@@ -553,18 +553,20 @@ def _log_changes(
     """Append one log row per label after ``position``, move the state (position, totals) and
     notify at commit; the new position."""
     after = position + len(labels)
+    # One statement (one round trip): the log rows, the state, the notification at commit.
     conn.execute(
-        "INSERT INTO gallery_changes (seq, model_id, embedding_id, added)"
+        "WITH logged AS (INSERT INTO gallery_changes (seq, model_id, embedding_id, added)"
         " SELECT u.seq, %s, u.embedding_id, %s FROM unnest(%s::bigint[], %s::bigint[])"
-        " AS u(seq, embedding_id)",
-        (model_id, added, list(range(position + 1, after + 1)), labels.tolist()),
-    )
-    conn.execute(
-        "UPDATE gallery_state SET last_seq = %s, identities = identities + %s,"
-        " embeddings = embeddings + %s",
-        (after, identities, len(labels) if added else -len(labels)),
-    )
-    conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, str(after)))
+        " AS u(seq, embedding_id)),"
+        " moved AS (UPDATE gallery_state SET last_seq = %s, identities = identities + %s,"
+        " embeddings = embeddings + %s)"
+        " SELECT pg_notify(%s, %s)",
+        (
+            model_id, added, list(range(position + 1, after + 1)), labels.tolist(),
+            after, identities, len(labels) if added else -len(labels),
+            CHANNEL, str(after),
+        ),
+    )  # fmt: skip
     return after
 
 
