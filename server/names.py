@@ -55,14 +55,18 @@ def _check_scripts(name: str) -> None:
 
 
 def validate_name(name: str) -> str:
-    """The identity name in NFC, stripped; raises InvalidName for an empty or long name, control
-    characters, or letters of Latin, Cyrillic or Greek mixed with letters of another script."""
-    cleaned = unicodedata.normalize("NFC", name).strip()
+    """The identity name in NFC, stripped of surrounding whitespace; raises InvalidName for a
+    control, format or unassigned character anywhere (a tab or a newline included), an empty
+    or long name, or letters of Latin, Cyrillic or Greek mixed with another script's."""
+    normalized = unicodedata.normalize("NFC", name)
+    # Checked before stripping: str.strip() also removes control characters (U+001C-U+001F,
+    # U+0085), which would let "\x1fAlice" through as "Alice".
+    if any(unicodedata.category(ch).startswith("C") for ch in normalized):
+        raise InvalidName("the identity name contains control or unassigned characters")
+    cleaned = normalized.strip()
     if not cleaned:
         raise InvalidName("the identity name is empty")
     if len(cleaned) > MAX_NAME_LENGTH:
         raise InvalidName(f"the identity name is longer than {MAX_NAME_LENGTH} characters")
-    if any(unicodedata.category(ch).startswith("C") for ch in cleaned):
-        raise InvalidName("the identity name contains control or unassigned characters")
     _check_scripts(cleaned)
     return cleaned

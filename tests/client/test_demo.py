@@ -10,6 +10,7 @@ import signal
 import socket
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -137,6 +138,19 @@ def _processes_mentioning(text: str) -> list[int]:
     return found
 
 
+@contextmanager
+def _sigint_handled() -> Iterator[None]:
+    """SIGINT handled in this process while the block runs. A test run started in the
+    background (`make test &`, nohup) inherits SIGINT ignored, and a child would too: Python
+    then installs no KeyboardInterrupt handler and Ctrl-C does nothing. A child started with
+    SIGINT handled here gets the default, as from a terminal."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_ctrl_c_stops_every_child_and_frees_the_ports(people: list[Path], tmp_path: Path) -> None:
     port = free_port()
     root = tmp_path / "people"
@@ -147,7 +161,7 @@ def test_ctrl_c_stops_every_child_and_frees_the_ports(people: list[Path], tmp_pa
          "--port", str(port), "--log-dir", str(logs)],
         tmp_path / "demo.log",
     )  # fmt: skip
-    with demo:
+    with _sigint_handled(), demo:
         deadline = time.monotonic() + 300
         while not (logs / "edge.log").exists():  # the first mission's edge is up
             assert demo.returncode is None, f"the demo exited early; see {demo.log_path}"

@@ -123,7 +123,10 @@ def test_duplicate_names_are_refused_and_nothing_is_stored(gallery: Gallery) -> 
     assert gallery.count() == 1
 
 
-@pytest.mark.parametrize("name", ["", "   ", "a" * 101, "tab\there", "nul\x00"])
+# "\x1f" and "\x85" at an end: str.strip() removes them, the check must come first.
+@pytest.mark.parametrize(
+    "name", ["", "   ", "a" * 101, "tab\there", "nul\x00", "\x1fx0", "Alice\x85", "\tBob"]
+)
 def test_invalid_names_are_refused(gallery: Gallery, name: str) -> None:
     with pytest.raises(InvalidName):
         gallery.enroll(name, MODEL, _unit(13)[None, :])
