@@ -67,9 +67,14 @@ def test_a_follower_whose_listener_was_killed_catches_up(postgres_url: str) -> N
 
 
 def test_a_replica_behind_a_pruned_log_reloads(postgres_url: str) -> None:
+    """A replica that stopped following (its index empty) while another enrolled and deleted,
+    and the log was pruned past it: catching up cannot replay, so it reloads the store."""
     a = Gallery(open_store(postgres_url))
-    b = Gallery(open_store(postgres_url))
-    b.close()  # b stops following; its indexes keep what it had
+    behind = Gallery(open_store(postgres_url))
+    behind._closing.set()  # its follower stops: nothing reaches its index any more
+    behind.store.wake()
+    assert behind._follower is not None
+    behind._follower.join(timeout=5)
     vectors = _vectors(3, seed=2)
     erin = a.enroll("erin", MODEL, vectors[:1])
     a.enroll("fay", MODEL, vectors[1:2])
@@ -77,11 +82,10 @@ def test_a_replica_behind_a_pruned_log_reloads(postgres_url: str) -> None:
     with psycopg.connect(postgres_url, autocommit=True) as admin:  # a prune of every row
         admin.execute("UPDATE gallery_state SET pruned_through = last_seq")
         admin.execute("DELETE FROM gallery_changes")
-    behind = Gallery(open_store(postgres_url))
-    behind._position = 0  # as a replica that had loaded before those writes
+    assert behind.match(vectors[1], MODEL) is None  # stale: it never heard of fay
     behind.catch_up()
-    assert behind._position > 0 and _named(behind, vectors[0]) == "fay"
-    assert [r.name for r in behind.list()] == ["fay"]
+    assert behind._position > 0 and _named(behind, vectors[1]) == "fay"
+    assert behind.index_kind(MODEL) == "exact" and len(behind._indexes[MODEL]) == 1  # no erin
     a.close()
     behind.close()
 
