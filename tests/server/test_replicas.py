@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import subprocess
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
+from waiting import within
 
 from activeface.process import ServerProcess, python_argv
 from activeface.samples import load_photo, to_jpeg, variant
@@ -39,16 +39,6 @@ def _named(client: httpx.Client, jpeg: bytes) -> str | None:
     assert faces, "the face should be detected"
     name: str | None = faces[0]["identity"]
     return name
-
-
-def _within(seconds: float, condition: Callable[[], bool]) -> float:
-    """Seconds until ``condition()`` held; fails past ``seconds``."""
-    start = time.monotonic()
-    while not condition():
-        elapsed = time.monotonic() - start
-        assert elapsed < seconds, f"not within {seconds} s"
-        time.sleep(0.02)
-    return time.monotonic() - start
 
 
 @pytest.fixture
@@ -82,11 +72,11 @@ def test_what_one_replica_acknowledges_the_other_uses_within_a_second(
         files=[("images", ("h.jpg", photos["enrol"], "image/jpeg"))],
     )
     assert enrolled.status_code == 201, enrolled.text
-    seen_s = _within(PROPAGATION_S, lambda: _named(b, photos["query"]) == "grace_hopper")
+    seen_s = within(PROPAGATION_S, lambda: _named(b, photos["query"]) == "grace_hopper")
     assert b.get(f"/v1/identities/{enrolled.json()['id']}").json()["name"] == "grace_hopper"
 
     assert b.delete(f"/v1/identities/{enrolled.json()['id']}").status_code == 204
-    gone_s = _within(PROPAGATION_S, lambda: _named(a, photos["query"]) is None)
+    gone_s = within(PROPAGATION_S, lambda: _named(a, photos["query"]) is None)
     assert a.get(f"/v1/identities/{enrolled.json()['id']}").status_code == 404
     print(f"\nenrolment seen by the other replica in {seen_s:.3f} s, deletion in {gone_s:.3f} s")
 
@@ -123,11 +113,11 @@ def test_a_replica_restarted_during_writes_catches_up(
 
         writer = threading.Thread(target=write, daemon=True)
         writer.start()
-        _within(60, lambda: len(acknowledged) >= 3)
+        within(60, lambda: len(acknowledged) >= 3)
         replica_b.stop()
-        _within(60, lambda: len(acknowledged) >= 8)
+        within(60, lambda: len(acknowledged) >= 8)
         with replica_b.start() as b, httpx.Client(base_url=b.url, headers=headers) as client_b:
-            _within(60, lambda: len(acknowledged) >= 12)  # and writes go on meanwhile
+            within(60, lambda: len(acknowledged) >= 12)  # and writes go on meanwhile
             stop.set()
             writer.join(timeout=60)
             kept = set(acknowledged) - set(deleted)

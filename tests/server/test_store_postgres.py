@@ -4,25 +4,16 @@ after the log was pruned past them), and a password never shown."""
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
-
 import numpy as np
 import psycopg
 import pytest
+from waiting import within
 
 from activeface.server.gallery import Gallery, open_store
 from activeface.server.store import GalleryUnavailable, StoreUnavailable
 from activeface.server.store_postgres import MIGRATIONS, describe
 
 MODEL = "model-a"
-
-
-def _within(seconds: float, condition: Callable[[], bool]) -> None:
-    deadline = time.monotonic() + seconds
-    while not condition():
-        assert time.monotonic() < deadline, f"not within {seconds} s"
-        time.sleep(0.01)
 
 
 def _vectors(n: int, seed: int = 0) -> np.ndarray:
@@ -38,12 +29,12 @@ def test_two_galleries_on_one_database_follow_each_other(postgres_url: str) -> N
     a, b = Gallery(open_store(postgres_url)), Gallery(open_store(postgres_url))
     vectors = _vectors(3)
     alice = a.enroll("alice", MODEL, vectors[:1])
-    _within(1.0, lambda: _named(b, vectors[0]) == "alice")
+    within(1.0, lambda: _named(b, vectors[0]) == "alice")
     bob = b.enroll("bob", MODEL, vectors[1:2])
     b.add_images(bob.id, MODEL, vectors[2:3])
-    _within(1.0, lambda: _named(a, vectors[2]) == "bob")
+    within(1.0, lambda: _named(a, vectors[2]) == "bob")
     a.delete(alice.id)
-    _within(1.0, lambda: _named(b, vectors[0]) == "bob")  # alice gone: bob is the nearest
+    within(1.0, lambda: _named(b, vectors[0]) == "bob")  # alice gone: bob is the nearest
     assert a.count() == b.count() == 1 and a.embedding_count() == b.embedding_count() == 2
     a.close()
     b.close()
@@ -59,9 +50,9 @@ def test_a_follower_whose_listener_was_killed_catches_up(postgres_url: str) -> N
         ).fetchone()
     assert killed is not None and killed[0] == 2  # both galleries' listeners
     a.enroll("carol", MODEL, vectors[:1])
-    _within(10.0, lambda: _named(b, vectors[0]) == "carol")  # by the poll, then a new listener
+    within(10.0, lambda: _named(b, vectors[0]) == "carol")  # by the poll, then a new listener
     b.enroll("dan", MODEL, vectors[1:2])
-    _within(10.0, lambda: _named(a, vectors[1]) == "dan")
+    within(10.0, lambda: _named(a, vectors[1]) == "dan")
     a.close()
     b.close()
 
@@ -141,8 +132,8 @@ def test_a_database_restart_is_a_503_then_served_again() -> None:
                 attempt()
             assert refused.value.status_code == 503
         cluster.start()
-        _within(15.0, lambda: gallery.get(gina.id).name == "gina")
+        within(15.0, lambda: gallery.get(gina.id).name == "gina")
         other.enroll("hal", MODEL, vectors[1:2])
-        _within(15.0, lambda: _named(gallery, vectors[1]) == "hal")
+        within(15.0, lambda: _named(gallery, vectors[1]) == "hal")
         gallery.close()
         other.close()
