@@ -17,18 +17,30 @@
    - ``window_pose_ms`` / ``full_pose_ms``: mean render + recognition time of a pose, per worker
      with every worker busy (``workers`` processes).
 
-2. Speed: a setup-2 scene (0.5-8 m x 72 arcs, observations at ``obs_size``, window recognition)
+2. The reach rule (:data:`activeface.sim.reach.SIMULATED_REACH`), against the full computation:
+   ``skip_sample`` random poses the rule skips (people of the seed, random heading and light,
+   cycling through every arc, any distance the rule skips at that arc) recognised as a cache
+   recognises them (the face window); ``skip_missed``: those the recognizer recognised (nearest
+   identity within the cut-off, whoever it is), which must be 0; ``skip_missed_faces``: those
+   where it found a face at all (unrecognised faces do not change a reward; the count says how
+   close the rule cuts).
+
+3. Speed: a setup-2 scene (0.5-8 m x 72 arcs, observations at ``obs_size``, window recognition)
    and a setup-1 scene (0.5-20 m, arc 0) built by :func:`activeface.sim.render_cache.build` on
-   ``workers`` processes into a temporary directory: ``setup2_scene_s``, ``setup1_scene_s``.
+   ``workers`` processes into a temporary directory, frames included: ``setup2_scene_s`` and
+   ``setup1_scene_s`` with the reach rule, ``setup2_scene_unskipped_s`` the same setup-2 scene
+   without it; ``skipped_share``: the setup-2 scene's poses the rule skipped;
+   ``skip_missed_scene``: of those, the ones the unskipped build recognised.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,9 +52,11 @@ from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.machine import describe_machine
 from activeface.reporting import progress_console
 from activeface.sim.person_scene import Light, random_light
+from activeface.sim.reach import SIMULATED_REACH, ReachRule
+from activeface.sim.render_cache import RenderCache, within_reach
 from activeface.sim.reward import Recognition, recognize_at
 from activeface.sim.settings import RADIUS_STEP_M, WorldConfig
-from activeface.sim.world import GridPose, Scene, centered_crop
+from activeface.sim.world import GridPose, Scene, centered_crop, eye_position_m
 
 #: The parity poses' distance range (m): where setup 2 flies and faces are found.
 PARITY_DISTANCE_M = (0.5, 8.0)
@@ -116,6 +130,54 @@ def _check_pose(job: tuple[int, Scene, GridPose]) -> PoseCheck:
     )
 
 
+@dataclass(frozen=True)
+class SkipCheck:
+    """One pose the reach rule skips, recognised all the same (the face window)."""
+
+    arc_steps: int
+    distance_m: float
+    faces: int
+    recognised: bool
+    """The nearest gallery identity within the simulator's cut-off, whoever it is."""
+
+
+def _check_skipped(job: tuple[int, Scene, GridPose]) -> SkipCheck:
+    _, scene, grid = job
+    world = _worker["world"]
+    world.set_scene(scene)
+    result = recognize_at(world, _worker["recognizer"], grid, "window")
+    return SkipCheck(
+        arc_steps=grid.arc_steps,
+        distance_m=grid.distance_m,
+        faces=result.faces,
+        recognised=result.distance is not None and result.distance < SIMULATED_CUTOFF_DISTANCE,
+    )
+
+
+def skipped_jobs(
+    people: list[Path], config: WorldConfig, reach: ReachRule, count: int, seed: int
+) -> list[tuple[int, Scene, GridPose]]:
+    """``count`` random (person, scene, pose) triples that ``reach`` skips: the arcs in turn
+    (every one of them), a distance drawn among those the rule skips at that arc in that scene,
+    a random person, heading and light."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5C1B]))
+    cards = [json.loads((person / "identity.json").read_text()) for person in people]
+    jobs: list[tuple[int, Scene, GridPose]] = []
+    while len(jobs) < count:
+        person = int(rng.integers(len(people)))
+        scene = Scene(people[person], round(float(rng.uniform(0, 360)), 3), random_light(rng))
+        arc = len(jobs) % config.arc_positions
+        eye_m = eye_position_m(cards[person], scene)
+        radii = [
+            radius
+            for radius in range(config.min_radius_steps, config.max_radius_steps + 1)
+            if not within_reach(reach, config, scene, eye_m, GridPose(radius, arc))
+        ]
+        if radii:
+            jobs.append((person, scene, GridPose(int(rng.choice(radii)), arc)))
+    return jobs
+
+
 def parity_jobs(
     people: list[Path], config: WorldConfig, poses: int, seed: int, max_arc_deg: float
 ) -> list[tuple[int, Scene, GridPose]]:
@@ -143,10 +205,30 @@ def check_poses(
     max_arc_deg: float = 180.0,
 ) -> Iterator[PoseCheck]:
     """:func:`_check_pose` on :func:`parity_jobs` on ``workers`` processes, as each lands."""
-    jobs = parity_jobs(people, config, poses, seed, max_arc_deg)
+    yield from _on_workers(
+        people, config, workers, _check_pose, parity_jobs(people, config, poses, seed, max_arc_deg)
+    )
+
+
+def check_skipped(
+    people: list[Path], config: WorldConfig, reach: ReachRule, count: int, seed: int, workers: int
+) -> Iterator[SkipCheck]:
+    """:func:`_check_skipped` on :func:`skipped_jobs` on ``workers`` processes, as each lands."""
+    yield from _on_workers(
+        people, config, workers, _check_skipped, skipped_jobs(people, config, reach, count, seed)
+    )
+
+
+def _on_workers(
+    people: list[Path],
+    config: WorldConfig,
+    workers: int,
+    function: Callable[[tuple[int, Scene, GridPose]], Any],
+    jobs: list[tuple[int, Scene, GridPose]],
+) -> Iterator[Any]:
     context = multiprocessing.get_context("spawn")
     with context.Pool(workers, _init_worker, (people, config, workers)) as pool:
-        yield from pool.imap_unordered(_check_pose, jobs)
+        yield from pool.imap_unordered(function, jobs)
 
 
 def parity_summary(checks: list[PoseCheck]) -> dict[str, float]:
@@ -180,23 +262,31 @@ def parity_summary(checks: list[PoseCheck]) -> dict[str, float]:
 
 
 def time_scene_build(
-    people: list[Path], config: WorldConfig, setup: int, workers: int
-) -> tuple[float, int]:
-    """(seconds, poses) to build one scene of the first person (window recognition) from
-    scratch on ``workers`` processes (the gallery, computed once per cache, not timed)."""
+    people: list[Path], config: WorldConfig, setup: int, workers: int, reach: ReachRule | None
+) -> tuple[float, RenderCache]:
+    """(seconds, the cache) to build one scene of the first person (window recognition, with
+    ``reach``) from scratch on ``workers`` processes, frames included (the gallery, computed
+    once per cache, not timed)."""
     from activeface.sim.render_cache import build, plan_cache, prepare
 
     # The whole gallery, one scene: the first person facing +x in the default light.
     spec = dataclasses.replace(
-        plan_cache(config, people, setup=setup),
+        plan_cache(config, people, setup=setup, reach=reach),
         scenes=[Scene(people[0], 0.0, Light())],
         scene_person=[0],
     )
     with tempfile.TemporaryDirectory() as tmp:
         prepare(Path(tmp), spec)
         start = time.perf_counter()
-        poses = sum(build(Path(tmp), spec, workers=workers))
-        return time.perf_counter() - start, poses
+        sum(build(Path(tmp), spec, workers=workers))
+        return time.perf_counter() - start, RenderCache.load(Path(tmp))
+
+
+def missed_in_scene(skipping: RenderCache, full: RenderCache) -> int:
+    """Poses of scene 0 that ``skipping`` skipped and ``full`` recognised (nearest identity
+    within the simulator's cut-off)."""
+    recognised = full.distances(0) < SIMULATED_CUTOFF_DISTANCE  # NaN (no face): False
+    return int((skipping.skipped(0) & recognised).sum())
 
 
 def run_cache_benchmark(
@@ -208,6 +298,7 @@ def run_cache_benchmark(
     workers: int = 2,
     obs_size: tuple[int, int] = (160, 120),
     max_arc_deg: float = 180.0,
+    skip_sample: int = 400,
 ) -> dict[str, Any]:
     """The report of the module docstring (people of ``humans_seed`` built once, cached)."""
     from rich.progress import track
@@ -231,16 +322,34 @@ def run_cache_benchmark(
         min_distance_m=PARITY_DISTANCE_M[0],
         max_distance_m=PARITY_DISTANCE_M[1],
     )
-    setup2_s, setup2_poses = time_scene_build(people, setup2_config, 2, workers)
+    skips = list(
+        track(
+            check_skipped(people, setup2_config, SIMULATED_REACH, skip_sample, seed, workers),
+            total=skip_sample,
+            description="skipped poses, full computation",
+            console=progress_console(),
+        )
+    )
+    setup2_s, setup2 = time_scene_build(people, setup2_config, 2, workers, SIMULATED_REACH)
+    unskipped_s, unskipped = time_scene_build(people, setup2_config, 2, workers, None)
     setup1_config = WorldConfig(observation_width_px=width_px, observation_height_px=height_px)
-    setup1_s, setup1_poses = time_scene_build(people, setup1_config, 1, workers)
+    setup1_s, setup1 = time_scene_build(people, setup1_config, 1, workers, SIMULATED_REACH)
     summary = parity_summary(checks)
     return {
         **summary,
         "setup2_scene_s": round(setup2_s, 1),
+        "setup2_scene_unskipped_s": round(unskipped_s, 1),
+        "skip_speedup": round(unskipped_s / setup2_s, 2),
+        "skipped_share": round(float(setup2.skipped(0).mean()), 4),
+        "skip_missed_scene": missed_in_scene(setup2, unskipped),
+        "skip_sample": len(skips),
+        "skip_sample_arcs": len({check.arc_steps for check in skips}),
+        "skip_missed": sum(check.recognised for check in skips),
+        "skip_missed_faces": sum(check.faces > 0 for check in skips),
+        "reach": dataclasses.asdict(SIMULATED_REACH),
         "setup1_scene_s": round(setup1_s, 1),
-        "setup2_scene_poses": setup2_poses,
-        "setup1_scene_poses": setup1_poses,
+        "setup2_scene_poses": setup2.spec.poses_per_scene,
+        "setup1_scene_poses": setup1.spec.poses_per_scene,
         "window_speedup": round(summary["full_pose_ms"] / summary["window_pose_ms"], 1),
         "max_arc_deg": max_arc_deg,
         "humans_seed": humans_seed,

@@ -86,6 +86,7 @@ def run_drone(args: argparse.Namespace) -> int:
 def _cache_spec(options: CacheBuildOptions) -> Any:
     """The :class:`CacheSpec` of ``sim cache build``'s options."""
     from activeface.people import people_dirs
+    from activeface.sim.reach import SIMULATED_REACH
     from activeface.sim.render_cache import plan_cache
     from activeface.sim.settings import WorldConfig
 
@@ -110,6 +111,7 @@ def _cache_spec(options: CacheBuildOptions) -> Any:
         scenes_per_person=options.scenes_per_person,
         seed=options.seed,
         recognition=options.recognition,
+        reach=SIMULATED_REACH if options.reach else None,
     )
 
 
@@ -120,10 +122,11 @@ def run_cache_build(args: argparse.Namespace) -> int:
     from activeface.errors import CommandError
     from activeface.people import people_dirs
     from activeface.sim.render_cache import (
-        CacheMismatch,
+        TABLE,
         build_with_progress,
         cache_size_bytes,
         check_manifest,
+        open_table,
     )
     from activeface.sim.settings import CacheBuildOptions
 
@@ -139,17 +142,26 @@ def run_cache_build(args: argparse.Namespace) -> int:
         check_manifest(options.out, spec)
     except ValueError as error:  # the world config's own checks, or another cache there
         raise CommandError(str(error)) from None
+    open_table(options.recognitions or options.out / TABLE, spec)  # refused before any output
     poses = len(spec.scenes) * spec.poses_per_scene
     start = time.perf_counter()
-    try:
-        build_with_progress(options.out, spec, options.workers, "rendering and recognising poses")
-    except CacheMismatch as error:
-        raise CommandError(str(error)) from None
+    stats = build_with_progress(
+        options.out,
+        spec,
+        options.workers,
+        "rendering and recognising poses",
+        options.recognitions,
+        options.ray,
+    )
     summary = {
         "dir": str(options.out),
         "scenes": len(spec.scenes),
         "poses": poses,
         "recognition": spec.recognition,
+        "reach": options.reach,
+        "ray": options.ray,
+        "rows_recognised": stats.rows_recognised,
+        "rows_from_table": stats.rows_from_table,
         "seconds": round(time.perf_counter() - start, 1),
         "bytes_on_disk": cache_size_bytes(options.out),
         "bytes_in_memory_per_scene": spec.scene_bytes_in_memory,
@@ -257,6 +269,7 @@ def run_bench_cache(args: argparse.Namespace) -> int:
         options.humans_seed,
         people_count=options.humans,
         poses=options.poses,
+        skip_sample=options.skip_sample,
         seed=options.seed,
         workers=options.workers,
         obs_size=options.obs_size,

@@ -6,15 +6,28 @@ config's limits x the arc positions: all of them, or arc 0 only for setup 1). Th
 sees the recognition camera's face window (``recognition="window"``, the default) or its full
 frame (``"full"``), see :mod:`activeface.sim.world`. Layout of ``DIR``::
 
-    manifest.json            config, recognition mode, people (+ sha256), scenes, arcs
+    manifest.json            config, recognition mode, reach rule, people (+ sha256), scenes,
+                             arcs
     gallery.npy              (n_people, 128) float32 gallery embeddings
+    recognitions.npz         the recognition table (unless the build names another file)
     scene_SSS/rRRRR.npz      one radius row: obs uint8 (n_arcs, H, W, 3), faces uint8,
-                             nearest int16 (-1: no face), distance float32 (n_arcs,)
+                             nearest int16 (-1: no face), distance float32 (n_arcs,), and with
+                             a reach rule skipped bool (n_arcs,)
     scene_SSS/rRRRR.sha256   written after the row; rows without a matching one are rebuilt
+
+With a reach rule (``CacheSpec.reach``, :mod:`activeface.sim.reach`), poses where the recognizer
+could not find a face are recorded as "no face" (``skipped``) without rendering the recognition
+window; the policy frames are rendered at every pose.
+
+The recognitions also go into a :class:`~activeface.sim.recognition_table.RecognitionTable`, a
+small file that outlives the frames: a build given a table that already holds a row renders only
+that row's frames (the recognizer is not even loaded when every row is in the table), so a
+committed table rebuilds its cache on a fresh machine in the time the frames take.
 
 Rows are written atomically, so an interrupted build resumes where it stopped. A build into a
 directory holding another cache, or a load whose people files no longer match the manifest's
-sha256, fails with a :class:`CacheMismatch` naming what differs.
+sha256, fails with a :class:`CacheMismatch` naming what differs; a table of other inputs with a
+:class:`~activeface.sim.recognition_table.TableMismatch`.
 """
 
 from __future__ import annotations
@@ -23,6 +36,7 @@ import hashlib
 import io
 import json
 import multiprocessing
+import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,11 +49,14 @@ from activeface.digests import sha256_file
 from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
 from activeface.sim.person_scene import Light, random_light
+from activeface.sim.reach import ReachRule, off_axis_deg
+from activeface.sim.recognition_table import RecognitionTable
 from activeface.sim.reward import Recognition
 from activeface.sim.settings import RecognitionMode, WorldConfig
-from activeface.sim.world import GridPose, Scene, eye_position_m, world_pose
+from activeface.sim.world import GridPose, Scene, eye_position_m, face_height_px, world_pose
 
 MANIFEST = "manifest.json"
+TABLE = "recognitions.npz"
 VERSION = 3
 """2: the recognition mode is part of the manifest (version 1 caches were all full-frame).
 3: observations resized by area averaging (``config.observation_resize``; version 2 used
@@ -81,6 +98,9 @@ class CacheSpec:
     observations: bool = True
     """False: no policy frames are rendered or kept (an oracle's cache reads only the
     recognitions; it saves the 400x300 render, about a third of a pose's time)."""
+    reach: ReachRule | None = None
+    """Poses outside this rule's reach are recorded as "no face" without rendering the
+    recognition window (:mod:`activeface.sim.reach`); None: the recognizer runs at every pose."""
 
     @property
     def radius_steps(self) -> range:
@@ -113,6 +133,7 @@ class CacheSpec:
                 # Only when False, so that the manifests and content digests of caches with
                 # frames stay what they were before the field existed.
                 **({} if self.observations else {"observations": False}),
+                **({} if self.reach is None else {"reach": asdict(self.reach)}),
             },
             indent=1,
         )
@@ -145,6 +166,7 @@ class CacheSpec:
             arcs=[int(a) for a in data["arcs"]],
             recognition=_recognition_mode(data["recognition"]),
             observations=data.get("observations", True) is not False,
+            reach=ReachRule(**data["reach"]) if data.get("reach") else None,
         )
 
     def differences(self, other: CacheSpec) -> list[str]:
@@ -156,7 +178,7 @@ class CacheSpec:
         ]
         for name in (
             "recognition", "people", "people_sha256", "scenes", "scene_person", "arcs",
-            "observations",
+            "observations", "reach",
         ):  # fmt: skip
             if getattr(self, name) != getattr(other, name):
                 fields.append(name)
@@ -203,6 +225,7 @@ def plan_cache(
     scenes_per_person: int = 1,
     seed: int = 0,
     recognition: RecognitionMode = "window",
+    reach: ReachRule | None = None,
 ) -> CacheSpec:
     """The spec of a cache of ``people`` (:func:`plan_scenes`' scenes; every arc position, or
     arc 0 only for setup 1)."""
@@ -215,6 +238,7 @@ def plan_cache(
         scene_person=owners,
         arcs=[0] if setup == 1 else list(range(config.arc_positions)),
         recognition=recognition,
+        reach=reach,
     )
 
 
@@ -259,59 +283,163 @@ def missing_rows(root: Path, spec: CacheSpec) -> list[tuple[int, int]]:
     ]
 
 
-# -- building (one World and recognizer per worker process) ---------------------------------
+# -- building (one World, and a recognizer once needed, per worker process) ------------------
 
-_worker: dict[str, Any] = {}
+#: World fields that change only the policy frames, not what the recognizer sees: a recognition
+#: table serves caches that differ in them.
+_FRAME_ONLY_FIELDS = (
+    "policy_width_px", "policy_height_px", "observation_width_px", "observation_height_px",
+    "observation_resize",
+)  # fmt: skip
+#: Seconds between saves of the recognition table while a build runs (and once at its end).
+TABLE_SAVE_EVERY_S = 30.0
+
+RowRecognitions = dict[str, NDArray[Any]]
+"""One radius row's recognitions: ``faces``, ``nearest``, ``distance``, ``skipped`` (n_arcs,)."""
+
+
+def table_identity(spec: CacheSpec) -> dict[str, Any]:
+    """What the recognitions of ``spec`` are computed from (a recognition table's identity):
+    the manifest less the people's paths and the frame-only fields, plus the recognizer."""
+    from activeface.sim.reward import recognizer_identity
+
+    manifest = json.loads(spec.portable_json())
+    return {
+        "world": {k: v for k, v in manifest["config"].items() if k not in _FRAME_ONLY_FIELDS},
+        "people_sha256": manifest["people_sha256"],
+        "scenes": manifest["scenes"],
+        "arcs": manifest["arcs"],
+        "recognition": manifest["recognition"],
+        "reach": manifest.get("reach"),
+        "recognizer": recognizer_identity(),
+    }
+
+
+def within_reach(
+    reach: ReachRule | None,
+    config: WorldConfig,
+    scene: Scene,
+    eye_m: tuple[float, float, float],
+    grid: GridPose,
+) -> bool:
+    """Whether the recognizer could find a face at ``grid`` in ``scene`` (whose person's eyes
+    are at ``eye_m``), by ``reach``; always without a rule."""
+    if reach is None:
+        return True
+    pose = world_pose(config, scene, eye_m, grid)
+    off_axis = off_axis_deg((pose.x_m, pose.y_m, pose.z_m), eye_m, scene.person_yaw_deg)
+    return reach.reaches(off_axis, face_height_px(config, grid.distance_m))
+
+
+@dataclass(frozen=True)
+class RowResult:
+    """A built radius row: its recognitions, whether the recognizer ran for them (not taken from
+    a table), and the bytes of its row file."""
+
+    scene: int
+    radius_steps: int
+    recognitions: RowRecognitions
+    recognised: bool
+    data: bytes
+
+
+class RowBuilder:
+    """One worker's world, and its recognizer once needed: a worker given only rows whose
+    recognitions come from a table never loads the models. Used by the local process pool and,
+    as an actor, on a Ray cluster (:mod:`activeface.sim.cache_ray`)."""
+
+    def __init__(self, spec_json: str, gallery: NDArray[np.float32], threads: int) -> None:
+        from activeface.sim.world import World
+
+        self.spec = CacheSpec.from_json(spec_json)
+        check_people(self.spec)  # on a cluster: this node's people are the manifest's
+        self.world = World(self.spec.config)
+        self._gallery = gallery
+        self._threads = threads
+        self._recognizer: Any = None
+
+    def _recognize(self, grid: GridPose) -> Recognition:
+        from activeface.sim.reward import SimulatedRecognizer, recognize_at, simulated_recognizer
+
+        if self._recognizer is None:
+            self._recognizer = SimulatedRecognizer(
+                simulated_recognizer(threads=self._threads), self._gallery
+            )
+        return recognize_at(self.world, self._recognizer, grid, self.spec.recognition)
+
+    def _recognize_row(self, radius_steps: int) -> RowRecognitions:
+        spec, world = self.spec, self.world
+        count = len(spec.arcs)
+        row: RowRecognitions = {
+            "faces": np.zeros(count, np.uint8),
+            "nearest": np.full(count, -1, np.int16),
+            "distance": np.full(count, np.nan, np.float32),
+            "skipped": np.zeros(count, np.bool_),
+        }
+        for k, arc in enumerate(spec.arcs):
+            grid = GridPose(radius_steps, arc)
+            if not within_reach(spec.reach, spec.config, world.scene, world.eye_m, grid):
+                row["skipped"][k] = True
+                continue
+            result = self._recognize(grid)
+            row["faces"][k] = min(result.faces, 255)
+            if result.nearest is not None and result.distance is not None:
+                row["nearest"][k] = result.nearest
+                row["distance"][k] = result.distance
+        return row
+
+    def build_row(
+        self, scene_index: int, radius_steps: int, known: RowRecognitions | None
+    ) -> RowResult:
+        """Render (and unless ``known``, recognise) one radius row."""
+        spec, world = self.spec, self.world
+        world.set_scene(spec.scenes[scene_index])
+        width_px, height_px = spec.config.observation_size if spec.observations else (0, 0)
+        obs = np.empty((len(spec.arcs), height_px, width_px, 3), np.uint8)
+        if spec.observations:
+            for k, arc in enumerate(spec.arcs):
+                obs[k] = world.render_observation(GridPose(radius_steps, arc))
+        row = known if known is not None else self._recognize_row(radius_steps)
+        # The skipped masks only with a reach rule: rows of caches without one stay as they were.
+        kept = row if spec.reach is not None else {k: v for k, v in row.items() if k != "skipped"}
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, allow_pickle=False, obs=obs, **kept)
+        return RowResult(scene_index, radius_steps, row, known is None, buffer.getvalue())
+
+
+def write_row(root: Path, result: RowResult) -> None:
+    """Write a row file atomically, then its sha256 sidecar (what marks it built)."""
+    path = _row_path(root, result.scene, result.radius_steps)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial")
+    partial.write_bytes(result.data)
+    partial.replace(path)
+    path.with_suffix(".sha256").write_text(hashlib.sha256(result.data).hexdigest() + "\n")
+
+
+RowJob = tuple[int, int, RowRecognitions | None]
+"""(scene, radius steps, the row's recognitions when a table holds them)."""
+
+_worker: dict[str, RowBuilder] = {}
 
 
 def _init_worker(spec_json: str, gallery: NDArray[np.float32], workers: int) -> None:
-    from activeface.sim.reward import (
-        SimulatedRecognizer,
-        simulated_recognizer,
-        threads_per_worker,
-    )
-    from activeface.sim.world import World
+    from activeface.sim.reward import threads_per_worker
 
-    spec = CacheSpec.from_json(spec_json)
-    _worker["spec"] = spec
-    _worker["world"] = World(spec.config)
-    _worker["recognizer"] = SimulatedRecognizer(
-        simulated_recognizer(threads=threads_per_worker(workers)), gallery
-    )
+    _worker["builder"] = RowBuilder(spec_json, gallery, threads_per_worker(workers))
 
 
-def _build_row(root: Path, scene_index: int, radius_steps: int) -> int:
-    from activeface.sim.reward import recognize_at
+def _pool_build_row(job: RowJob) -> RowResult:
+    return _worker["builder"].build_row(*job)
 
-    spec: CacheSpec = _worker["spec"]
-    world = _worker["world"]
-    recognizer = _worker["recognizer"]
-    world.set_scene(spec.scenes[scene_index])
-    config = spec.config
-    count = len(spec.arcs)
-    width_px, height_px = config.observation_size if spec.observations else (0, 0)
-    obs = np.empty((count, height_px, width_px, 3), np.uint8)
-    faces = np.zeros(count, np.uint8)
-    nearest = np.full(count, -1, np.int16)
-    distance = np.full(count, np.nan, np.float32)
-    for k, arc in enumerate(spec.arcs):
-        grid = GridPose(radius_steps, arc)
-        if spec.observations:
-            obs[k] = world.render_observation(grid)
-        result = recognize_at(world, recognizer, grid, spec.recognition)
-        faces[k] = min(result.faces, 255)
-        if result.nearest is not None and result.distance is not None:
-            nearest[k] = result.nearest
-            distance[k] = result.distance
-    path = _row_path(root, scene_index, radius_steps)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, obs=obs, faces=faces, nearest=nearest, distance=distance)
-    partial = path.with_suffix(".partial")
-    partial.write_bytes(buffer.getvalue())
-    partial.replace(path)
-    path.with_suffix(".sha256").write_text(hashlib.sha256(buffer.getvalue()).hexdigest() + "\n")
-    return count
+
+def pool_rows(
+    spec: CacheSpec, gallery: NDArray[np.float32], workers: int, jobs: list[RowJob]
+) -> Iterator[RowResult]:
+    """Build ``jobs`` on a local pool of ``workers`` processes, as each lands."""
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, _init_worker, (spec.to_json(), gallery, workers)) as pool:
+        yield from pool.imap_unordered(_pool_build_row, jobs)
 
 
 def check_manifest(root: Path, spec: CacheSpec) -> None:
@@ -326,14 +454,31 @@ def check_manifest(root: Path, spec: CacheSpec) -> None:
             )
 
 
-def prepare(root: Path, spec: CacheSpec) -> NDArray[np.float32]:
-    """Write (or check) the manifest and the gallery; returns the gallery embeddings."""
+def open_table(path: Path, spec: CacheSpec) -> RecognitionTable | None:
+    """The recognition table at ``path`` if there is one, checked against ``spec``
+    (:class:`~activeface.sim.recognition_table.TableMismatch` if it is of other inputs)."""
+    if not path.exists():
+        return None
+    table = RecognitionTable.load(path)
+    table.check(table_identity(spec), path)
+    return table
+
+
+def prepare(
+    root: Path, spec: CacheSpec, gallery: NDArray[np.float32] | None = None
+) -> NDArray[np.float32]:
+    """Write (or check) the manifest and the gallery; returns the gallery embeddings (those
+    given, e.g. a recognition table's, else computed by the recognizer once)."""
     check_manifest(root, spec)
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST
     if not manifest.exists():
         manifest.write_text(spec.to_json())
     gallery_path = root / "gallery.npy"
+    if gallery is not None:
+        if not gallery_path.exists() or not np.array_equal(np.load(gallery_path), gallery):
+            np.save(gallery_path, gallery)
+        return gallery
     if gallery_path.exists():
         return np.asarray(np.load(gallery_path), dtype=np.float32)
     from activeface.sim.reward import gallery_embeddings, simulated_recognizer
@@ -345,36 +490,115 @@ def prepare(root: Path, spec: CacheSpec) -> NDArray[np.float32]:
     return gallery
 
 
-def build(root: Path, spec: CacheSpec, workers: int = 1) -> Iterator[int]:
-    """Build the missing rows; yields the number of poses done as each row lands."""
-    gallery = prepare(root, spec)
-    todo = missing_rows(root, spec)
-    if not todo:
-        return
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, _init_worker, (spec.to_json(), gallery, workers)) as pool:
-        jobs = [(root, scene, radius) for scene, radius in todo]
-        for count in pool.imap_unordered(_star_build_row, jobs):
-            yield int(count)
+def _adopt_built_rows(root: Path, spec: CacheSpec, table: RecognitionTable) -> bool:
+    """Copy into ``table`` the recognitions of rows built on disk that it lacks (a cache built
+    before its table); returns whether any were."""
+    adopted = False
+    for scene in range(len(spec.scenes)):
+        for index, radius in enumerate(spec.radius_steps):
+            path = _row_path(root, scene, radius)
+            if table.done[scene, index] or not _row_valid(path):
+                continue
+            with np.load(path) as data:
+                row = {name: data[name] for name in ("faces", "nearest", "distance")}
+                skipped = data["skipped"] if "skipped" in data else np.zeros(len(spec.arcs), bool)
+            table.set_row(scene, index, {**row, "skipped": skipped})
+            adopted = True
+    return adopted
 
 
-def build_with_progress(root: Path, spec: CacheSpec, workers: int, description: str) -> None:
+@dataclass
+class BuildStats:
+    """What a build did: poses rendered, and radius rows recognised (not taken from a table)."""
+
+    poses: int = 0
+    rows_recognised: int = 0
+    rows_from_table: int = 0
+
+
+def build(
+    root: Path,
+    spec: CacheSpec,
+    workers: int = 1,
+    table_path: Path | None = None,
+    stats: BuildStats | None = None,
+    ray_address: str | None = None,
+) -> Iterator[int]:
+    """Build the missing rows; yields the number of poses done as each row lands.
+
+    Rows are built on a local pool of ``workers`` processes, or with ``ray_address`` by
+    ``workers`` actors on that Ray cluster (:mod:`activeface.sim.cache_ray`); either way this
+    process writes the row files. Recognitions come from the table at ``table_path`` (default
+    ``root/recognitions.npz``) where it holds them, and the rows computed are added to it
+    (saved every :data:`TABLE_SAVE_EVERY_S` and at the end, also when interrupted). ``stats``
+    is filled in as the build goes."""
+    table_path = table_path or root / TABLE
+    stats = stats if stats is not None else BuildStats()
+    check_manifest(root, spec)  # another cache in the directory first, then another table
+    table = open_table(table_path, spec)
+    gallery = prepare(root, spec, None if table is None else table.gallery)
+    if table is None:
+        shape = (len(spec.scenes), len(spec.radius_steps), len(spec.arcs))
+        table = RecognitionTable.empty(table_identity(spec), gallery, shape)
+    changed = _adopt_built_rows(root, spec, table)
+    radius0 = spec.config.min_radius_steps
+
+    def known(scene: int, radius: int) -> RowRecognitions | None:
+        return table.row(scene, radius - radius0) if table.done[scene, radius - radius0] else None
+
+    jobs: list[RowJob] = [
+        (scene, radius, known(scene, radius)) for scene, radius in missing_rows(root, spec)
+    ]
+    saved_at = time.monotonic()
+    try:
+        if not jobs:
+            return
+        if ray_address is None:
+            results = pool_rows(spec, gallery, workers, jobs)
+        else:
+            from activeface.sim.cache_ray import ray_rows
+
+            results = ray_rows(ray_address, spec, gallery, workers, jobs)
+        for result in results:
+            write_row(root, result)
+            if result.recognised:
+                table.set_row(result.scene, result.radius_steps - radius0, result.recognitions)
+                stats.rows_recognised += 1
+                changed = True
+            else:
+                stats.rows_from_table += 1
+            stats.poses += len(spec.arcs)
+            if changed and time.monotonic() - saved_at > TABLE_SAVE_EVERY_S:
+                table.save(table_path)
+                saved_at, changed = time.monotonic(), False
+            yield len(spec.arcs)
+    finally:
+        if changed:
+            table.save(table_path)
+
+
+def build_with_progress(
+    root: Path,
+    spec: CacheSpec,
+    workers: int,
+    description: str,
+    table_path: Path | None = None,
+    ray_address: str | None = None,
+) -> BuildStats:
     """:func:`build` with a progress bar (on stderr) counting poses, the rows already built
-    included."""
+    included; returns the build's :class:`BuildStats`."""
     from rich.progress import Progress
 
     from activeface.reporting import progress_console
 
+    stats = BuildStats()
     poses = len(spec.scenes) * spec.poses_per_scene
     with Progress(console=progress_console()) as progress:
         task = progress.add_task(description, total=poses)
         progress.update(task, completed=poses - len(missing_rows(root, spec)) * len(spec.arcs))
-        for count in build(root, spec, workers=workers):
+        for count in build(root, spec, workers, table_path, stats, ray_address):
             progress.advance(task, count)
-
-
-def _star_build_row(job: tuple[Path, int, int]) -> int:
-    return _build_row(*job)
+    return stats
 
 
 # -- serving ---------------------------------------------------------------------------------
@@ -390,6 +614,7 @@ class RenderCache:
         nearest: list[NDArray[np.int16]],
         distance: list[NDArray[np.float32]],
         faces: list[NDArray[np.uint8]],
+        skipped: list[NDArray[np.bool_]],
     ) -> None:
         self.spec = spec
         self.config = spec.config
@@ -400,6 +625,7 @@ class RenderCache:
         self._nearest = nearest
         self._distance = distance
         self._faces = faces
+        self._skipped = skipped
         self._radius0 = spec.config.min_radius_steps
         positions = spec.config.arc_positions
         self._arc_slot = np.full(positions, -1, np.int64)
@@ -426,14 +652,16 @@ class RenderCache:
                 f"render cache {root} is incomplete ({len(missing)} rows missing or corrupt): "
                 "rerun `activeface sim cache build` with the same arguments to finish it"
             )
-        observations, nearest, distance, faces = [], [], [], []
+        observations, nearest, distance, faces, skipped = [], [], [], [], []
+        no_skips = np.zeros(len(spec.arcs), np.bool_)
         for scene in range(len(spec.scenes)):
             rows = [np.load(_row_path(root, scene, r)) for r in spec.radius_steps]
             observations.append(np.stack([row["obs"] for row in rows]))
             nearest.append(np.stack([row["nearest"] for row in rows]))
             distance.append(np.stack([row["distance"] for row in rows]))
             faces.append(np.stack([row["faces"] for row in rows]))
-        return cls(spec, observations, nearest, distance, faces)
+            skipped.append(np.stack([row.get("skipped", no_skips) for row in rows]))
+        return cls(spec, observations, nearest, distance, faces, skipped)
 
     def _index(self, grid: GridPose) -> tuple[int, int]:
         slot = int(self._arc_slot[grid.arc_steps])
@@ -448,6 +676,16 @@ class RenderCache:
         row, slot = self._index(grid)
         frame: NDArray[np.uint8] = self._observations[scene][row, slot]
         return frame
+
+    def skipped(self, scene: int) -> NDArray[np.bool_]:
+        """Poses of ``scene`` outside the reach rule (recorded as no face without running the
+        recognizer), shape (n_radius_steps, n_arcs) as :meth:`rewards`."""
+        return self._skipped[scene]
+
+    def distances(self, scene: int) -> NDArray[np.float32]:
+        """Embedding distance from the largest face to the nearest identity at each pose of
+        ``scene`` (NaN: no face, or skipped), shape (n_radius_steps, n_arcs) as :meth:`rewards`."""
+        return self._distance[scene]
 
     def recognition(self, scene: int, grid: GridPose) -> Recognition:
         row, slot = self._index(grid)
@@ -474,10 +712,12 @@ class RenderCache:
         without the people's paths (their digests stay) and every frame and recognition. (Row
         files embed zip timestamps, so their own sha256 differ between two equal builds.)"""
         digest = hashlib.sha256(self.spec.portable_json().encode())
-        for arrays in zip(
-            self._observations, self._nearest, self._distance, self._faces, strict=True
+        for scene, arrays in enumerate(
+            zip(self._observations, self._nearest, self._distance, self._faces, strict=True)
         ):
-            for array in arrays:
+            # The skipped masks only with a reach rule: caches without one keep their digests.
+            extra = [] if self.spec.reach is None else [self._skipped[scene]]
+            for array in [*arrays, *extra]:
                 digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()
 

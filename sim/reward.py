@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from activeface.decision import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE, confidence
+from activeface.digests import sha256_file
 from activeface.paths import default_cache_dir
-from activeface.server.onnx.model_cache import ensure_models
+from activeface.server import model_files
+from activeface.server.onnx.model_cache import CONVERTER_VERSION, ensure_models
 from activeface.server.recognizer import OnnxBackend, Recognizer
 from activeface.server.settings import DetectorName
 from activeface.sim.person_scene import Light
@@ -97,6 +101,28 @@ def simulated_recognizer(
             threads=threads,
         )
     )
+
+
+@lru_cache(maxsize=1)
+def recognizer_identity() -> dict[str, Any]:
+    """What decides :func:`simulated_recognizer`'s answers on a frame: its detector settings,
+    the face-window pruning, dlib's version (HOG and the landmarks run in dlib), the ONNX
+    converter's version and the sha256 of the model files it is made from. It names a
+    recognition table's recognizer, so tables are not reused across recognizers."""
+    import dlib
+
+    return {
+        "detector": SIMULATED_DETECTOR,
+        "upsample": SIMULATED_UPSAMPLE,
+        "window_min_face_fraction": WINDOW_MIN_FACE_FRACTION,
+        "dlib": str(dlib.__version__),
+        "onnx_converter": CONVERTER_VERSION,
+        "models": {
+            "resnet": sha256_file(model_files.resnet_dat()),
+            "mmod": sha256_file(model_files.mmod_dat()),
+            "five_point": sha256_file(model_files.five_point_dat()),
+        },
+    }
 
 
 def threads_per_worker(workers: int) -> int:

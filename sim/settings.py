@@ -248,6 +248,23 @@ class CacheBuildOptions(BaseModel):
     recognition: RecognitionMode = Field(
         default="window", description="What the recognizer sees: the face window or the full frame."
     )
+    reach: bool = Field(
+        default=True,
+        description="Skip the recognizer where it could not find a face (the reach rule of "
+        "activeface.sim.reach: far off the face's front, or the face too small); --no-reach "
+        "recognises every pose.",
+    )
+    recognitions: Path | None = Field(
+        default=None,
+        description="Recognition table to take recognitions from and add new ones to (default: "
+        "OUT/recognitions.npz); a table of other inputs is refused.",
+    )
+    ray: str | None = Field(
+        default=None,
+        description="Build the rows on the Ray cluster at ADDRESS (its head's host:port, or auto) "
+        "with --workers actors (default: a local process pool).",
+        json_schema_extra=cli(metavar="ADDRESS"),
+    )
 
 
 class CacheInfoOptions(BaseModel):
@@ -306,4 +323,9 @@ class CacheBenchOptions(JsonOutput):
     )
     max_arc_deg: float = Field(
         default=180.0, ge=0, le=180, description="Parity poses within this angle of the face."
+    )
+    skip_sample: int = Field(
+        default=400,
+        ge=1,
+        description="Poses the reach rule skips, recognised all the same to check it misses none.",
     )

@@ -4,8 +4,11 @@ Stages, each timed and each resuming where an interrupted run stopped:
 
 1. **people**: ``humans build`` of the recipe's seed and count (the people root is reused when
    it is complete);
-2. **cache**: the render cache of those people (``sim cache build``; rows already built are
-   kept);
+2. **cache**: the render cache of those people (``sim cache build`` with the reach rule; rows
+   already built are kept), its recognitions taken from and added to the recipe's committed
+   recognition table (``training/recognitions/<recipe>.npz``), so that a fresh clone renders only
+   the frames; the finished cache's content sha256 is checked against the committed
+   ``<recipe>.digest.json`` (written by the first complete build);
 3. **train**: :func:`activeface.training.train.train` with the recipe's options (``--resume``
    from the latest checkpoint);
 4. **export**: ONNX, int8 and the model card into ``models/``;
@@ -27,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from activeface.errors import ActivefaceError
+from activeface.sim.reach import SIMULATED_REACH, ReachRule
 from activeface.sim.settings import WorldConfig
 
 STAGES = ("people", "cache", "train", "export", "evaluate")
@@ -34,6 +38,10 @@ STAGES = ("people", "cache", "train", "export", "evaluate")
 
 class RecipeMismatch(ActivefaceError, ValueError):
     """A recipe run directory that holds another recipe's or other options' work."""
+
+
+class CacheDigestMismatch(ActivefaceError, ValueError):
+    """A recipe's cache whose content differs from the digest committed beside its table."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +57,9 @@ class Recipe:
     """:class:`activeface.training.train.TrainOptions` fields besides setup, out and cache."""
     table: str
     people_seed: int = 1
-    people_count: int = 14
+    people_count: int = 40
+    """People of ``people_seed``: the last ``train["holdout"]`` are held out of training."""
+    reach: ReachRule | None = SIMULATED_REACH
     cache_seed: int = 1
     eval_humans_seed: int = 2
     eval_humans: int = 4
@@ -73,7 +83,7 @@ def _world(max_distance_m: float) -> WorldConfig:
 _TRAIN_COMMON: dict[str, Any] = {
     "seed": 1,
     "envs": 8,
-    "holdout": 2,
+    "holdout": 4,
     "episode_steps": 400,
     "stay_ends_episode": True,
     "gamma": 0.995,
@@ -112,6 +122,8 @@ class RecipePaths:
     people_root: Path = Path("people")
     cache_root: Path = Path("cache")
     models: Path = Path("models")
+    recognitions: Path = Path("training/recognitions")
+    """The recipes' recognition tables and cache digests (committed in the repository)."""
 
     def people(self, recipe: Recipe) -> Path:
         return self.people_root / f"seed_{recipe.people_seed}"
@@ -121,6 +133,27 @@ class RecipePaths:
 
     def policy(self, recipe: Recipe) -> Path:
         return self.models / f"policy-{recipe.name}.onnx"
+
+    def table(self, recipe: Recipe) -> Path:
+        return self.recognitions / f"{recipe.name}.npz"
+
+    def digest(self, recipe: Recipe) -> Path:
+        return self.recognitions / f"{recipe.name}.digest.json"
+
+
+def check_cache_digest(path: Path, content_sha256: str, poses: int) -> None:
+    """Record the cache's content sha256 at ``path`` the first time, compare it afterwards
+    (:class:`CacheDigestMismatch` when it differs)."""
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"content_sha256": content_sha256, "poses": poses}) + "\n")
+        return
+    expected = json.loads(path.read_text())["content_sha256"]
+    if expected != content_sha256:
+        raise CacheDigestMismatch(
+            f"the cache's content sha256 {content_sha256[:12]}... is not the {expected[:12]}... "
+            f"committed in {path}: the frames or recognitions changed (renderer, people or code)"
+        )
 
 
 def _people_complete(root: Path, count: int) -> bool:
@@ -186,18 +219,26 @@ def run_recipe(
         setup=recipe.setup,
         scenes_per_person=recipe.scenes_per_person,
         seed=recipe.cache_seed,
+        reach=recipe.reach,
     )
     cache_dir = paths.cache(recipe)
     check_manifest(cache_dir, spec)
-    build_with_progress(cache_dir, spec, recipe.cache_workers, f"{recipe.name}: cache")
+    stats = build_with_progress(
+        cache_dir, spec, recipe.cache_workers, f"{recipe.name}: cache", paths.table(recipe)
+    )
     cache = RenderCache.load(cache_dir)
+    poses = len(spec.scenes) * spec.poses_per_scene
+    content_sha256 = cache.content_digest()
+    check_cache_digest(paths.digest(recipe), content_sha256, poses)
     stage_done(
         "cache",
         started,
         scenes=len(spec.scenes),
-        poses=len(spec.scenes) * spec.poses_per_scene,
-        content_sha256=cache.content_digest(),
+        poses=poses,
+        content_sha256=content_sha256,
         people_sha256=spec.people_sha256,
+        rows_recognised=stats.rows_recognised,
+        rows_from_table=stats.rows_from_table,
     )
     if until == "cache":
         return record

@@ -412,13 +412,15 @@ def _cells_above_oracle(report: dict[str, Any]) -> list[dict[str, Any]]:
 def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     """The best confidence reachable within ``max_steps`` from each start of the grid, over the
     evaluated scenes: a render cache of exactly those scenes (window recognitions, as the
-    training caches), built once per scene digest under the user's cache dir and reused.
+    training caches, with the reach rule: the same oracle in every cell, see docs/training.md),
+    built once per scene digest under the user's cache dir and reused.
 
     It covers starts to the farthest start + 1 m (capped at the world's 20 m): farther poses
     only shrink the face. It holds no policy frames (the oracle reads none)."""
     from activeface.decision import SIMULATED_CUTOFF_DISTANCE
     from activeface.paths import default_cache_dir
     from activeface.sim.oracle import oracle_cells, oracle_grids
+    from activeface.sim.reach import SIMULATED_REACH
     from activeface.sim.render_cache import CacheSpec, RenderCache, build_with_progress
     from activeface.sim.settings import WorldConfig
 
@@ -435,6 +437,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
         config=config, people=people, people_sha256=[person_digest(p) for p in people],
         scenes=scenes, scene_person=owners,
         arcs=[0] if grid.setup == 1 else list(range(config.arc_positions)), observations=False,
+        reach=SIMULATED_REACH,
     )  # fmt: skip
     key = hashlib.sha256(spec.portable_json().encode()).hexdigest()
     root = (options.oracle_cache or default_cache_dir() / "oracle") / key[:16]

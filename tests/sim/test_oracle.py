@@ -4,6 +4,7 @@ reward grids against a brute-force search."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import deque
 from pathlib import Path
@@ -22,6 +23,7 @@ from activeface.sim.oracle import (
     oracle_path,
     oracle_report,
 )
+from activeface.sim.reach import SIMULATED_REACH
 from activeface.sim.render_cache import CacheSpec, RenderCache, build, plan_cache
 from activeface.sim.settings import WorldConfig
 from activeface.sim.world import GridPose, apply_action
@@ -316,3 +318,29 @@ def test_the_cycle_rule_waits_for_a_recognition_free_cycle() -> None:
     for pose in "abab":
         unknown.command(Action.RIGHT, True, pose, 0.0)
     assert not unknown.done
+
+
+def test_the_reach_rule_changes_no_reward_and_no_oracle_cell(
+    cache_dir: Path, tmp_path: Path
+) -> None:
+    """The same spec built with the reach rule: skipped poses, yet the same reward at every pose
+    and the same oracle from every start (the full-size check is in docs/benchmarks.md)."""
+    full = RenderCache.load(cache_dir)
+    list(build(tmp_path, dataclasses.replace(full.spec, reach=SIMULATED_REACH), workers=2))
+    skipping = RenderCache.load(tmp_path)
+    scenes = list(range(len(full.scenes)))
+    for scene in scenes:
+        assert 0 < skipping.skipped(scene).mean() < 1
+        np.testing.assert_array_equal(
+            skipping.rewards(scene, SIMULATED_CUTOFF_DISTANCE),
+            full.rewards(scene, SIMULATED_CUTOFF_DISTANCE),
+        )
+    cells = ((1.0, 2.0), (0.0, 60.0, 120.0, 180.0, 240.0, 300.0))
+    for budget in (10, 400):
+        grids = [
+            oracle_grids(c, budget, SIMULATED_CUTOFF_DISTANCE, scenes) for c in (full, skipping)
+        ]
+        for scene in scenes:
+            np.testing.assert_array_equal(grids[0][scene].confidence, grids[1][scene].confidence)
+            np.testing.assert_array_equal(grids[0][scene].steps, grids[1][scene].steps)
+        assert oracle_cells(full, grids[0], cells) == oracle_cells(skipping, grids[1], cells)

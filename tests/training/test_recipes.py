@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from dataclasses import replace
 from pathlib import Path
@@ -13,6 +14,7 @@ from activeface.process import python_argv
 from activeface.sim.settings import WorldConfig
 from activeface.training.recipes import (
     RECIPES,
+    CacheDigestMismatch,
     RecipeMismatch,
     RecipePaths,
     recipe_named,
@@ -45,6 +47,7 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
         people_root=people[0].parent.parent,
         cache_root=tmp_path / "cache",
         models=tmp_path / "models",
+        recognitions=tmp_path / "recognitions",
     )
     record = run_recipe(recipe, paths, until="export")
     stages = record["stages"]
@@ -62,6 +65,21 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
     assert again["train"] == stages["train"]  # not retrained: the record is the first run's
     saved = json.loads((paths.run / "recipe.json").read_text())
     assert saved["stages"]["export"]["files"] == card["files"]
+
+    # A fresh clone: the cache is gone, the committed recognition table and digest are there.
+    # The cache comes back from the table alone, to the same content.
+    assert paths.table(recipe).is_file() and paths.digest(recipe).is_file()
+    shutil.rmtree(paths.cache_root)
+    rebuilt = run_recipe(recipe, paths, until="cache")["stages"]["cache"]
+    assert rebuilt["rows_recognised"] == 0
+    assert rebuilt["rows_from_table"] == stages["cache"]["rows_recognised"] > 0
+    assert rebuilt["content_sha256"] == stages["cache"]["content_sha256"]
+    # A digest that does not match what is built is an error, not a silent new cache.
+    committed = paths.digest(recipe).read_text()
+    paths.digest(recipe).write_text(json.dumps({"content_sha256": "0" * 64, "poses": 1}))
+    with pytest.raises(CacheDigestMismatch, match="committed"):
+        run_recipe(recipe, paths, until="cache")
+    paths.digest(recipe).write_text(committed)
 
     # Other training options, or another recipe, in the same run directory: refused, not mixed.
     changed = replace(recipe, train={**recipe.train, "gamma": 0.9})
