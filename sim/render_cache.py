@@ -36,8 +36,10 @@ import hashlib
 import io
 import json
 import multiprocessing
+import os
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +50,7 @@ from numpy.typing import NDArray
 from activeface.digests import sha256_file
 from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
+from activeface.sim.frame_store import CompressedFrames
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reach import ReachRule, off_axis_deg
 from activeface.sim.recognition_table import RecognitionTable
@@ -604,13 +607,39 @@ def build_with_progress(
 # -- serving ---------------------------------------------------------------------------------
 
 
+def _load_scene(
+    root: Path, spec: CacheSpec, scene: int
+) -> tuple[
+    CompressedFrames, NDArray[np.int16], NDArray[np.float32], NDArray[np.uint8], NDArray[np.bool_]
+]:
+    """One scene's rows: its frames compressed, its recognitions stacked (n_radius_steps,
+    n_arcs)."""
+    frames, nearest, distance, faces, skipped = [], [], [], [], []
+    no_skips = np.zeros(len(spec.arcs), np.bool_)
+    for radius in spec.radius_steps:
+        with np.load(_row_path(root, scene, radius)) as row:
+            frames.append(row["obs"])
+            nearest.append(row["nearest"])
+            distance.append(row["distance"])
+            faces.append(row["faces"])
+            skipped.append(row.get("skipped", no_skips))
+    return (
+        CompressedFrames(np.stack(frames)),
+        np.stack(nearest),
+        np.stack(distance),
+        np.stack(faces),
+        np.stack(skipped),
+    )
+
+
 class RenderCache:
-    """A built cache in memory: frames and recognitions indexed by scene and grid pose."""
+    """A built cache in memory: frames (each zlib-compressed, :mod:`activeface.sim.frame_store`)
+    and recognitions indexed by scene and grid pose."""
 
     def __init__(
         self,
         spec: CacheSpec,
-        observations: list[NDArray[np.uint8]],
+        observations: list[CompressedFrames],
         nearest: list[NDArray[np.int16]],
         distance: list[NDArray[np.float32]],
         faces: list[NDArray[np.uint8]],
@@ -631,8 +660,6 @@ class RenderCache:
         self._arc_slot = np.full(positions, -1, np.int64)
         for slot, arc in enumerate(spec.arcs):
             self._arc_slot[arc] = slot
-        for observation in observations:
-            observation.setflags(write=False)
         self._eyes_m = [
             eye_position_m(json.loads((scene.person_dir / "identity.json").read_text()), scene)
             for scene in spec.scenes
@@ -652,15 +679,13 @@ class RenderCache:
                 f"render cache {root} is incomplete ({len(missing)} rows missing or corrupt): "
                 "rerun `activeface sim cache build` with the same arguments to finish it"
             )
-        observations, nearest, distance, faces, skipped = [], [], [], [], []
-        no_skips = np.zeros(len(spec.arcs), np.bool_)
-        for scene in range(len(spec.scenes)):
-            rows = [np.load(_row_path(root, scene, r)) for r in spec.radius_steps]
-            observations.append(np.stack([row["obs"] for row in rows]))
-            nearest.append(np.stack([row["nearest"] for row in rows]))
-            distance.append(np.stack([row["distance"] for row in rows]))
-            faces.append(np.stack([row["faces"] for row in rows]))
-            skipped.append(np.stack([row.get("skipped", no_skips) for row in rows]))
+        with ThreadPoolExecutor(os.cpu_count()) as pool:  # zlib works outside the GIL
+            scenes = list(
+                pool.map(lambda scene: _load_scene(root, spec, scene), range(len(spec.scenes)))
+            )
+        observations, nearest, distance, faces, skipped = (
+            list(column) for column in zip(*scenes, strict=True)
+        )
         return cls(spec, observations, nearest, distance, faces, skipped)
 
     def _index(self, grid: GridPose) -> tuple[int, int]:
@@ -674,8 +699,7 @@ class RenderCache:
         if not self.spec.observations:
             raise ValueError("this render cache holds no observations (built without frames)")
         row, slot = self._index(grid)
-        frame: NDArray[np.uint8] = self._observations[scene][row, slot]
-        return frame
+        return self._observations[scene].frame(row, slot)
 
     def skipped(self, scene: int) -> NDArray[np.bool_]:
         """Poses of ``scene`` outside the reach rule (recorded as no face without running the
@@ -717,10 +741,14 @@ class RenderCache:
         ):
             # The skipped masks only with a reach rule: caches without one keep their digests.
             extra = [] if self.spec.reach is None else [self._skipped[scene]]
-            for array in [*arrays, *extra]:
+            frames, *recognitions = arrays
+            for chunk in frames.raw_bytes():
+                digest.update(chunk)
+            for array in [*recognitions, *extra]:
                 digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()
 
     @property
     def nbytes(self) -> int:
+        """Bytes the frames take in memory (compressed)."""
         return sum(o.nbytes for o in self._observations)
