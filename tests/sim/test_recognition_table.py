@@ -12,6 +12,12 @@ import numpy as np
 import pytest
 
 from activeface.cli import main
+from activeface.sim.bench_cache import (
+    check_skipped,
+    missed_in_scene,
+    skipped_jobs,
+    time_scene_build,
+)
 from activeface.sim.reach import SIMULATED_REACH, ReachRule, off_axis_deg
 from activeface.sim.recognition_table import (
     RecognitionTable,
@@ -25,9 +31,10 @@ from activeface.sim.render_cache import (
     build,
     plan_cache,
     table_identity,
+    within_reach,
 )
 from activeface.sim.settings import WorldConfig
-from activeface.sim.world import GridPose
+from activeface.sim.world import GridPose, eye_position_m
 
 
 def test_off_axis_is_the_angle_between_the_faces_front_and_the_camera() -> None:
@@ -202,3 +209,31 @@ def test_a_table_of_other_inputs_is_refused_in_one_line_and_nothing_is_written(
     assert "not a recognition table" in capsys.readouterr().err
     with pytest.raises(TableMismatch):
         RecognitionTable.load(garbage)
+
+
+@pytest.mark.slow
+def test_the_benchmarks_skip_checks_sample_skipped_poses_and_compare_whole_scenes(
+    people: list[Path], world: WorldConfig
+) -> None:
+    jobs = skipped_jobs(people[:2], world, SIMULATED_REACH, 12, seed=1)
+    assert len(jobs) == 12 and {grid.arc_steps for _, _, grid in jobs} == set(range(6))
+    for person, scene, grid in jobs:
+        eye_m = eye_position_m(json.loads((people[person] / "identity.json").read_text()), scene)
+        assert not within_reach(SIMULATED_REACH, world, scene, eye_m, grid)
+    checks = list(check_skipped(people[:2], world, SIMULATED_REACH, 12, seed=1, workers=2))
+    assert len(checks) == 12 and not any(check.recognised for check in checks)
+
+    _, skipping = time_scene_build(people[:2], world, 2, 2, SIMULATED_REACH)
+    _, full = time_scene_build(people[:2], world, 2, 2, None)
+    assert skipping.skipped(0).any() and not full.skipped(0).any()
+    assert missed_in_scene(skipping, full) == 0
+    # Not trivially 0: the full build recognises the person somewhere, and a rule that skipped
+    # everything would be counted as missing it.
+    assert (full.distances(0) < 0.43).any()
+    everything = RenderCache(
+        dataclasses.replace(full.spec, reach=SIMULATED_REACH),
+        *(list(column) for column in (full._observations, full._nearest, full._distance,
+                                      full._faces)),
+        [np.ones_like(full.skipped(0))],
+    )  # fmt: skip
+    assert missed_in_scene(everything, full) == int((full.distances(0) < 0.43).sum())
