@@ -29,7 +29,10 @@
    and a setup-1 scene (0.5-20 m, arc 0) built by :func:`activeface.sim.render_cache.build` on
    ``workers`` processes into a temporary directory, frames included: ``setup2_scene_s`` and
    ``setup1_scene_s`` with the reach rule, ``setup2_scene_unskipped_s`` the same setup-2 scene
-   without it; ``skipped_share``: the setup-2 scene's poses the rule skipped;
+   without it; ``setup2_frames_worker_s`` / ``setup2_recognition_worker_s``: the workers' seconds
+   rendering policy frames / recognising in the first, summed over the workers (and
+   ``setup2_unskipped_recognition_worker_s`` in the second); ``skipped_share``: the setup-2 scene's
+   poses the rule skipped;
    ``skip_missed_scene``: of those, the ones the unskipped build recognised.
 """
 
@@ -53,7 +56,7 @@ from activeface.machine import describe_machine
 from activeface.reporting import progress_console
 from activeface.sim.person_scene import Light, random_light
 from activeface.sim.reach import SIMULATED_REACH, ReachRule
-from activeface.sim.render_cache import RenderCache, within_reach
+from activeface.sim.render_cache import BuildStats, RenderCache, within_reach
 from activeface.sim.reward import Recognition, recognize_at
 from activeface.sim.settings import RADIUS_STEP_M, WorldConfig
 from activeface.sim.world import GridPose, Scene, centered_crop, eye_position_m
@@ -263,10 +266,10 @@ def parity_summary(checks: list[PoseCheck]) -> dict[str, float]:
 
 def time_scene_build(
     people: list[Path], config: WorldConfig, setup: int, workers: int, reach: ReachRule | None
-) -> tuple[float, RenderCache]:
-    """(seconds, the cache) to build one scene of the first person (window recognition, with
-    ``reach``) from scratch on ``workers`` processes, frames included (the gallery, computed
-    once per cache, not timed)."""
+) -> tuple[float, RenderCache, BuildStats]:
+    """(seconds, the cache, its build's stats) to build one scene of the first person (window
+    recognition, with ``reach``) from scratch on ``workers`` processes, frames included (the
+    gallery, computed once per cache, not timed)."""
     from activeface.sim.render_cache import build, plan_cache, prepare
 
     # The whole gallery, one scene: the first person facing +x in the default light.
@@ -277,9 +280,10 @@ def time_scene_build(
     )
     with tempfile.TemporaryDirectory() as tmp:
         prepare(Path(tmp), spec)
+        stats = BuildStats()
         start = time.perf_counter()
-        sum(build(Path(tmp), spec, workers=workers))
-        return time.perf_counter() - start, RenderCache.load(Path(tmp))
+        sum(build(Path(tmp), spec, workers=workers, stats=stats))
+        return time.perf_counter() - start, RenderCache.load(Path(tmp)), stats
 
 
 def missed_in_scene(skipping: RenderCache, full: RenderCache) -> int:
@@ -330,16 +334,24 @@ def run_cache_benchmark(
             console=progress_console(),
         )
     )
-    setup2_s, setup2 = time_scene_build(people, setup2_config, 2, workers, SIMULATED_REACH)
-    unskipped_s, unskipped = time_scene_build(people, setup2_config, 2, workers, None)
+    setup2_s, setup2, setup2_stats = time_scene_build(
+        people, setup2_config, 2, workers, SIMULATED_REACH
+    )
+    unskipped_s, unskipped, unskipped_stats = time_scene_build(
+        people, setup2_config, 2, workers, None
+    )
     setup1_config = WorldConfig(observation_width_px=width_px, observation_height_px=height_px)
-    setup1_s, setup1 = time_scene_build(people, setup1_config, 1, workers, SIMULATED_REACH)
+    setup1_s, setup1, _ = time_scene_build(people, setup1_config, 1, workers, SIMULATED_REACH)
     summary = parity_summary(checks)
     return {
         **summary,
         "setup2_scene_s": round(setup2_s, 1),
         "setup2_scene_unskipped_s": round(unskipped_s, 1),
         "skip_speedup": round(unskipped_s / setup2_s, 2),
+        # Worker seconds, summed over the workers: where a setup-2 scene's time goes.
+        "setup2_frames_worker_s": round(setup2_stats.frames_s, 1),
+        "setup2_recognition_worker_s": round(setup2_stats.recognition_s, 1),
+        "setup2_unskipped_recognition_worker_s": round(unskipped_stats.recognition_s, 1),
         "skipped_share": round(float(setup2.skipped(0).mean()), 4),
         "skip_missed_scene": missed_in_scene(setup2, unskipped),
         "skip_sample": len(skips),

@@ -344,6 +344,10 @@ class RowResult:
     recognitions: RowRecognitions
     recognised: bool
     data: bytes
+    frames_s: float
+    """Worker seconds spent rendering the row's policy frames (the scene's setup included)."""
+    recognition_s: float
+    """Worker seconds spent recognising (windows and recognizer; 0 for rows from a table)."""
 
 
 class RowBuilder:
@@ -396,18 +400,29 @@ class RowBuilder:
     ) -> RowResult:
         """Render (and unless ``known``, recognise) one radius row."""
         spec, world = self.spec, self.world
+        started = time.perf_counter()
         world.set_scene(spec.scenes[scene_index])
         width_px, height_px = spec.config.observation_size if spec.observations else (0, 0)
         obs = np.empty((len(spec.arcs), height_px, width_px, 3), np.uint8)
         if spec.observations:
             for k, arc in enumerate(spec.arcs):
                 obs[k] = world.render_observation(GridPose(radius_steps, arc))
+        rendered = time.perf_counter()
         row = known if known is not None else self._recognize_row(radius_steps)
+        recognised = time.perf_counter()
         # The skipped masks only with a reach rule: rows of caches without one stay as they were.
         kept = row if spec.reach is not None else {k: v for k, v in row.items() if k != "skipped"}
         buffer = io.BytesIO()
         np.savez_compressed(buffer, allow_pickle=False, obs=obs, **kept)
-        return RowResult(scene_index, radius_steps, row, known is None, buffer.getvalue())
+        return RowResult(
+            scene_index,
+            radius_steps,
+            row,
+            known is None,
+            buffer.getvalue(),
+            frames_s=rendered - started,
+            recognition_s=recognised - rendered,
+        )
 
 
 def write_row(root: Path, result: RowResult) -> None:
@@ -512,11 +527,16 @@ def _adopt_built_rows(root: Path, spec: CacheSpec, table: RecognitionTable) -> b
 
 @dataclass
 class BuildStats:
-    """What a build did: poses rendered, and radius rows recognised (not taken from a table)."""
+    """What a build did: poses rendered, radius rows recognised (not taken from a table), and
+    where the workers' time went."""
 
     poses: int = 0
     rows_recognised: int = 0
     rows_from_table: int = 0
+    frames_s: float = 0.0
+    """Worker seconds rendering policy frames, summed over the workers."""
+    recognition_s: float = 0.0
+    """Worker seconds recognising, summed over the workers."""
 
 
 def build(
@@ -571,6 +591,8 @@ def build(
             else:
                 stats.rows_from_table += 1
             stats.poses += len(spec.arcs)
+            stats.frames_s += result.frames_s
+            stats.recognition_s += result.recognition_s
             if changed and time.monotonic() - saved_at > TABLE_SAVE_EVERY_S:
                 table.save(table_path)
                 saved_at, changed = time.monotonic(), False

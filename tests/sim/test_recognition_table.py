@@ -223,8 +223,10 @@ def test_the_benchmarks_skip_checks_sample_skipped_poses_and_compare_whole_scene
     checks = list(check_skipped(people[:2], world, SIMULATED_REACH, 12, seed=1, workers=2))
     assert len(checks) == 12 and not any(check.recognised for check in checks)
 
-    _, skipping = time_scene_build(people[:2], world, 2, 2, SIMULATED_REACH)
-    _, full = time_scene_build(people[:2], world, 2, 2, None)
+    _, skipping, skipping_stats = time_scene_build(people[:2], world, 2, 2, SIMULATED_REACH)
+    _, full, full_stats = time_scene_build(people[:2], world, 2, 2, None)
+    assert 0 < skipping_stats.recognition_s < full_stats.recognition_s
+    assert skipping_stats.frames_s > 0 and full_stats.frames_s > 0
     assert skipping.skipped(0).any() and not full.skipped(0).any()
     assert missed_in_scene(skipping, full) == 0
     # Not trivially 0: the full build recognises the person somewhere, and a rule that skipped
