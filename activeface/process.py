@@ -53,15 +53,21 @@ class ChildProcess:
     """``activeface <args>`` in a child process, output appended to ``log_path``.
 
     :meth:`stop` sends SIGTERM, then SIGKILL after a grace period; as a context manager it always
-    stops on exit. The child also gets SIGTERM if this process dies first.
+    stops on exit. The child also gets SIGTERM if this process dies first. ``umask``: the
+    child's (None: this process's).
     """
 
     def __init__(
-        self, args: Sequence[str], log_path: Path, env: Mapping[str, str] | None = None
+        self,
+        args: Sequence[str],
+        log_path: Path,
+        env: Mapping[str, str] | None = None,
+        umask: int | None = None,
     ) -> None:
         self._args = python_argv("-m", "activeface", *args)
         self._env = {**os.environ, **(env or {})}
         self.log_path = log_path
+        self._umask = -1 if umask is None else umask
         self._process: subprocess.Popen[bytes] | None = None
 
     @property
@@ -83,6 +89,7 @@ class ChildProcess:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 preexec_fn=_die_with_parent,
+                umask=self._umask,
             )
         return self
 
@@ -130,6 +137,7 @@ class ServerProcess(ChildProcess):
         env: Mapping[str, str] | None = None,
         ready_timeout_s: float = 120.0,
         log_path: Path | None = None,
+        umask: int | None = None,
     ) -> None:
         self.host = "127.0.0.1"
         self.port = port or free_port(self.host)
@@ -138,7 +146,7 @@ class ServerProcess(ChildProcess):
             "server", "--host", self.host, "--port", str(self.port), "--data-dir", str(data_dir),
             *extra_args,
         ]  # fmt: skip
-        super().__init__(args, log_path or data_dir / "server.log", env)
+        super().__init__(args, log_path or data_dir / "server.log", env, umask)
         self._ready_timeout_s = ready_timeout_s
 
     @property
@@ -146,7 +154,7 @@ class ServerProcess(ChildProcess):
         return f"http://{self.host}:{self.port}"
 
     def start(self) -> ServerProcess:
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        # The data dir is the server's to make (0700); a log inside it makes it here first.
         super().start()
         self._wait_ready()
         return self

@@ -181,14 +181,16 @@ def _server_urls(options: LoadBenchOptions) -> Iterator[tuple[list[str], str]]:
         yield [options.url.rstrip("/")], options.api_key.get_secret_value()
         return
     key = secrets.token_urlsafe(24)
-    gallery = ["--gallery", options.shared_gallery] if options.shared_gallery else []
+    env = {"ACTIVEFACE_API_KEY": key}
+    if options.shared_gallery:  # in the environment: a command line is every user's to read
+        env["ACTIVEFACE_GALLERY"] = options.shared_gallery
     with tempfile.TemporaryDirectory(prefix="activeface-load-") as data_dir, ExitStack() as stack:
         servers = [
             stack.enter_context(
                 ServerProcess(
                     Path(data_dir) / f"replica-{number}",
-                    extra_args=[*options.server_args, *gallery],
-                    env={"ACTIVEFACE_API_KEY": key},
+                    extra_args=list(options.server_args),
+                    env=env,
                 )
             )
             for number in range(options.replicas)

@@ -16,6 +16,7 @@ from pathlib import Path
 from types import TracebackType
 
 from activeface.errors import ActivefaceError
+from activeface.private import make_private, private_dir
 
 LOCK_FILE_NAME = "server.lock"
 
@@ -43,9 +44,11 @@ class DataDirLock:
 
     def acquire(self) -> DataDirLock:
         """Take the lock, without waiting; raises DataDirLocked when another process has it."""
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        private_dir(self.data_dir)  # 0700 where made here: it holds faces and keys
         # O_NOFOLLOW: never lock (or write a PID into) whatever a planted symlink points at.
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        # 0600 like every file of the data dir; an older server's 0644 lock is made so too.
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        make_private(self.path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from activeface.errors import ActivefaceError
+from activeface.private import UnsafeFileError, private_dir, refuse_writable_by_others
 
 logger = logging.getLogger(__name__)
 
@@ -213,7 +214,7 @@ def ensure_keys_file(path: Path) -> KeysFile:
     if found is not None:
         return found
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        private_dir(path.parent)
         temporary = _write_temporary(path, KeysFile.new())
         try:
             os.link(temporary, path)
@@ -232,7 +233,7 @@ def ensure_keys_file(path: Path) -> KeysFile:
 
 @contextlib.contextmanager
 def _locked(path: Path) -> Iterator[None]:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private_dir(path.parent)
     fd = os.open(f"{path}.lock", os.O_RDWR | os.O_CREAT, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
@@ -264,8 +265,9 @@ class KeyRing:
     """The keys a server accepts: the keys file's, re-read when it changes, and ``fixed`` ones
     (``ACTIVEFACE_API_KEY``, the local ``api_key`` file), which hold for the process's life.
 
-    A keys file that disappears or stops parsing fails closed: none of its keys and no token
-    secret until it is good again (the error is logged once per change); fixed keys still work.
+    A keys file that disappears, stops parsing or becomes writable by group or others fails
+    closed: none of its keys and no token secret until it is good again (the error is logged
+    once per change); fixed keys still work.
     """
 
     def __init__(self, path: Path, fixed: Iterable[KeyRecord] = ()) -> None:
@@ -287,10 +289,12 @@ class KeyRing:
             if seen != self._seen:
                 self._seen = seen
                 try:
+                    if seen is not None:  # a key planted by another user is no key
+                        refuse_writable_by_others(self.path, "the keys file")
                     self._file = read_keys_file(self.path) if seen is not None else None
                     if seen is None:
                         logger.error("the keys file %s is gone: only fixed keys work", self.path)
-                except KeysFileError as error:
+                except (KeysFileError, UnsafeFileError) as error:
                     logger.error("%s: only fixed keys work until it is fixed", error)
                     self._file = None
                 stored = self._file.keys if self._file is not None else ()

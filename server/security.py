@@ -22,6 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from activeface.private import (
+    create_private_file,
+    private_dir,
+    read_key_file,
+    refuse_writable_by_others,
+)
 from activeface.server.errors import (
     ExpiredToken,
     InsufficientScope,
@@ -44,19 +50,19 @@ def _fixed_key(name: str, key: str) -> KeyRecord:
 
 def _bootstrap_key(key_path: Path, needed: bool) -> str | None:
     """The local admin key in ``key_path``; a new random one saved there (0600) when there is
-    none and ``needed``. The key itself is never logged; only the path of its file."""
-    if key_path.is_file():
-        key = key_path.read_text().strip()
-        if key:
-            logger.info("admin API key read from %s", key_path)
-            return key
+    none and ``needed``. The key itself is never logged; only the path of its file. A file that
+    group or others may write is refused (UnsafeFileError): anyone could have put a key there."""
+    if key_path.exists() or key_path.is_symlink():  # a dangling link is refused as well
+        refuse_writable_by_others(key_path, "the admin key file")
+        key = read_key_file(key_path, "the admin key file")  # empty or unreadable: one line
+        logger.info("admin API key read from %s", key_path)
+        return key
     if not needed:
         return None
-    key_path.parent.mkdir(parents=True, exist_ok=True)
+    private_dir(key_path.parent)
     key = secrets.token_urlsafe(32)
     # O_EXCL: never follow or overwrite a file that appeared meanwhile.
-    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w") as handle:
+    with os.fdopen(create_private_file(key_path), "w") as handle:
         handle.write(key + "\n")
     logger.warning(
         "no ACTIVEFACE_API_KEY and no admin key: generated an admin key into %s", key_path
@@ -70,8 +76,12 @@ def load_key_ring(configured: str | None, keys_path: Path, key_path: Path) -> Ke
     The fixed key is ``configured`` (``ACTIVEFACE_API_KEY``); without it, the one in
     ``key_path``, generated only when the keys file holds no admin key either (a deployment that
     manages its keys with ``activeface keys`` gets no plain key on disk).
+
+    A keys file or key file that group or others may write stops the start (UnsafeFileError,
+    one line): another local user could have planted an admin key, or read the token secret.
     """
     stored = ensure_keys_file(keys_path)
+    refuse_writable_by_others(keys_path, "the keys file")
     if configured:
         return KeyRing(keys_path, [_fixed_key(ENV_KEY_NAME, configured)])
     has_admin = any(record.scope == "admin" for record in stored.keys)

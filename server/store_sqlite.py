@@ -13,11 +13,18 @@ transaction as the rows (``totals``), not a scan; ``list_after`` pages by the ke
 The name key is a column of its own (``name_key``), added to and filled in for galleries
 written before it existed. Its index is not UNIQUE: an old gallery may hold names that only
 differ in case or normalisation; they stay as they are, and ``enroll`` refuses any further one.
+
+The file is private: made 0600 (its folder 0700 where this makes it) before SQLite opens it, so
+that the WAL and shared-memory files SQLite makes beside it take its mode too; an older
+gallery's 0644 files are made private on open. Embeddings are biometric data.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sqlite3
+import stat
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -26,11 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
+from activeface.private import create_private_file, make_private, private_dir
 from activeface.server.errors import DuplicateName, IdentityNotFound
 from activeface.server.names import name_key
 from activeface.server.store import (
     Change,
     EmbeddingBatch,
+    GalleryUnavailable,
     IdentityRecord,
     NewIdentity,
     PageKey,
@@ -80,24 +89,83 @@ IDENTITY_COLUMNS = (
 )
 
 
+def _refuse_unusable(path: Path, create: bool) -> None:
+    """GalleryUnavailable, before SQLite touches anything, for a path that is no gallery file:
+    a folder, a device, or (``create`` False) nothing at all."""
+    try:
+        found = path.stat()
+    except FileNotFoundError:
+        if not create:
+            raise GalleryUnavailable(f"there is no SQLite gallery at {path}") from None
+        return
+    except OSError as error:
+        raise GalleryUnavailable(
+            f"cannot open the SQLite gallery {path}: {error.strerror}"
+        ) from None
+    if stat.S_ISDIR(found.st_mode):
+        raise GalleryUnavailable(f"the SQLite gallery {path} is a directory, not a file")
+    if not stat.S_ISREG(found.st_mode):
+        raise GalleryUnavailable(f"the SQLite gallery {path} is not a regular file (a device?)")
+
+
+def _create_private(path: Path) -> None:
+    """``path`` as an empty 0600 file if there is none (SQLite takes an empty file for a new
+    database, and gives its WAL and SHM files its mode), its folders 0700 where made here."""
+    private_dir(path.parent)
+    with contextlib.suppress(FileExistsError):  # an existing gallery, or made meanwhile
+        os.close(create_private_file(path))
+
+
 class SqliteStore:
-    """The gallery in the SQLite file at ``path`` (see the module docstring)."""
+    """The gallery in the SQLite file at ``path`` (see the module docstring), created when
+    there is none unless ``create`` is False. GalleryUnavailable, one line, for a path that is
+    no gallery: a folder, a device, a file that is not a SQLite database, or (``create``
+    False) a missing file or a SQLite database without a gallery in it; nothing is written to
+    such a path."""
 
     shared = False
 
-    def __init__(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    def __init__(self, path: Path, *, create: bool = True) -> None:
         self.path = path
         self.description = f"sqlite:///{path}"
-        # The writer connection, used under the writer lock only.
-        self._db = self._connect()
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("PRAGMA foreign_keys=ON")
-        self._db.executescript(_SCHEMA)
-        self._lock = threading.Lock()
-        self._local = threading.local()
-        self._migrate()
+        _refuse_unusable(path, create)
+        try:
+            if create:
+                _create_private(path)
+            # The writer connection, used under the writer lock only.
+            self._db = self._connect()
+            try:
+                if not create and not self._holds_gallery():
+                    raise GalleryUnavailable(
+                        f"{path} is a SQLite database without an activeface gallery in it"
+                    )
+                self._db.execute("PRAGMA journal_mode=WAL")  # the first read: a database?
+                if create:  # a gallery an older version wrote 0644, and its WAL and SHM
+                    for each in (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+                        make_private(each)
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.execute("PRAGMA foreign_keys=ON")
+                self._db.executescript(_SCHEMA)
+                self._lock = threading.Lock()
+                self._local = threading.local()
+                self._migrate()
+            except BaseException:
+                self._db.close()
+                raise
+        except sqlite3.DatabaseError as error:  # "file is not a database", a read-only file
+            raise GalleryUnavailable(f"cannot open the SQLite gallery {path}: {error}") from None
+        except OSError as error:
+            raise GalleryUnavailable(
+                f"cannot create the SQLite gallery {path}: {error.strerror}"
+            ) from None
+
+    def _holds_gallery(self) -> bool:
+        """Whether the database has the gallery's tables (a read: nothing is written)."""
+        found = self._db.execute(
+            "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name IN"
+            " ('identities', 'embeddings')"
+        ).fetchone()
+        return bool(found[0] == 2)
 
     def _connect(self) -> sqlite3.Connection:
         return sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
