@@ -97,11 +97,13 @@ _Ranked = list[tuple[str, str, float]]
 """(identity id, name, distance) rows, nearest first."""
 
 
-def open_store(url: str, *, pool_size: int = 8) -> GalleryStore:
+def open_store(url: str, *, pool_size: int = 8, create: bool = True) -> GalleryStore:
     """The store a gallery URL names: ``sqlite:///`` followed by the file's path (as
     SQLAlchemy writes it: ``sqlite:////var/lib/g.sqlite3`` is absolute, ``sqlite:///g.sqlite3``
     relative to the working directory), or ``postgresql://...`` (``postgres://`` too).
-    GalleryUnavailable for any other, or for a store that cannot be opened."""
+    GalleryUnavailable for any other, or for a store that cannot be opened; with ``create``
+    False also for a SQLite file that does not exist or a database without a gallery (nothing
+    is created)."""
     scheme = url.split(":", 1)[0].lower()
     if scheme == "sqlite":
         path = url.removeprefix("sqlite:///")
@@ -109,11 +111,11 @@ def open_store(url: str, *, pool_size: int = 8) -> GalleryStore:
             raise GalleryUnavailable(f"a SQLite gallery URL is sqlite:///PATH, not {url!r}")
         from activeface.server.store_sqlite import SqliteStore
 
-        return SqliteStore(Path(unquote(path)))
+        return SqliteStore(Path(unquote(path)), create=create)
     if scheme in ("postgresql", "postgres"):
         from activeface.server.store_postgres import PostgresStore
 
-        return PostgresStore(url, pool_size=pool_size)
+        return PostgresStore(url, pool_size=pool_size, create=create)
     raise GalleryUnavailable(
         f"the gallery URL must start with sqlite:/// or postgresql://, not {scheme!r}"
     )

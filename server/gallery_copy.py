@@ -6,6 +6,10 @@ are copied as stored (the indexes are built from them when a server opens the ta
 :data:`COPY_BATCH` identities are read in enrolment order and written one transaction each; at
 the end the target's totals must equal the source's. Stop the writes to the source first
 (the server that uses it): an enrolment made during the copy may be missed.
+
+Every bad source or target (missing, a folder, a device, not a database, an unreachable
+server, a target that holds identities) is refused in one line before anything is written to
+the target; a missing source is never created.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ def copy_gallery(
     """Copy ``source_url``'s identities into the empty gallery ``target_url``; (identities,
     embeddings) copied. GalleryUnavailable when the target holds identities, or when the
     totals disagree at the end."""
-    source = open_store(source_url)
+    source = open_store(source_url, create=False)  # a source that is not there: no new file
     try:
         target = open_store(target_url)
     except BaseException:

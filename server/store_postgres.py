@@ -156,11 +156,14 @@ class PostgresStore:
 
     shared = True
 
-    def __init__(self, url: str, *, pool_size: int = 8) -> None:
+    def __init__(self, url: str, *, pool_size: int = 8, create: bool = True) -> None:
         self._url = url
         self.description = describe(url)
         try:
             with self._connect() as conn:
+                # Not created: a database without a gallery (a copy's source) is left as it is.
+                if not create and not _holds_gallery(conn):
+                    raise GalleryUnavailable(f"{self.description} holds no activeface gallery")
                 migrate(conn)
                 _prune(conn)
             # Listening from the start: a commit after this (after the gallery's load, too)
@@ -493,6 +496,12 @@ def migrate(conn: psycopg.Connection[Any]) -> int:
                 "gallery schema migrated to version %d (%s)", migration.version, migration.name
             )
     return known
+
+
+def _holds_gallery(conn: psycopg.Connection[Any]) -> bool:
+    """Whether the database has the gallery's migrations table (a read: nothing is written)."""
+    found = conn.execute("SELECT to_regclass('schema_migrations') IS NOT NULL").fetchone()
+    return bool(found and found[0])
 
 
 def _prune(conn: psycopg.Connection[Any]) -> None:

@@ -1,6 +1,7 @@
 """``activeface gallery copy``: a SQLite gallery into PostgreSQL and back keeps every identity
-(id, name, enrolment time, embeddings) and every match; a target that holds identities is
-refused with one line."""
+(id, name, enrolment time, embeddings) and every match; a target that holds identities, and
+every bad source or target (missing, a folder, a device, not a database, an unreachable
+server), is refused with one line and exit 2, the source unchanged and nothing created."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from activeface.process import python_argv
 from activeface.server.gallery import Gallery, open_store
@@ -89,3 +91,107 @@ def test_the_command_copies_and_says_what(tmp_path: Path, postgres_url: str) -> 
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("copied 1 identities (2 embeddings)")
     assert "postgresql://postgres@127.0.0.1" in done.stdout
+
+
+# -- bad sources and targets: one line, exit 2, nothing created or written --------------------
+
+
+def _copy_main(
+    capsys: pytest.CaptureFixture[str], source_url: str, target_url: str
+) -> tuple[int, str]:
+    from activeface.cli import main
+
+    status = main(["gallery", "copy", "--source", source_url, "--target", target_url,
+                   "--no-progress"])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert out == "", out
+    return status, err
+
+
+def _snapshot(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` and its bytes."""
+    found = sorted(root.rglob("*"))
+    return {str(p.relative_to(root)): p.read_bytes() for p in found if p.is_file()}
+
+
+def _bad_galleries(tmp: Path, closed_port: int) -> dict[str, tuple[str, str]]:
+    """Case -> (a gallery URL that is no gallery, a word of its error)."""
+    import sqlite3
+
+    folder = tmp / "a-folder"
+    folder.mkdir()
+    text = tmp / "notes.txt"
+    text.write_text("not a database\n" * 100)
+    other = tmp / "other.sqlite3"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE mine (x)")
+    db.close()
+    return {
+        "a folder": (f"sqlite:///{folder}", "is a directory"),
+        "a device": ("sqlite:////dev/null", "not a regular file"),
+        "not a database": (f"sqlite:///{text}", "not a database"),
+        "an unreachable server": (
+            f"postgresql://someone:pw@127.0.0.1:{closed_port}/gallery",
+            "cannot open",
+        ),
+        "another SQLite database": (f"sqlite:///{other}", "without an activeface gallery"),
+    }
+
+
+BAD_CASES = ["a folder", "a device", "not a database", "an unreachable server"]
+#: No gallery to copy from; as a target, the copy makes one there (as a server would).
+SOURCE_ONLY = ["missing", "an empty PostgreSQL database", "another SQLite database"]
+
+
+@pytest.mark.parametrize("case", [*BAD_CASES, *SOURCE_ONLY])
+def test_a_bad_source_is_one_line_and_creates_nothing(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], postgres_url: str
+) -> None:
+    from activeface.process import free_port
+
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    cases = _bad_galleries(scratch, free_port())
+    cases["missing"] = (f"sqlite:///{scratch / 'nowhere' / 'g.sqlite3'}", "no SQLite gallery")
+    cases["an empty PostgreSQL database"] = (postgres_url, "holds no activeface gallery")
+    source_url, word = cases[case]
+    before = _snapshot(scratch)
+    target = tmp_path / "target" / "gallery.sqlite3"
+    status, err = _copy_main(capsys, source_url, f"sqlite:///{target}")
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error:") and word in err, err
+    assert "pw@" not in err and "Traceback" not in err
+    assert _snapshot(scratch) == before  # the source unchanged, nothing created beside it
+    assert not (scratch / "nowhere").exists()
+    assert not target.parent.exists()  # the target untouched: not even its folder
+    if case == "an empty PostgreSQL database":
+        import psycopg
+
+        with psycopg.connect(postgres_url) as conn:
+            tables = conn.execute(
+                "SELECT count(*) FROM pg_tables WHERE schemaname = 'public'"
+            ).fetchone()
+        assert tables == (0,)  # no schema was created in it
+
+
+@pytest.mark.parametrize("case", BAD_CASES)
+def test_a_bad_target_is_one_line_and_nothing_is_written(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from activeface.process import free_port
+
+    source_dir = tmp_path / "source"
+    source_url = f"sqlite:///{source_dir / 'gallery.sqlite3'}"
+    gallery = Gallery(open_store(source_url))
+    gallery.enroll("erin", MODEL, np.ones((2, 128), np.float32))
+    gallery.close()
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    target_url, word = _bad_galleries(scratch, free_port())[case]
+    source_before, target_before = _snapshot(source_dir), _snapshot(scratch)
+    status, err = _copy_main(capsys, source_url, target_url)
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error:") and word in err, err
+    assert "pw@" not in err and "Traceback" not in err
+    assert _snapshot(source_dir) == source_before
+    assert _snapshot(scratch) == target_before  # the bad target as it was
