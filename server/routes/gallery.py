@@ -8,6 +8,7 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 
 from activeface.server import schemas
+from activeface.server.cursors import cursor_key, sign_cursor, verify_cursor
 from activeface.server.names import validate_name
 from activeface.server.routes.deps import GalleryDep, Runtime, Service, requires
 from activeface.server.routes.openapi import AUTH_ERRORS, DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
@@ -70,6 +71,7 @@ async def enroll(
 )
 def list_identities(
     gallery: GalleryDep,
+    runtime: Runtime,
     limit: Annotated[
         int, Query(ge=1, le=MAX_PAGE_LIMIT, description="Identities on this page, at most.")
     ] = DEFAULT_PAGE_LIMIT,
@@ -82,11 +84,14 @@ def list_identities(
     ] = None,
 ) -> schemas.IdentityPage:
     """Cursor paging: an identity that exists for the whole walk is on exactly one page,
-    whatever is enrolled or deleted meanwhile."""
-    records, next_cursor = gallery.list_page(limit, cursor)
+    whatever is enrolled or deleted meanwhile. Cursors are signed (server/cursors.py): one
+    not handed out is 400 ``invalid_cursor``."""
+    key = cursor_key(runtime.keys)
+    after = verify_cursor(key, cursor) if cursor is not None else None
+    records, next_cursor = gallery.list_page(limit, after)
     return schemas.IdentityPage(
         identities=[to_identity(record) for record in records],
-        next_cursor=next_cursor,
+        next_cursor=sign_cursor(key, next_cursor) if next_cursor is not None else None,
         total=gallery.count(),
     )
 

@@ -90,3 +90,34 @@ def test_bad_paging_values_are_refused(
     assert response.status_code == status, response.text
     assert response.headers["content-type"].startswith("application/json")
     assert set(response.json()) == {"error"} and response.json()["error"]["code"] == code
+
+
+def test_a_forged_cursor_is_refused_and_a_handed_out_one_is_not(
+    paged: tuple[httpx.Client, list[str]],
+) -> None:
+    """A cursor is the gallery's position signed by the server (server/cursors.py): a position
+    written by a client, a signature of another service, or an edited cursor is 400."""
+    from datetime import datetime, timezone
+
+    from activeface.server.cursors import sign_cursor
+    from activeface.server.store import encode_cursor
+
+    client, ids = paged
+    first = client.get("/v1/identities", params={"limit": 10}).json()
+    handed_out = first["next_cursor"]
+    assert client.get("/v1/identities", params={"cursor": handed_out}).status_code == 200
+    # The position just before the 2000th identity, as a client could write it.
+    position = encode_cursor(datetime(2000, 1, 1, tzinfo=timezone.utc), ids[1999])
+    inner, _, signature = handed_out.rpartition(".")
+    edited = inner[:-2] + ("A" if inner[-2] != "A" else "B") + inner[-1]
+    for forged in (
+        position,
+        sign_cursor(b"another service's key, not ours!", position),
+        f"{position}.{signature}",
+        f"{edited}.{signature}",
+        handed_out + "x",
+        "." + signature,
+    ):
+        response = client.get("/v1/identities", params={"cursor": forged})
+        assert response.status_code == 400, (forged, response.text)
+        assert response.json()["error"]["code"] == "invalid_cursor"
