@@ -24,6 +24,7 @@ from activeface.client.settings import UploadEncoding
 from activeface.errors import ActivefaceError
 from activeface.server.imaging import size_within
 from activeface.server.schemas import (
+    AccessResponse,
     DetectResponse,
     ErrorResponse,
     IdentifyResponse,
@@ -154,6 +155,13 @@ class RecognitionClient:
     def close(self) -> None:
         self._http.close()
 
+    def set_api_key(self, api_key: str | None) -> None:
+        """Send ``api_key`` from the next request on (a key file rewritten while running)."""
+        if api_key:
+            self._http.headers["X-API-Key"] = api_key
+        else:
+            self._http.headers.pop("X-API-Key", None)
+
     def _request(
         self, method: str, url: str, *, idempotent: bool, **kwargs: object
     ) -> httpx.Response:
@@ -254,6 +262,12 @@ class RecognitionClient:
         self._request("DELETE", f"/v1/identities/{identity_id}", idempotent=False)
 
     # -- operations ---------------------------------------------------------------------------
+
+    def check_access(self) -> AccessResponse:
+        """Whether this client's key may identify and detect: ``GET /v1/access/recognize``
+        (no image, no model work); ServiceError 401/403 when it may not."""
+        response = self._request("GET", "/v1/access/recognize", idempotent=True)
+        return AccessResponse.model_validate_json(response.content)
 
     def ready(self) -> ReadyResponse:
         response = self._request("GET", "/readyz", idempotent=True)

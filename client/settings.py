@@ -11,6 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
 from activeface.policies import resolve_optional_policy
+from activeface.private import read_key_file
 from activeface.zenoh_session import ZenohSettings
 
 UploadEncoding = Literal["jpeg", "png"]
@@ -26,18 +27,27 @@ class ApiKeySettings(BaseSettings):
     api_key: SecretStr | None = None
     api_key_file: Path | None = Field(
         default=None,
-        description="File holding the API key; default: the local server's admin key, "
-        "data_dir/api_key.",
+        description="File holding the API key (missing or unreadable: exit 2); default: the "
+        "local server's admin key, data_dir/api_key, if there is one.",
     )
 
+    @property
+    def api_key_path(self) -> Path | None:
+        """The file the key is read from: None when ``ACTIVEFACE_API_KEY`` gives it."""
+        if self.api_key:
+            return None
+        return self.api_key_file or default_data_dir() / "api_key"
+
     def resolve_api_key(self) -> str | None:
-        """The key from ACTIVEFACE_API_KEY, else from the key file (a local server's by default)."""
+        """The key from ACTIVEFACE_API_KEY, else from the key file. A file named
+        (``--api-key-file``) that is missing or unreadable is an UnsafeFileError (one line,
+        exit 2), never "no key"; the local server's default file may be absent (None)."""
         if self.api_key:
             return self.api_key.get_secret_value()
-        path = self.api_key_file or default_data_dir() / "api_key"
-        if path.is_file():
-            return path.read_text().strip() or None
-        return None
+        if self.api_key_file is not None:
+            return read_key_file(self.api_key_file)
+        default = default_data_dir() / "api_key"
+        return read_key_file(default, "the local server's key file") if default.exists() else None
 
 
 class ServiceSettings(ApiKeySettings):

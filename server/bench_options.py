@@ -46,7 +46,9 @@ class LoadBenchOptions(_StartsServer):
         description="A running server (its key from ACTIVEFACE_API_KEY or --api-key-file); "
         "default: start one on loopback with a temporary gallery.",
     )
-    api_key_file: Path | None = Field(default=None, description="Gallery key file for --url.")
+    api_key_file: Path | None = Field(
+        default=None, description="Gallery key file for --url (missing or unreadable: exit 2)."
+    )
     progress: bool = Field(default=True, description="Show a progress bar.")
     api_key: SecretStr | None = Field(default=None, description="The gallery key of --url.")
     replicas: int = Field(

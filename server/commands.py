@@ -140,14 +140,15 @@ def run_bench_load(args: argparse.Namespace) -> int:
 
     from activeface.config import options_from_args
     from activeface.errors import CommandError
+    from activeface.private import read_key_file
     from activeface.reporting import print_report
     from activeface.server.bench_load import run_load_benchmark
     from activeface.server.bench_options import LoadBenchOptions
 
     options = options_from_args(LoadBenchOptions, args)
     api_key = os.environ.get("ACTIVEFACE_API_KEY") or None
-    if options.api_key_file:
-        api_key = options.api_key_file.read_text().strip()
+    if options.api_key_file:  # named: missing or unreadable is one line, exit 2
+        api_key = read_key_file(options.api_key_file)
     if options.url and not api_key:
         raise CommandError(
             "--url needs the server's gallery key: ACTIVEFACE_API_KEY or --api-key-file"

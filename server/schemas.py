@@ -112,6 +112,13 @@ class HealthResponse(BaseModel):
     status: str
 
 
+class AccessResponse(BaseModel):
+    """``GET /v1/access/recognize``: the key presented may recognize (identify, detect)."""
+
+    key: str = Field(description="The key's name (as `activeface keys list` shows it).")
+    scope: str = Field(description="The key's scope: recognize or admin.")
+
+
 class UploadLimits(BaseModel):
     """What one uploaded image may be; clients scale and encode their images to fit."""
 

@@ -95,3 +95,69 @@ def test_a_bad_invocation_is_one_line_and_exit_code_2(
     assert exit_info.value.code == 2, (argv, err)
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert named in err, err
+
+
+def _commands_with(flag: str) -> set[str]:
+    """The leaf commands that take ``flag``."""
+    parser = build_parser()
+    found = set()
+    for command in _leaf_commands(parser):
+        sub = parser
+        for word in command.split():
+            (action,) = [a for a in sub._actions if isinstance(a, argparse._SubParsersAction)]
+            sub = action.choices[word]
+        if any(flag in action.option_strings for action in sub._actions):
+            found.add(command)
+    return found
+
+
+def _key_file_cases(tmp: Path) -> dict[str, list[str]]:
+    """Command taking ``--api-key-file`` -> the rest of an invocation that would run."""
+    image = tmp / "face.jpg"
+    image.write_bytes(b"\xff\xd8\xff")  # read only once the key is
+    server = "http://127.0.0.1:9"
+    return {
+        "bench load": ["--url", server],
+        "edge": ["--controller", "static", "--server", server],
+        "gallery delete": ["some-id", "--server", server],
+        "gallery enroll": ["someone", str(image), "--server", server],
+        "gallery list": ["--server", server],
+        "identify": [str(image), "--server", server],
+    }
+
+
+def test_every_command_with_a_key_file_has_a_case(tmp_path: Path) -> None:
+    assert _commands_with("--api-key-file") == set(_key_file_cases(tmp_path))
+
+
+@pytest.mark.parametrize("command", sorted(_key_file_cases(Path("/cases"))))
+@pytest.mark.parametrize("which", ["missing", "a directory", "empty", "unreadable"])
+def test_a_key_file_named_but_missing_or_unreadable_is_one_line_and_exit_2(
+    command: str,
+    which: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Never "no key": the command stops before any request, naming the file."""
+    import os
+
+    monkeypatch.delenv("ACTIVEFACE_API_KEY", raising=False)  # the variable would win
+    key_file = tmp_path / "api_key"
+    if which == "a directory":
+        key_file.mkdir()
+    elif which == "empty":
+        key_file.write_text("\n")
+    elif which == "unreadable":
+        if os.geteuid() == 0:
+            pytest.skip("root reads a file of mode 0000")
+        key_file.write_text("a-key\n")
+        key_file.chmod(0)
+    argv = [*command.split(), *_key_file_cases(tmp_path)[command], "--api-key-file", str(key_file)]
+    with pytest.raises(SystemExit) as exit_info:
+        raise SystemExit(main(argv))
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2, (argv, err)
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("activeface: error: cannot read the API key file"), err
+    assert str(key_file) in err

@@ -2,19 +2,24 @@
 
 Both need a ``recognize`` key (an edge's) or an admin one. Both read the image themselves (raw
 body or multipart field ``image``), so that the declared type is checked before the body is
-read; :data:`.openapi.IMAGE_BODY` documents it.
+read; :data:`.openapi.IMAGE_BODY` documents it. ``GET /v1/access/recognize`` only checks the
+key: an edge asks it at start, so that a key that will not work is said in one line before any
+image is sent.
 """
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from typing import Annotated
+
+from fastapi import APIRouter, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile as StarletteUploadFile
 
 from activeface.server import schemas
 from activeface.server.errors import UndecodableImage
 from activeface.server.imaging import check_declared_type
-from activeface.server.routes.deps import Runtime, Service, Telemetry, requires
+from activeface.server.keys import KeyRecord
+from activeface.server.routes.deps import Runtime, Service, Telemetry, key_of, requires
 from activeface.server.routes.openapi import AUTH_ERRORS, ERRORS, IMAGE_BODY, INTERNAL_ERROR
 
 router = APIRouter(
@@ -63,3 +68,24 @@ async def detect(request: Request, service: Service, runtime: Runtime) -> schema
     data = await read_image_body(request)
     pixels = await run_in_threadpool(service.detection_pixels, data)
     return await runtime.admitted(pixels, service.detect, data)
+
+
+# Its own router: it declares the refusals only (no body, no models: no 413/415/422/503).
+access_router = APIRouter(
+    tags=["recognition"],
+    responses={**AUTH_ERRORS, **INTERNAL_ERROR},
+    dependencies=requires("recognize"),
+)
+
+
+@access_router.get(
+    "/v1/access/recognize",
+    operation_id="checkRecognizeAccess",
+    response_model=schemas.AccessResponse,
+)
+async def check_access(
+    record: Annotated[KeyRecord, Security(key_of, scopes=["recognize"])],
+) -> schemas.AccessResponse:
+    """200 when the key may identify and detect, 401/403 as those routes would answer; no
+    model, gallery or body is touched, so it answers while the models load."""
+    return schemas.AccessResponse(key=record.name, scope=record.scope)
