@@ -9,7 +9,9 @@ Loop (one thread; Zenoh callbacks only fill the frame slot):
    fitted to the limits the service advertises in ``/readyz`` to ``POST /v1/identify``
    through the typed client behind a circuit breaker, publish ``recognition``.
    While the service is down the edge keeps commanding (a *stay* is then a hover without
-   recognition), reports the outage in the events and retries when the breaker half-opens;
+   recognition), reports the outage in the events and retries when the breaker half-opens.
+   A service that refuses the key (401/403) is no outage: the edge says so once, stops
+   uploading until the key file changes or a backoff expires (:mod:`.refusals`), and flies on;
 4. with ``dashboard`` on, commands, recognitions and the latest frame go to the server's live
    dashboard from a background thread (:mod:`activeface.client.telemetry`);
 5. a mission ends when the target identity is recognised at ``target_confidence`` or after
@@ -39,6 +41,7 @@ from activeface.client.http import (
     ServiceUnavailable,
     fitted_upload,
 )
+from activeface.client.refusals import KeyFileWatch, KeyRefusals, refuses_key
 from activeface.client.settings import EdgeSettings
 from activeface.client.telemetry import TelemetryPoster
 from activeface.machine import peak_rss_mb
@@ -186,6 +189,8 @@ class MissionSummary:
     steps: int = 0
     recognizer_calls: int = 0
     recognitions_skipped: int = 0
+    """*Stay*s flown as hovers without asking: the service down (breaker open) or the key
+    refused (waiting for a new key or the backoff)."""
     best_confidence: float = 0.0
     identity: str | None = None
     success: bool = False
@@ -194,7 +199,10 @@ class MissionSummary:
     frames_repeated: int = 0
     service_outages: int = 0
     request_errors: int = 0
-    """Recognitions the service refused (4xx other than 429: e.g. 413, 422); the service is up."""
+    """Recognitions the service refused (4xx other than 401/403/429: e.g. 413, 422); the
+    service is up."""
+    key_refusals: int = 0
+    """Recognitions the service answered 401/403: it refuses the key (client/refusals.py)."""
     wall_s: float = 0.0
     frame_to_cmd_ms_p50: float | None = None
     frame_to_cmd_ms_p99: float | None = None
@@ -233,6 +241,12 @@ class _Metrics:
         self.commands = Counter(
             "activeface_edge_commands", "Commands by action", ["action"], registry=self.registry
         )
+        self.key_refusals = Counter(
+            "activeface_edge_key_refusals",
+            "Requests the service refused the key of (401/403), by its error code.",
+            ["code"],
+            registry=self.registry,
+        )
 
 
 class EdgeNode:
@@ -244,12 +258,18 @@ class EdgeNode:
         controller: Controller,
         client: RecognitionClient,
         telemetry: TelemetryPoster | None = None,
+        refusals: KeyRefusals | None = None,
     ) -> None:
         self.settings = settings
         self.controller = controller
         self.client = client
         self.telemetry = telemetry
         self.metrics = _Metrics()
+        # Shared with the controller's detect calls and the telemetry (serve() makes one).
+        self.refusals = refusals or KeyRefusals(
+            settings.refusal_backoff_s, settings.refusal_backoff_max_s
+        )
+        self.refusals.counted = lambda code: self.metrics.key_refusals.labels(code).inc()
         self.slot = FrameSlot(
             lambda outcome: self.metrics.frames.labels(outcome).inc(),
             self._answer_repeat,
@@ -282,7 +302,24 @@ class EdgeNode:
         attachment = sample.attachment.to_bytes() if sample.attachment else None
         self.slot.put_sample(sample.payload.to_bytes(), attachment)
 
+    def check_key(self) -> None:
+        """Ask the service whether the key may recognize (``GET /v1/access/recognize``: no
+        image, no model work) and say in one line when it may not; a refusal counts as the
+        first one (:mod:`.refusals`), so no image is sent before the backoff or a new key."""
+        try:
+            access = self.client.check_access()
+        except ServiceError as error:
+            if refuses_key(error):
+                self.refusals.note_refusal(error, "GET /v1/access/recognize")
+            else:  # e.g. 404 from a server older than the check: identify will tell
+                log.warning("could not check the API key: %s", error)
+        except ServiceUnavailable as error:
+            log.warning("could not check the API key, the service is not answering: %s", error)
+        else:
+            log.info("the service accepts this edge's key %r (scope %s)", access.key, access.scope)
+
     def run(self, session: zenoh.Session) -> list[MissionSummary]:
+        self.check_key()
         drone = self.settings.drone
         subscriber = session.declare_subscriber(
             protocol.key(drone, protocol.CAMERA_RGB), self._on_frame
@@ -403,8 +440,9 @@ class EdgeNode:
         info: FrameInfo,
         summary: MissionSummary,
     ) -> RecognitionEvent | None:
-        if not self.breaker.allow():
-            summary.recognitions_skipped += 1  # hover: the service is known to be down
+        if not self.breaker.allow() or not self.refusals.allow():
+            # A hover: the service is known to be down, or to refuse this key.
+            summary.recognitions_skipped += 1
             return None
         start = time.perf_counter()
         image = self._hires(session, frame)
@@ -423,7 +461,13 @@ class EdgeNode:
             refused = isinstance(error, ValueError) or (
                 isinstance(error, ServiceError) and _refused(error.status)
             )
-            if refused:
+            if isinstance(error, ServiceError) and refuses_key(error):
+                # The service is up (the breaker closes) and will refuse this key again: no
+                # retry, no new look at its limits, until the key file changes or the backoff.
+                self.breaker.success()
+                summary.key_refusals += 1
+                self.refusals.note_refusal(error, "POST /v1/identify")
+            elif refused:
                 summary.request_errors += 1
                 self._limits = None  # a refused request may mean the limits changed: ask again
                 log.warning("the service refused a recognition request: %s", error)
@@ -440,6 +484,7 @@ class EdgeNode:
         if self.breaker.open:
             log.info("recognition service is back")
         self.breaker.success()
+        self.refusals.note_accepted()
         latency_ms = (time.perf_counter() - start) * 1000
         self.metrics.recognition.observe(latency_ms / 1000)
         face = response.faces[0] if response.faces else None
@@ -461,11 +506,16 @@ class EdgeNode:
 
 
 def _refused(status: int) -> bool:
-    """A 4xx that says this request was wrong, not that the service is busy or down (429)."""
-    return 400 <= status < 500 and status != 429
+    """A 4xx that says this request was wrong, not that the service is busy or down (429) or
+    that it refuses the key (401/403: :mod:`.refusals`)."""
+    return 400 <= status < 500 and status not in (401, 403, 429)
 
 
-def build_controller(settings: EdgeSettings, client: RecognitionClient) -> Controller:
+def build_controller(
+    settings: EdgeSettings, client: RecognitionClient, refusals: KeyRefusals | None = None
+) -> Controller:
+    """The controller of ``settings``; the rule-based ones detect faces through ``client``,
+    and ask no more while ``refusals`` says the service refuses the key."""
     from activeface.client.controllers import (
         OnnxPolicy,
         PolicyController,
@@ -483,10 +533,19 @@ def build_controller(settings: EdgeSettings, client: RecognitionClient) -> Contr
         return StaticController(settings.setup)
 
     def detect(frame: NDArray[np.uint8]) -> list[tuple[int, int, int, int]]:
+        if refusals is not None and not refusals.allow():
+            return []  # no face seen: the rule searches or hovers, as with no service
         try:
-            return [face.box for face in client.detect(frame).faces]
-        except (ServiceUnavailable, ServiceError):
+            faces = client.detect(frame).faces
+        except ServiceError as error:
+            if refusals is not None and refuses_key(error):
+                refusals.note_refusal(error, "POST /v1/detect")
             return []
+        except ServiceUnavailable:
+            return []
+        if refusals is not None:
+            refusals.note_accepted()
+        return [face.box for face in faces]
 
     return RuleController(detect, settings.setup, search=settings.controller == "rule")
 
@@ -497,11 +556,10 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
 
     from activeface.zenoh_session import open_session
 
-    # A key of scope recognize: identify, detect and telemetry all need one.
+    # A key of scope recognize: identify, detect and telemetry all need one. A key file named
+    # but missing or unreadable stops here in one line (exit 2); "no key" is for the service
+    # to say, and check_key says it in one line.
     api_key = settings.resolve_api_key()
-    if api_key is None:
-        log.warning("no API key (ACTIVEFACE_API_KEY or --api-key-file): the service refuses "
-                    "identify and detect")  # fmt: skip
     client = RecognitionClient(
         settings.server_url,
         api_key=api_key,
@@ -510,6 +568,19 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
     )
     with ExitStack() as stack:
         stack.callback(client.close)
+        clients = [client]
+
+        def use_key(key: str) -> None:  # a key read from the changed key file
+            for each in clients:
+                each.set_api_key(key)
+
+        key_path = settings.api_key_path  # watched, also while absent: a key may appear there
+        refusals = KeyRefusals(
+            settings.refusal_backoff_s,
+            settings.refusal_backoff_max_s,
+            KeyFileWatch(key_path) if key_path is not None else None,
+            use_key,
+        )
         telemetry = None
         if settings.dashboard:
             if api_key is None:
@@ -518,8 +589,10 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
             feed = stack.enter_context(
                 RecognitionClient(settings.server_url, api_key=api_key, timeout_s=2.0, retries=0)
             )
-            telemetry = stack.enter_context(TelemetryPoster(feed, settings.drone))
-        node = EdgeNode(settings, build_controller(settings, client), client, telemetry)
+            clients.append(feed)
+            telemetry = stack.enter_context(TelemetryPoster(feed, settings.drone, refusals))
+        controller = build_controller(settings, client, refusals)
+        node = EdgeNode(settings, controller, client, telemetry, refusals)
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: node.stop())
         if settings.metrics_port:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.config import SERVER_URL_PATTERN, cli
@@ -124,6 +124,20 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     http_retries: int = Field(default=1, ge=0, description="Retries of a failed request.")
     breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
     breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
+    # A refused key is no outage: it stays refused until someone changes it (client/refusals.py).
+    refusal_backoff_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="After the service refuses the key (401/403): no recognition for this "
+        "long, then one trial, the wait doubling after each refused one; a change of the key "
+        "file ends the wait at once.",
+    )
+    refusal_backoff_max_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="The longest wait between trials of a refused key (60: at most one "
+        "upload a minute).",
+    )
     metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
     summary_path: Path | None = Field(
         default=None,
@@ -135,6 +149,12 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     )
 
     shipped_policy_name = field_validator("policy")(resolve_optional_policy)
+
+    @model_validator(mode="after")
+    def _backoff_in_order(self) -> EdgeSettings:
+        if self.refusal_backoff_max_s < self.refusal_backoff_s:
+            raise ValueError("refusal_backoff_max_s must be at least refusal_backoff_s")
+        return self
 
 
 class EnrollOptions(ClientSettings):

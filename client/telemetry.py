@@ -2,7 +2,8 @@
 
 The control loop only appends to in-memory buffers (microseconds); a background thread posts a
 batch every ``period_s`` with the latest policy frame as a JPEG. Posting never blocks or fails the
-loop: when the server is slow or down, batches are dropped and counted.
+loop: when the server is slow or down, batches are dropped and counted. While the service
+refuses the edge's key (401/403, :mod:`.refusals`), batches are dropped without being posted.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from activeface.client.http import RecognitionClient, ServiceError, ServiceUnavailable
+from activeface.client.refusals import KeyRefusals, refuses_key
 from activeface.protocol import RecognitionEvent
 from activeface.server.schemas import TelemetryBatch, TelemetryCommand, TelemetryRecognition
 
@@ -32,9 +34,16 @@ JPEG_QUALITY = 80
 class TelemetryPoster:
     """Buffers what the edge did and posts it from its own thread; a context manager."""
 
-    def __init__(self, client: RecognitionClient, drone: str, period_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        client: RecognitionClient,
+        drone: str,
+        refusals: KeyRefusals | None = None,
+        period_s: float = 0.5,
+    ) -> None:
         self._client = client
         self._drone = drone
+        self._refusals = refusals
         self._period_s = period_s
         self._lock = threading.Lock()
         self._commands: deque[TelemetryCommand] = deque(maxlen=MAX_BUFFERED_COMMANDS)
@@ -99,10 +108,18 @@ class TelemetryPoster:
         batch = self._take()
         if batch is None:
             return
+        if self._refusals is not None and not self._refusals.allow():
+            self.failed += 1  # the key is refused: the edge's log said so once
+            return
         try:
             self._client.post_telemetry(batch)
             self.posted += 1
+            if self._refusals is not None:
+                self._refusals.note_accepted()
         except (ServiceError, ServiceUnavailable) as error:
+            if self._refusals is not None and refuses_key(error):
+                assert isinstance(error, ServiceError)
+                self._refusals.note_refusal(error, "POST /v1/telemetry")
             self.failed += 1
             if self.failed == 1 or self.failed % 100 == 0:
                 log.warning("dashboard telemetry not accepted (%d batches so far): %s",

@@ -101,3 +101,22 @@ tests:
               drone: d1
             exp_annotations:
               summary: "Policy p99 on drone d1 is over 50 ms"
+
+  - name: a refused key alerts for that drone, an accepted one never
+    interval: 1m
+    input_series:
+      # d1: one refused trial a minute (the backoff's ceiling); d2 never refused.
+      - series: 'activeface_edge_key_refusals_total{code="wrong_api_key", drone="d1", job="activeface-edge"}'
+        values: "0+1x30"
+      - series: 'activeface_edge_key_refusals_total{code="wrong_api_key", drone="d2", job="activeface-edge"}'
+        values: "0+0x30"
+    alert_rule_test:
+      - eval_time: 20m
+        alertname: ActivefaceEdgeKeyRefused
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              drone: d1
+              code: wrong_api_key
+            exp_annotations:
+              summary: "The recognition service refuses the key of drone d1 (wrong_api_key)"

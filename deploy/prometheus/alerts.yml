@@ -41,3 +41,14 @@ groups:
           severity: warning
         annotations:
           summary: "Policy p99 on drone {{ $labels.drone }} is over 50 ms"
+
+      - alert: ActivefaceEdgeKeyRefused
+        # The service refuses a drone's key (401/403): it flies without recognition until its
+        # key file holds a key the service takes (docs/edge.md, "A refused key"). At the backoff's
+        # ceiling the edge asks once a minute, so a 15-minute window sees each refusal.
+        expr: sum by (drone, code) (increase(activeface_edge_key_refusals_total[15m])) > 0
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "The recognition service refuses the key of drone {{ $labels.drone }} ({{ $labels.code }})"
