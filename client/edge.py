@@ -14,8 +14,10 @@ Loop (one thread; Zenoh callbacks only fill the frame slot):
    uploading until the key file changes or a backoff expires (:mod:`.refusals`), and flies on;
 4. with ``dashboard`` on, commands, recognitions and the latest frame go to the server's live
    dashboard from a background thread (:mod:`activeface.client.telemetry`);
-5. a mission ends when the target identity is recognised at ``target_confidence`` or after
-   ``max_steps`` commands; its JSON summary is logged and appended to ``summary_path``.
+5. a mission ends when the target identity is recognised at ``target_confidence``, after
+   ``max_steps`` commands, or when no frame came for ``frame_timeout_s`` (given up); its JSON
+   summary, with the reason it ended (``end_reason``), is logged and appended to
+   ``summary_path``.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,6 +54,14 @@ if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger(__name__)
+
+#: ``activeface edge``'s exit status when a mission gave up because no frame came for
+#: ``frame_timeout_s`` (no drone, or no link to it); 0 when every mission ended otherwise.
+NO_FRAMES_EXIT_CODE = 3
+
+EndReason = Literal["target_recognized", "max_steps", "frame_timeout", "stopped"]
+"""Why a mission ended: its target recognised, ``max_steps`` commands sent, no frame for
+``frame_timeout_s`` (given up), or the edge stopped (SIGINT/SIGTERM)."""
 
 
 class FrameSlot:
@@ -186,6 +196,7 @@ class CircuitBreaker:
 class MissionSummary:
     mission: int
     controller: str
+    end_reason: EndReason = "stopped"
     steps: int = 0
     recognizer_calls: int = 0
     recognitions_skipped: int = 0
@@ -349,14 +360,19 @@ class EdgeNode:
         controller_ms: list[float] = []
         recognition_ms: list[float] = []
         started = time.perf_counter()
-        while summary.steps < self.settings.max_steps and not self._stopping.is_set():
+        while not self._stopping.is_set():
+            if summary.steps >= self.settings.max_steps:
+                summary.end_reason = "max_steps"
+                break
             taken = self.slot.take(self.settings.frame_timeout_s)
             if taken is None:
                 if self._stopping.is_set():
                     break
-                log.warning("no frame for %.1f s from drone %s", self.settings.frame_timeout_s,
-                            self.settings.drone)  # fmt: skip
-                continue
+                # As documented: no drone (or no link) is no reason to wait forever.
+                summary.end_reason = "frame_timeout"
+                log.warning("no frame for %.1f s from drone %s: mission %d given up",
+                            self.settings.frame_timeout_s, self.settings.drone, index)  # fmt: skip
+                break
             frame, info, arrived = taken
             self.metrics.frame_age.observe(max(0.0, (time.time_ns() - info.stamp_ns) / 1e9))
             decision = self.controller.decide(frame)
@@ -398,6 +414,7 @@ class EdgeNode:
                 summary.identity = event.identity
             if self._mission_done(event):
                 summary.success = True
+                summary.end_reason = "target_recognized"
                 break
         summary.frames_dropped = self.slot.dropped - dropped0
         summary.frames_malformed = self.slot.malformed - malformed0

@@ -96,7 +96,10 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
     missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
     frame_timeout_s: float = Field(
-        default=10.0, gt=0, description="A mission waiting this long for a frame gives up."
+        default=10.0,
+        gt=0,
+        description="A mission waiting this long for a frame gives up (end_reason "
+        "frame_timeout; with --missions N the process then exits 3).",
     )
     hires_timeout_s: float = Field(
         default=1.0, gt=0, description="How long a camera/hires query may take."

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -91,21 +92,33 @@ class _Drone:
 
 @contextmanager
 def _running_edge(
-    server_url: str, api_key: str, breaker_reset_s: float = 0.3, hires: np.ndarray | None = None
+    server_url: str,
+    api_key: str,
+    breaker_reset_s: float = 0.3,
+    hires: np.ndarray | None = None,
+    hires_timeout_s: float = 1.0,
+    http_timeout_s: float = 5.0,
+    serve_hires: Callable[[_Drone, zenoh.Session], object] | None = None,
 ) -> Iterator[tuple[EdgeNode, _Drone]]:
     """A static-controller edge loop in a thread against ``server_url``, and the test's drone
-    peered with it; the loop is stopped (its summaries written) on exit."""
+    peered with it (answering camera/hires with ``hires``, or as ``serve_hires`` declares);
+    the loop is stopped (its summaries written) on exit."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = EdgeSettings(
         drone=DRONE, controller="static", target_confidence=1.0, max_steps=10_000,
-        http_retries=0, http_timeout_s=5.0, breaker_failures=1, breaker_reset_s=breaker_reset_s,
+        http_retries=0, http_timeout_s=http_timeout_s, breaker_failures=1,
+        breaker_reset_s=breaker_reset_s, hires_timeout_s=hires_timeout_s,
         zenoh_connect=[endpoint],
     )  # fmt: skip
-    with RecognitionClient(server_url, api_key=api_key, timeout_s=5.0, retries=0) as client:
+    with RecognitionClient(
+        server_url, api_key=api_key, timeout_s=http_timeout_s, retries=0
+    ) as client:
         node = EdgeNode(settings, StaticController(), client)
         with open_session(ZenohSettings(zenoh_listen=[endpoint])) as drone_session:
             drone = _Drone(drone_session)
             queryable = None if hires is None else drone.serve_hires(drone_session, hires)
+            if serve_hires is not None:
+                queryable = serve_hires(drone, drone_session)
             with open_session(settings) as edge_session:
                 thread = threading.Thread(target=node.run, args=(edge_session,), daemon=True)
                 thread.start()
@@ -383,3 +396,81 @@ def test_only_requests_the_service_refuses_are_request_errors() -> None:
 
     assert all(_refused(status) for status in (400, 408, 413, 415, 422, 431))
     assert not any(_refused(status) for status in (200, 429, 500, 502, 503, 504))
+
+
+# -- the edge's timeouts: each waited out, and what follows ----------------------------------
+
+
+def test_an_edge_without_frames_gives_up_after_frame_timeout_and_exits_3(tmp_path: Path) -> None:
+    """No drone at all: with ``--frame-timeout-s 2 --missions 1`` the mission is given up
+    after 2 s, its summary names the reason, and the process exits 3 within 5 s of its start."""
+    import json
+    import subprocess
+    import time
+
+    from activeface.client.edge import NO_FRAMES_EXIT_CODE
+    from activeface.process import python_argv
+
+    summary_path = tmp_path / "missions.jsonl"
+    started = time.monotonic()
+    done = subprocess.run(
+        python_argv("-m", "activeface", "edge", "--drone", DRONE, "--controller", "static",
+                    "--frame-timeout-s", "2", "--missions", "1",
+                    "--server", f"http://127.0.0.1:{free_port()}", "--summary", str(summary_path),
+                    "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"),
+        capture_output=True, text=True, timeout=60,
+        env={**os.environ, "ACTIVEFACE_API_KEY": "", "ACTIVEFACE_DATA_DIR": str(tmp_path)},
+    )  # fmt: skip
+    elapsed_s = time.monotonic() - started
+    assert done.returncode == NO_FRAMES_EXIT_CODE == 3, done.stderr
+    (summary,) = json.loads(done.stdout)["missions"]
+    assert summary["end_reason"] == "frame_timeout" and summary["steps"] == 0
+    assert 2.0 <= summary["wall_s"] < 3.0, summary
+    assert json.loads(summary_path.read_text()) == summary
+    assert "mission 0 given up" in done.stderr and "Traceback" not in done.stderr
+    print(f"edge without frames: exit {done.returncode} after {elapsed_s:.2f} s "
+          f"(mission {summary['wall_s']} s)")  # fmt: skip
+    assert elapsed_s < 5.0, elapsed_s
+
+
+def test_a_hires_query_nobody_answers_falls_back_to_the_frame_after_hires_timeout(
+    hopper_server: ServerProcess, api_key: str
+) -> None:
+    """The drone's camera/hires queryable takes each query and never replies: the edge waits
+    ``hires_timeout_s`` for it, then recognises the policy frame instead."""
+    held: list[zenoh.Query] = []
+
+    def never_reply(drone: _Drone, session: zenoh.Session) -> object:
+        return session.declare_queryable(protocol.key(DRONE, protocol.CAMERA_HIRES), held.append)
+
+    with _running_edge(
+        hopper_server.url, api_key, hires_timeout_s=1.5, serve_hires=never_reply
+    ) as (_, drone):
+        assert drone.send(_frame(), frame_id=1).frame_id == 1
+        event = drone.last_event()
+    assert held, "the edge asked for no hires frame"
+    assert event.error is None and event.identity == "grace", event  # from the policy frame
+    assert 1500 <= event.latency_ms < 1500 + 3000, event.latency_ms
+
+
+def test_a_service_that_never_answers_is_an_outage_after_http_timeout(api_key: str) -> None:
+    """A service that takes the connection and never answers: each request ends after
+    ``http_timeout_s``; the recognition is an outage (the breaker opens) and the mission goes
+    on hovering."""
+    from silent_server import SilentServer
+
+    silent = SilentServer()
+    with (
+        silent,
+        _running_edge(silent.url, api_key, breaker_reset_s=600, http_timeout_s=1.0) as (
+            node,
+            drone,
+        ),
+    ):
+        assert drone.send(_frame(), frame_id=1).frame_id == 1
+        event = drone.last_event()
+        assert drone.send(_frame(), frame_id=2).frame_id == 2  # still commanding
+        assert node.breaker.open
+    assert event.error is not None and "ReadTimeout" in event.error, event
+    assert 1000 <= event.latency_ms < 1000 + 3000, event.latency_ms
+    assert node.summaries[0].service_outages == 1

@@ -91,7 +91,8 @@ def _edge(log_path: Path, *extra_args: str) -> ChildProcess:
          "--missions", "1", *extra_args],
         log_path,
         env={
-            "ACTIVEFACE_FRAME_TIMEOUT_S": "1", "ACTIVEFACE_HTTP_RETRIES": "0",
+            # Longer than any drone restart or router outage here: the mission must outlive them.
+            "ACTIVEFACE_FRAME_TIMEOUT_S": "300", "ACTIVEFACE_HTTP_RETRIES": "0",
             "ACTIVEFACE_BREAKER_FAILURES": "1", "ACTIVEFACE_BREAKER_RESET_S": "3600",
         },
     )  # fmt: skip
