@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import httpx
 import pytest
 
@@ -73,3 +75,44 @@ def test_client_errors_are_not_retried() -> None:
         client.identify(b"\xff\xd8\xffnot-really")
     assert raised.value.code == "undecodable_image"
     assert len(calls) == 1
+
+
+@pytest.mark.parametrize(
+    ("command", "tries"),
+    [(["identify", "IMAGE"], 4), (["gallery", "list"], 4), (["gallery", "delete", "x"], 1),
+     (["gallery", "enroll", "someone", "IMAGE"], 1)],
+    ids=["identify", "gallery list", "gallery delete", "gallery enroll"],
+)  # fmt: skip
+def test_timeout_s_ends_each_request_a_silent_service_never_answers(
+    command: list[str], tries: int, tmp_path: Path
+) -> None:
+    """``--timeout-s 1`` against a service that takes the connection and never answers: each
+    try ends after 1 s; reads are retried (3 times, with backoff), writes are not (an
+    enrolment or deletion may have been applied); then one line and exit 2."""
+    import os
+    import subprocess
+    import time
+
+    from silent_server import SilentServer
+
+    from activeface.process import python_argv
+    from activeface.samples import to_jpeg
+
+    image = tmp_path / "face.jpg"
+    image.write_bytes(to_jpeg(load_photo("grace_hopper")))
+    args = [str(image) if word == "IMAGE" else word for word in command]
+    with SilentServer() as silent:
+        started = time.monotonic()
+        done = subprocess.run(
+            python_argv("-m", "activeface", *args, "--server", silent.url, "--timeout-s", "1"),
+            capture_output=True, text=True, timeout=120,
+            env={**os.environ, "ACTIVEFACE_API_KEY": "a-key"},
+        )  # fmt: skip
+        elapsed_s = time.monotonic() - started
+        connections = silent.connections
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.splitlines()
+    assert line.startswith("activeface: error:") and "ReadTimeout" in line, line
+    assert connections == tries
+    backoff_s = sum(0.2 * 2**i for i in range(tries - 1))  # RecognitionClient's defaults
+    assert tries * 1.0 + backoff_s <= elapsed_s < tries * 1.0 + backoff_s + 10, elapsed_s

@@ -277,11 +277,13 @@ class _MjpegServer:
     """An IP camera's MJPEG stream (multipart/x-mixed-replace) on loopback at 25 frames/s.
 
     The first connection streams 640x480 frames of :data:`COLOUR_RGB` until :meth:`drop`
-    closes it; the next ``refusals`` connections get 503 (a camera rebooting); later ones
-    stream :data:`AFTER_RECONNECT_RGB` frames."""
+    closes it, or :meth:`stall` stops its frames with the connection left open (a camera that
+    hangs); the next ``refusals`` connections get 503 (a camera rebooting); later ones stream
+    :data:`AFTER_RECONNECT_RGB` frames."""
 
     def __init__(self, refusals: int = 2) -> None:
         self.dropped = threading.Event()
+        self.stalled = threading.Event()
         self.stopped = threading.Event()
         self.connections = 0
         self._lock = threading.Lock()
@@ -308,6 +310,9 @@ class _MjpegServer:
                 self.end_headers()
                 end = server.dropped if number == 0 else server.stopped
                 while not end.is_set() and not server.stopped.is_set():
+                    if number == 0 and server.stalled.is_set():
+                        server.stopped.wait()  # open, silent: the reader must time out
+                        return
                     try:
                         self.wfile.write(part)
                         self.wfile.flush()
@@ -325,6 +330,9 @@ class _MjpegServer:
 
     def drop(self) -> None:
         self.dropped.set()
+
+    def stall(self) -> None:
+        self.stalled.set()
 
     def __enter__(self) -> _MjpegServer:
         self._thread.start()
@@ -375,6 +383,67 @@ def test_an_mjpeg_stream_that_drops_is_reopened_and_frames_resume(
     assert ids == sorted(set(ids))
     summary = camera_summary(camera.log_path)
     assert summary["reconnects"] == 1 and summary["published"] >= len(got)
+
+
+@pytest.mark.integration
+def test_a_stream_that_stalls_is_reopened_after_read_timeout(
+    tmp_path: Path, zenoh_endpoint: tuple[str, zenoh.Session]
+) -> None:
+    """The stream's frames stop with its connection open: the read waits ``--read-timeout-s``,
+    the camera reopens the stream (one reconnect) and the new frames flow."""
+    endpoint, session = zenoh_endpoint
+    received = _Frames((COLOUR_RGB, AFTER_RECONNECT_RGB))
+    subscriber = session.declare_subscriber(
+        protocol.key(DRONE, protocol.CAMERA_RGB), received.on_sample
+    )
+    metrics_port = free_port()
+    read_timeout_s = 2.0
+    with _MjpegServer(refusals=0) as server:
+        args = [
+            "--source", server.url, "--metrics-port", str(metrics_port),
+            "--reconnect-initial-s", "0.2", "--reconnect-max-s", "0.4",
+            "--open-timeout-s", "5", "--read-timeout-s", str(read_timeout_s),
+        ]  # fmt: skip
+        with _camera(tmp_path, endpoint, *args) as camera:
+            received.wait(lambda r: len(r) >= 3, "3 frames of the stream", camera)
+            server.stall()
+            stalled_at = time.monotonic()
+            received.wait(
+                lambda r: r[-1].colour == AFTER_RECONNECT_RGB, "frames after the reopen", camera
+            )
+            resumed_s = time.monotonic() - stalled_at
+            reconnects = _metric(metrics_port, "activeface_camera_reconnects_total")
+            camera.stop(grace_s=20)
+    del subscriber
+    assert camera.returncode == 0, f"see {camera.log_path}"
+    assert reconnects == 1 and server.connections == 2
+    print(f"stalled stream: frames again {resumed_s:.2f} s later (read timeout {read_timeout_s})")
+    assert read_timeout_s * 0.9 <= resumed_s < read_timeout_s + 10, resumed_s
+
+
+@pytest.mark.integration
+def test_a_stream_that_never_answers_is_one_line_and_exit_2_after_open_timeout(
+    tmp_path: Path,
+) -> None:
+    """An address that takes the connection and never answers the request: the open waits
+    ``--open-timeout-s``, then the camera stops in one line (exit 2)."""
+    from silent_server import SilentServer
+
+    open_timeout_s = 2.0
+    with SilentServer() as silent:
+        started = time.monotonic()
+        done = subprocess.run(
+            python_argv("-m", "activeface", "camera", "--drone", DRONE, "--source",
+                        f"{silent.url}/video.mjpg", "--open-timeout-s", str(open_timeout_s)),
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        elapsed_s = time.monotonic() - started
+        connections = silent.connections
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.splitlines()
+    assert line.startswith("activeface: error:") and "cannot open" in line, line
+    assert connections >= 1
+    assert open_timeout_s * 0.9 <= elapsed_s < open_timeout_s + 15, elapsed_s
 
 
 # -- bad sources --------------------------------------------------------------------------------
