@@ -21,6 +21,12 @@ from activeface.config import cli
 if TYPE_CHECKING:
     import zenoh
 
+#: The drone id (``<drone>`` of every key, docs/protocol.md) of every process that speaks the
+#: contract when none is given: the edge, the simulated drone, the camera, MAVLink and ROS 2
+#: drivers, so that processes started with their defaults meet. "sim0" is the simulator's,
+#: which was first; give each real drone an id of its own.
+DEFAULT_DRONE = "sim0"
+
 ZenohMode = Literal["peer", "client", "router"]
 
 # zenoh retries a lost link after 1 s, doubling up to 4 s; a shorter backoff resumes the loop

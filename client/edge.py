@@ -539,12 +539,13 @@ def build_controller(
         RuleController,
         StaticController,
     )
+    from activeface.policies import shipped_policy
 
     if settings.controller == "policy":
-        if settings.policy is None:  # the setup then comes from the policy's model card
-            raise ValueError("--policy is required with --controller policy")
+        # No --policy: the shipped one of --setup; the setup then comes from its model card.
+        policy = settings.policy or shipped_policy(f"setup{settings.setup}")
         return PolicyController(
-            OnnxPolicy(settings.policy, settings.onnx_threads, settings.onnx_providers or None)
+            OnnxPolicy(policy, settings.onnx_threads, settings.onnx_providers or None)
         )
     if settings.controller == "static":
         return StaticController(settings.setup)

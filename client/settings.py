@@ -12,7 +12,7 @@ from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
 from activeface.policies import resolve_optional_policy
 from activeface.private import read_key_file
-from activeface.zenoh_session import ZenohSettings
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
 
 UploadEncoding = Literal["jpeg", "png"]
 """How the edge sends recognition images (:func:`activeface.client.http.fitted_upload`)."""
@@ -72,7 +72,7 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    drone: str = Field(default="sim0", description="Drone id: the <drone> of every key.")
+    drone: str = Field(default=DEFAULT_DRONE, description="Drone id: the <drone> of every key.")
     controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
         default="policy",
         description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
@@ -80,9 +80,14 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     policy: Path | None = Field(
         default=None,
         description="Exported policy (.onnx + .json), or a shipped one by name: setup1, setup2, "
-        "setup2.int8, ... (activeface models list).",
+        "setup2.int8, ... (activeface models list); default: the shipped policy-setup<N> of "
+        "--setup.",
     )
-    setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
+    setup: Literal[1, 2] = Field(
+        default=2,
+        description="rule/static: the moves they make; policy: the shipped policy flown "
+        "without --policy (a --policy's setup is its model card's).",
+    )
     onnx_threads: int = Field(default=1, ge=0, description="ONNX Runtime threads of the policy.")
     onnx_providers: list[str] = Field(
         default_factory=list,

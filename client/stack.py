@@ -30,7 +30,7 @@ from activeface.errors import ActivefaceError
 from activeface.people import people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.protocol import DroneState, SimReset
-from activeface.zenoh_session import ZenohSettings, open_session
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings, open_session
 
 if TYPE_CHECKING:
     import zenoh
@@ -48,7 +48,7 @@ class StackOptions:
     sim_mode: Literal["lockstep", "realtime"] = "lockstep"
     fps: float | None = None
     """Realtime frame rate (the sim's default when None)."""
-    drone: str = "sim0"
+    drone: str = DEFAULT_DRONE
     server_port: int | None = None
     """None: a free port."""
     log_dir: Path | None = None

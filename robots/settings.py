@@ -11,7 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.actions import ARC_STEP_DEG, STEP_M
 from activeface.config import JsonOutput, cli, parse_size
-from activeface.zenoh_session import ZenohSettings
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
 
 #: How a camera/hires reply carries the full frame (its FrameInfo.encoding).
 HiresEncoding = Literal["jpeg", "rgb8"]
@@ -22,7 +22,7 @@ class _DriverSettings(BaseSettings, ZenohSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    drone: str = Field(default="drone0", description="Drone id: the <drone> of every key.")
+    drone: str = Field(default=DEFAULT_DRONE, description="Drone id: the <drone> of every key.")
     metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
 
 

@@ -99,8 +99,8 @@ def run_list(args: argparse.Namespace) -> int:
         {"name": r.name, "scope": r.scope, "created_at": r.created_at}
         for r in (keys_file.keys if keys_file else ())
     ]
-    if options.json_output:
-        print(json.dumps(rows, indent=2))
+    if options.json_output:  # one object, as --json says everywhere
+        print(json.dumps({"keys_file": str(_path(args)), "keys": rows}, indent=2))
     else:
         for row in rows:
             print(f"{row['name']}\t{row['scope']}\t{row['created_at']}")

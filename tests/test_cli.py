@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -102,3 +103,42 @@ def test_a_command_whose_extra_is_missing_names_it_in_one_line(
     assert main(argv) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert f"needs {missing}" in line and f"activeface[{extra}]" in line
+
+
+def test_json_output_is_one_object_as_every_json_flag_says(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--json`` says "Print one JSON object" on every command that has it; the commands that
+    print at once (no server, no benchmark run) are run here and print one."""
+    import argparse
+
+    from activeface.cli import build_parser
+
+    def leaves(
+        parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
+    ) -> Iterator[tuple[tuple[str, ...], argparse.ArgumentParser]]:
+        subparsers = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subparsers:
+            yield path, parser
+            return
+        for name, child in subparsers[0].choices.items():
+            yield from leaves(child, (*path, name))
+
+    with_json = {
+        " ".join(path): next(a for a in parser._actions if "--json" in a.option_strings)
+        for path, parser in leaves(build_parser())
+        if any("--json" in a.option_strings for a in parser._actions)
+    }
+    assert {"keys list", "models list"} <= set(with_json)
+    for command, flag in with_json.items():
+        if flag.dest == "json_output":  # JsonOutput; others (demo --json PATH) write a file
+            assert flag.help and "one JSON object" in flag.help, (command, flag.help)
+    keys_file = tmp_path / "keys.json"
+    assert main(["keys", "add", "--name", "d1", "--scope", "recognize",
+                 "--keys-file", str(keys_file)]) == 0  # fmt: skip
+    capsys.readouterr()
+    for argv in (["keys", "list", "--json", "--keys-file", str(keys_file)],
+                 ["models", "list", "--json"]):  # fmt: skip
+        assert main(argv) == 0
+        printed = json.loads(capsys.readouterr().out)
+        assert isinstance(printed, dict), (argv, printed)

@@ -12,6 +12,10 @@ two frames may reach the edge back to back; the adapter applies one move per set
 and refuses the other as ``rate``, which the test accepts and counts, and nothing else.)
 
 The recognition service is left unreachable: a *stay* is then a hover, which the adapter holds.
+
+Every process runs with its default drone id (no ``--drone``: one default for every process of
+the Zenoh contract, so that they meet), and the edge with its default policy (the shipped one
+of its default setup, 2).
 """
 
 from __future__ import annotations
@@ -33,11 +37,11 @@ from activeface import protocol
 from activeface.actions import Action
 from activeface.process import ChildProcess, free_port
 from activeface.protocol import Command, VehicleState
-from activeface.zenoh_session import ZenohSettings, open_session
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings, open_session
 
 pytestmark = pytest.mark.integration
 
-DRONE = "e2e1"
+DRONE = DEFAULT_DRONE
 STEPS = 12
 RANGE_M = 3.0
 DEADLINE_S = 90.0
@@ -113,10 +117,14 @@ def _distinct(setpoints: list[Setpoint]) -> list[Setpoint]:
 
 
 @pytest.fixture()
-def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle, dict[str, Any]]]:
-    """The vehicle, the adapter, the camera and the edge started; yields once the edge has
-    flown its mission (exit 0) and the adapter has taken every command and stopped (with its
-    summary)."""
+def flight(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[tuple[_Observer, MavsdkVehicle, dict[str, Any]]]:
+    """The vehicle, the adapter, the camera and the edge started with their default drone ids;
+    yields once the edge has flown its mission (exit 0) and the adapter has taken every
+    command and stopped (with its summary)."""
+    for name in ("ACTIVEFACE_DRONE", "ACTIVEFACE_POLICY", "ACTIVEFACE_SETUP"):
+        monkeypatch.delenv(name, raising=False)  # the defaults are under test
     observer = _Observer()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     udp_port = free_port()
@@ -133,7 +141,7 @@ def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle, dict[str,
         vehicle = stack.enter_context(
             MavsdkVehicle("px4", pose=(0.0, 0.0, -1.5, 0.0)).start(udp_port)
         )
-        zenoh_flags = ["--drone", DRONE, "--zenoh-connect", endpoint]
+        zenoh_flags = ["--zenoh-connect", endpoint]  # and no --drone
         adapter_args = [
             "mavlink", *zenoh_flags, "--connect", f"udpin://127.0.0.1:{udp_port}",
             "--range-m", str(RANGE_M), "--telemetry-hz", "20",
@@ -150,7 +158,7 @@ def flight(tmp_path: Path) -> Iterator[tuple[_Observer, MavsdkVehicle, dict[str,
             )
         )
         edge = ChildProcess(
-            ["edge", *zenoh_flags, "--policy", "setup2", "--max-steps", str(STEPS),
+            ["edge", *zenoh_flags, "--max-steps", str(STEPS),
              "--server-url", f"http://127.0.0.1:{free_port()}", "--http-retries", "0",
              "--summary", str(tmp_path / "missions.jsonl")],
             tmp_path / "edge.log",
@@ -196,3 +204,21 @@ def test_a_video_is_flown_to_mavlink_setpoints_one_per_move_in_order(
     assert len(targets) == state.moves_applied + 1, targets
     decoded = [_kind(a, b) for a, b in itertools.pairwise(targets)]
     assert decoded == moves if not refused else _is_subsequence(decoded, moves)
+
+
+def test_every_process_of_the_zenoh_contract_has_the_same_default_drone() -> None:
+    """Those that run above, and the simulated drone and the ROS 2 bridge, by their settings
+    and the help their flags show."""
+    from activeface.cli import build_parser
+    from activeface.client.settings import EdgeSettings
+    from activeface.robots.settings import CameraSettings, MavlinkSettings, Ros2Settings
+    from activeface.sim.settings import DroneSettings
+
+    for settings in (EdgeSettings, DroneSettings, CameraSettings, MavlinkSettings, Ros2Settings):
+        assert settings.model_fields["drone"].default == DEFAULT_DRONE, settings
+    subcommands = next(
+        a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction"
+    ).choices  # type: ignore[attr-defined]
+    for command in ("edge", "sim", "camera", "mavlink", "ros2"):
+        (flag,) = [a for a in subcommands[command]._actions if "--drone" in a.option_strings]
+        assert f"(default: {DEFAULT_DRONE})" in flag.help, (command, flag.help)

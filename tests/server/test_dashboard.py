@@ -224,5 +224,5 @@ def test_keys_rotated_and_revoked_on_a_running_server_count_at_once(
         assert _error_code(browser.get("/v1/telemetry")) == (403, "wrong_token")
     _keys(server, "revoke", "rotating")
     assert _error_code(httpx.get(url, headers=second)) == (403, "wrong_api_key")
-    listed = json.loads(_keys(server, "list", "--json"))
+    listed = json.loads(_keys(server, "list", "--json"))["keys"]
     assert "rotating" not in {row["name"] for row in listed}

@@ -539,7 +539,9 @@ def test_the_keys_command_adds_lists_rotates_and_revokes(
     key = out.strip()
     assert len(key) == 43 and out.count("\n") == 1
     status, out, _ = _keys_cli(capsys, "list", "--json", *where)
-    (row,) = json.loads(out)
+    listed = json.loads(out)
+    assert listed["keys_file"] == where[1]
+    (row,) = listed["keys"]
     assert row["name"] == "drone-1" and row["scope"] == "recognize" and row["created_at"]
     assert key not in out and "sha256" not in out
     with TestClient(_app(tmp_path, release)) as client:
