@@ -136,9 +136,9 @@ class KeyRefusals:
         if changed:
             where = f"the key file {self._key_file.path}" if self._key_file else "the key"
             log.warning(
-                "the recognition service refuses this edge's key (%s on %s): no recognition "
-                "until %s changes, or a retry in %.0f s (up to every %.0f s); the missions go on "
-                "without it", error, context, where, wait_s, self.backoff_max_s,
+                "the recognition service refuses this edge's key (%s: %s): no recognition "
+                "until %s changes, or a retry in %.3g s (then up to every %.3g s); the missions "
+                "go on without it", context, error, where, wait_s, self.backoff_max_s,
             )  # fmt: skip
 
     def note_accepted(self) -> None:

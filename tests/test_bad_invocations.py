@@ -112,9 +112,9 @@ def _commands_with(flag: str) -> set[str]:
 
 
 def _key_file_cases(tmp: Path) -> dict[str, list[str]]:
-    """Command taking ``--api-key-file`` -> the rest of an invocation that would run."""
+    """Command taking ``--api-key-file`` -> the rest of an invocation that would run (the
+    image, ``tmp/face.jpg``, is the test's to write: it is read only once the key is)."""
     image = tmp / "face.jpg"
-    image.write_bytes(b"\xff\xd8\xff")  # read only once the key is
     server = "http://127.0.0.1:9"
     return {
         "bench load": ["--url", server],
@@ -143,6 +143,7 @@ def test_a_key_file_named_but_missing_or_unreadable_is_one_line_and_exit_2(
     import os
 
     monkeypatch.delenv("ACTIVEFACE_API_KEY", raising=False)  # the variable would win
+    (tmp_path / "face.jpg").write_bytes(b"\xff\xd8\xff")
     key_file = tmp_path / "api_key"
     if which == "a directory":
         key_file.mkdir()

@@ -67,6 +67,13 @@ def _identify(server: ServerProcess, api_key: str, image: bytes) -> tuple[int, f
     return response.status_code, time.monotonic() - started, code
 
 
+def _waiting(server: ServerProcess, api_key: str) -> float:
+    """The server's ``activeface_images_waiting``: requests queued for the pixel budget."""
+    text = httpx.get(f"{server.url}/metrics", headers={"X-API-Key": api_key}, timeout=10).text
+    (line,) = [line for line in text.splitlines() if line.startswith("activeface_images_waiting ")]
+    return float(line.split()[1])
+
+
 def test_a_request_waiting_past_queue_timeout_gets_503_overloaded(
     server: ServerProcess, api_key: str, image: bytes
 ) -> None:
@@ -104,7 +111,7 @@ def test_an_idle_keep_alive_connection_is_closed_after_keep_alive_timeout(
 def test_sigterm_cancels_requests_still_running_after_shutdown_timeout(
     tmp_path: Path, api_key: str, image: bytes
 ) -> None:
-    """16 images queued behind each other (seconds of work); SIGTERM half a second in: the
+    """16 images queued behind each other (seconds of work); SIGTERM once they wait: the
     server ends what is left after ``shutdown_timeout_s``, not after the work."""
     server = _serial_server(
         tmp_path / "data", api_key, ACTIVEFACE_SHUTDOWN_TIMEOUT_S=str(SHUTDOWN_TIMEOUT_S),
@@ -118,7 +125,11 @@ def test_sigterm_cancels_requests_still_running_after_shutdown_timeout(
         ]
         for client in clients:
             client.start()
-        time.sleep(0.5)
+        # SIGTERM once most of them wait for the budget: work in progress, not uploads.
+        deadline = time.monotonic() + 60
+        while _waiting(server, api_key) < 8:
+            assert time.monotonic() < deadline, "the requests did not queue"
+            time.sleep(0.05)
         started = time.monotonic()
         server.stop(grace_s=60)
         exited_s = time.monotonic() - started
