@@ -257,3 +257,38 @@ def test_a_changed_key_file_ends_the_wait_at_once(tmp_path: Path) -> None:
     assert not refusals.allow() and used == ["new-key"]
     clock.now += 10.0
     assert refusals.allow()  # the backoff's trial
+
+
+def test_detect_calls_and_the_dashboard_feed_wait_for_a_refused_key_too() -> None:
+    """The rule controllers' per-frame detect and the telemetry thread share the edge's
+    refusals: after a 403 neither asks again until the backoff's trial."""
+    from activeface.client.edge import build_controller
+    from activeface.client.telemetry import TelemetryPoster
+
+    asked: list[str] = []
+
+    def fake_service(request: httpx.Request) -> httpx.Response:
+        asked.append(request.url.path)
+        return httpx.Response(
+            403, json={"error": {"code": "wrong_api_key", "message": "the API key is not valid"}}
+        )
+
+    clock = _FakeClock()
+    counted: list[str] = []
+    refusals = KeyRefusals(5.0, 60.0, counted=counted.append, clock=clock)
+    transport = httpx.MockTransport(fake_service)
+    settings = EdgeSettings(controller="rule", setup=2)
+    with RecognitionClient("http://fake", transport=transport, retries=0) as client:
+        controller = build_controller(settings, client, refusals)
+        frame = np.zeros((300, 400, 3), np.uint8)
+        for _ in range(20):  # twenty frames: one detect, refused; the rest search blind
+            controller.decide(frame)
+        assert asked == ["/v1/detect"] and counted == ["wrong_api_key"]
+        poster = TelemetryPoster(client, DRONE, refusals)
+        poster.command(1, "stay", 1.0, 2.0, frame)
+        poster.flush()
+        assert asked == ["/v1/detect"] and poster.failed == 1  # dropped, not posted
+        clock.now += 5.0
+        poster.command(2, "stay", 1.0, 2.0, frame)
+        poster.flush()  # the backoff's one trial
+        assert asked == ["/v1/detect", "/v1/telemetry"] and counted == ["wrong_api_key"] * 2
