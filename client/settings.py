@@ -5,13 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
 from activeface.policies import resolve_optional_policy
-from activeface.zenoh_session import ZenohSettings
+from activeface.private import read_key_file
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
 
 UploadEncoding = Literal["jpeg", "png"]
 """How the edge sends recognition images (:func:`activeface.client.http.fitted_upload`)."""
@@ -26,18 +27,27 @@ class ApiKeySettings(BaseSettings):
     api_key: SecretStr | None = None
     api_key_file: Path | None = Field(
         default=None,
-        description="File holding the API key; default: the local server's admin key, "
-        "data_dir/api_key.",
+        description="File holding the API key (missing or unreadable: exit 2); default: the "
+        "local server's admin key, data_dir/api_key, if there is one.",
     )
 
+    @property
+    def api_key_path(self) -> Path | None:
+        """The file the key is read from: None when ``ACTIVEFACE_API_KEY`` gives it."""
+        if self.api_key:
+            return None
+        return self.api_key_file or default_data_dir() / "api_key"
+
     def resolve_api_key(self) -> str | None:
-        """The key from ACTIVEFACE_API_KEY, else from the key file (a local server's by default)."""
+        """The key from ACTIVEFACE_API_KEY, else from the key file. A file named
+        (``--api-key-file``) that is missing or unreadable is an UnsafeFileError (one line,
+        exit 2), never "no key"; the local server's default file may be absent (None)."""
         if self.api_key:
             return self.api_key.get_secret_value()
-        path = self.api_key_file or default_data_dir() / "api_key"
-        if path.is_file():
-            return path.read_text().strip() or None
-        return None
+        if self.api_key_file is not None:
+            return read_key_file(self.api_key_file)
+        default = default_data_dir() / "api_key"
+        return read_key_file(default, "the local server's key file") if default.exists() else None
 
 
 class ServiceSettings(ApiKeySettings):
@@ -62,7 +72,7 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    drone: str = Field(default="sim0", description="Drone id: the <drone> of every key.")
+    drone: str = Field(default=DEFAULT_DRONE, description="Drone id: the <drone> of every key.")
     controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
         default="policy",
         description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
@@ -70,9 +80,14 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     policy: Path | None = Field(
         default=None,
         description="Exported policy (.onnx + .json), or a shipped one by name: setup1, setup2, "
-        "setup2.int8, ... (activeface models list).",
+        "setup2.int8, ... (activeface models list); default: the shipped policy-setup<N> of "
+        "--setup.",
     )
-    setup: Literal[1, 2] = Field(default=2, description="rule/static only (policy: its card).")
+    setup: Literal[1, 2] = Field(
+        default=2,
+        description="rule/static: the moves they make; policy: the shipped policy flown "
+        "without --policy (a --policy's setup is its model card's).",
+    )
     onnx_threads: int = Field(default=1, ge=0, description="ONNX Runtime threads of the policy.")
     onnx_providers: list[str] = Field(
         default_factory=list,
@@ -86,7 +101,10 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
     missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
     frame_timeout_s: float = Field(
-        default=10.0, gt=0, description="A mission waiting this long for a frame gives up."
+        default=10.0,
+        gt=0,
+        description="A mission waiting this long for a frame gives up (end_reason "
+        "frame_timeout; with --missions N the process then exits 3).",
     )
     hires_timeout_s: float = Field(
         default=1.0, gt=0, description="How long a camera/hires query may take."
@@ -114,6 +132,20 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     http_retries: int = Field(default=1, ge=0, description="Retries of a failed request.")
     breaker_failures: int = Field(default=2, gt=0, description="Failures that open the breaker.")
     breaker_reset_s: float = Field(default=2.0, gt=0, description="Open time before a retry.")
+    # A refused key is no outage: it stays refused until someone changes it (client/refusals.py).
+    refusal_backoff_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="After the service refuses the key (401/403): no recognition for this "
+        "long, then one trial, the wait doubling after each refused one; a change of the key "
+        "file ends the wait at once.",
+    )
+    refusal_backoff_max_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="The longest wait between trials of a refused key (60: at most one "
+        "upload a minute).",
+    )
     metrics_port: int = Field(default=0, ge=0, le=65535, description="Prometheus; 0: off.")
     summary_path: Path | None = Field(
         default=None,
@@ -125,6 +157,12 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     )
 
     shipped_policy_name = field_validator("policy")(resolve_optional_policy)
+
+    @model_validator(mode="after")
+    def _backoff_in_order(self) -> EdgeSettings:
+        if self.refusal_backoff_max_s < self.refusal_backoff_s:
+            raise ValueError("refusal_backoff_max_s must be at least refusal_backoff_s")
+        return self
 
 
 class EnrollOptions(ClientSettings):
