@@ -50,7 +50,7 @@ def _register_sim(subparsers: Any) -> None:
 
     sim = subparsers.add_parser(
         "sim",
-        help="simulated drone on Zenoh (--drone ID), or `sim cache ...`",
+        help="simulated drone on Zenoh (--human PEOPLE), or `sim cache ...`",
         description="Without an action: run a simulated drone speaking the Zenoh contract.",
     )
     add_flags(sim, DroneSettings)
@@ -76,10 +76,14 @@ def run_drone(args: argparse.Namespace) -> int:
     from activeface.sim.drone import serve
     from activeface.sim.settings import DroneSettings
 
-    if args.drone is None:
-        raise CommandError("sim: give --drone ID (or an action such as `cache build`)")
+    settings = options_from_args(DroneSettings, args)
+    if settings.human is None:
+        raise CommandError(
+            "sim: give --human PEOPLE (a person folder or a `humans build` root) to run a "
+            "simulated drone, or an action such as `cache build`"
+        )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    serve(options_from_args(DroneSettings, args))
+    serve(settings)
     return 0
 
 

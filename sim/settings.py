@@ -14,7 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from activeface.actions import ARC_STEP_DEG, STEP_M
 from activeface.config import JsonOutput, cli, parse_size
 from activeface.frames import RESIZE_METHODS, ResizeMethod
-from activeface.zenoh_session import ZenohSettings
+from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
 
 #: The paper's start grids: Table I (setup 1) distances; Table II (setup 2) distances x angles.
 PAPER_GRID: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {
@@ -127,7 +127,7 @@ class DroneSettings(BaseSettings, ZenohSettings):
 
     model_config = SettingsConfigDict(env_prefix="ACTIVEFACE_", extra="ignore")
 
-    drone: str = Field(default="sim0", description="Drone id: the <drone> of every key.")
+    drone: str = Field(default=DEFAULT_DRONE, description="Drone id: the <drone> of every key.")
     mode: Literal["lockstep", "realtime"] = Field(
         default="lockstep",
         description="lockstep: the next frame once the last one's command is in; realtime: "

@@ -61,7 +61,7 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "humans preview": (["humans", "preview", missing, "--out", str(tmp / "p.png")],
                            "no people"),
         "humans gallery": (["humans", "gallery", missing, "--size", "big"], "WIDTHxHEIGHT"),
-        "sim": (["sim"], "--drone"),
+        "sim": (["sim"], "--human"),
         "sim cache build": (["sim", "cache", "build", "--humans", missing, "--out", missing],
                             "no people"),
         "sim cache info": (["sim", "cache", "info", missing], "no render cache"),
