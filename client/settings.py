@@ -27,25 +27,30 @@ class ApiKeySettings(BaseSettings):
     api_key: SecretStr | None = None
     api_key_file: Path | None = Field(
         default=None,
-        description="File holding the API key (missing or unreadable: exit 2); default: the "
-        "local server's admin key, data_dir/api_key, if there is one.",
+        description="File holding the API key (missing or unreadable: exit 2; named, it wins "
+        "over ACTIVEFACE_API_KEY); default: the local server's admin key, data_dir/api_key, if "
+        "there is one.",
     )
 
     @property
     def api_key_path(self) -> Path | None:
-        """The file the key is read from: None when ``ACTIVEFACE_API_KEY`` gives it."""
+        """The file the key is read from (and watched): the one named, else none when
+        ``ACTIVEFACE_API_KEY`` gives the key, else the local server's."""
+        if self.api_key_file is not None:
+            return self.api_key_file
         if self.api_key:
             return None
-        return self.api_key_file or default_data_dir() / "api_key"
+        return default_data_dir() / "api_key"
 
     def resolve_api_key(self) -> str | None:
-        """The key from ACTIVEFACE_API_KEY, else from the key file. A file named
-        (``--api-key-file``) that is missing or unreadable is an UnsafeFileError (one line,
-        exit 2), never "no key"; the local server's default file may be absent (None)."""
-        if self.api_key:
-            return self.api_key.get_secret_value()
+        """The key from the file named (``--api-key-file``: it wins over ACTIVEFACE_API_KEY, as
+        a flag wins over the environment; missing or unreadable it is an UnsafeFileError, one
+        line and exit 2, never "no key"), else ACTIVEFACE_API_KEY, else the local server's
+        default file when there is one."""
         if self.api_key_file is not None:
             return read_key_file(self.api_key_file)
+        if self.api_key:
+            return self.api_key.get_secret_value()
         default = default_data_dir() / "api_key"
         return read_key_file(default, "the local server's key file") if default.exists() else None
 

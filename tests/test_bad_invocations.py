@@ -142,7 +142,8 @@ def test_a_key_file_named_but_missing_or_unreadable_is_one_line_and_exit_2(
     """Never "no key": the command stops before any request, naming the file."""
     import os
 
-    monkeypatch.delenv("ACTIVEFACE_API_KEY", raising=False)  # the variable would win
+    # A key in the environment too: the file named on the command line still wins, and is read.
+    monkeypatch.setenv("ACTIVEFACE_API_KEY", "a-key-from-the-environment")
     (tmp_path / "face.jpg").write_bytes(b"\xff\xd8\xff")
     key_file = tmp_path / "api_key"
     if which == "a directory":
