@@ -61,12 +61,9 @@ def run_edge(args: argparse.Namespace) -> int:
     from activeface.client.edge import NO_FRAMES_EXIT_CODE, serve
     from activeface.client.settings import EdgeSettings
     from activeface.config import options_from_args
-    from activeface.errors import CommandError
 
-    try:
-        summaries = serve(options_from_args(EdgeSettings, args))
-    except ValueError as error:  # a setting that cannot work (a bad policy, no key, …)
-        raise CommandError(str(error)) from None
+    # A setting that cannot work (a bad policy, no key, ...) is an ActivefaceError: one line.
+    summaries = serve(options_from_args(EdgeSettings, args))
     print(json.dumps({"missions": summaries}))
     # A supervisor tells "no drone to fly" from missions flown (docs/edge.md, Exit status).
     if any(summary["end_reason"] == "frame_timeout" for summary in summaries):

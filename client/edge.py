@@ -41,11 +41,13 @@ from activeface.client.http import (
     RecognitionClient,
     ServiceError,
     ServiceUnavailable,
+    UploadDoesNotFit,
     fitted_upload,
 )
 from activeface.client.refusals import KeyFileWatch, KeyRefusals, refuses_key
 from activeface.client.settings import EdgeSettings
 from activeface.client.telemetry import TelemetryPoster
+from activeface.errors import CommandError
 from activeface.machine import peak_rss_mb
 from activeface.protocol import Command, FrameInfo, MessageError, RecognitionEvent
 from activeface.server.schemas import UploadLimits
@@ -474,8 +476,8 @@ class EdgeNode:
                 self.settings.upload_jpeg_quality,
             )
             response = self.client.identify(upload)
-        except (ServiceUnavailable, ServiceError, ValueError) as error:
-            refused = isinstance(error, ValueError) or (
+        except (ServiceUnavailable, ServiceError, UploadDoesNotFit) as error:
+            refused = isinstance(error, UploadDoesNotFit) or (
                 isinstance(error, ServiceError) and _refused(error.status)
             )
             if isinstance(error, ServiceError) and refuses_key(error):
@@ -602,7 +604,9 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
         telemetry = None
         if settings.dashboard:
             if api_key is None:
-                raise ValueError("--dashboard needs a recognize key: ACTIVEFACE_API_KEY or a file")
+                raise CommandError(
+                    "--dashboard needs a recognize key: ACTIVEFACE_API_KEY or a file"
+                )
             # Its own client, no retries: a slow dashboard must never delay identify calls.
             feed = stack.enter_context(
                 RecognitionClient(settings.server_url, api_key=api_key, timeout_s=2.0, retries=0)

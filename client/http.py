@@ -56,6 +56,10 @@ class ServiceUnavailable(ActivefaceError):
     """No answer from the service after all retries (down, unreachable or overloaded)."""
 
 
+class UploadDoesNotFit(ActivefaceError):
+    """No encoding of an image, at least 64 px a side, fits the service's body limit."""
+
+
 def encode_image(image: ImageInput) -> tuple[bytes, str]:
     """The upload bytes and MIME type of ``image`` (arrays are sent as lossless PNG)."""
     if isinstance(image, Path):
@@ -82,7 +86,8 @@ def fitted_upload(
     ``encoding``: ``jpeg`` at ``quality`` (1-100, the edge's ``upload_jpeg_quality``) for the
     wire; ``png`` where the pixels must reach the service unchanged (evaluations comparing
     against the in-process pipeline; ``quality`` is then unused).
-    Raises ValueError when no size of at least 64 px a side fits (a body limit of a few KB)."""
+    Raises :class:`UploadDoesNotFit` when no size of at least 64 px a side fits (a body limit of
+    a few KB)."""
     if not 1 <= quality <= 100:
         raise ValueError(f"JPEG quality {quality} is not within 1-100")
     picture = Image.fromarray(np.ascontiguousarray(image))
@@ -101,7 +106,7 @@ def fitted_upload(
         if buffer.tell() <= limits.max_body_bytes:
             return buffer.getvalue()
         size = (math.floor(size[0] * 0.8), math.floor(size[1] * 0.8))
-    raise ValueError(
+    raise UploadDoesNotFit(
         f"no {encoding} of this image fits the service's {limits.max_body_bytes} bytes"
     )
 
@@ -294,17 +299,3 @@ class RecognitionClient:
         response = self._request("POST", "/v1/dashboard/tokens", idempotent=False)
         path = str(response.json()["path"])
         return f"{str(self._http.base_url).rstrip('/')}{path}"
-
-    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> ReadyResponse:
-        """Poll ``/readyz`` until the models are loaded; raise ServiceUnavailable after timeout."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                response = self._http.get("/readyz")
-                if response.status_code == 200:
-                    return ReadyResponse.model_validate_json(response.content)
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise ServiceUnavailable(f"the service was not ready within {timeout_s} s")
-            time.sleep(poll_s)

@@ -109,6 +109,5 @@ def postgres_cluster() -> Iterator[PostgresCluster]:
 @pytest.fixture
 def postgres_url(postgres_cluster: PostgresCluster) -> Iterator[str]:
     """The URL of a fresh empty database of its own for one test, dropped after it."""
-    url = postgres_cluster.create_database()
-    yield url
-    postgres_cluster.drop_database(url.rsplit("/", 1)[1])
+    with postgres_cluster.fresh_database() as url:
+        yield url

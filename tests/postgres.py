@@ -15,6 +15,8 @@ import socket
 import subprocess
 import tempfile
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import psycopg
@@ -201,6 +203,15 @@ class PostgresCluster:
             connection.execute(
                 sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name))
             )
+
+    @contextmanager
+    def fresh_database(self) -> Iterator[str]:
+        """The URL of a new empty database, dropped on leaving (the ``postgres_url`` fixture)."""
+        url = self.create_database()
+        try:
+            yield url
+        finally:
+            self.drop_database(url.rsplit("/", 1)[1])
 
     def __enter__(self) -> PostgresCluster:
         self.start()

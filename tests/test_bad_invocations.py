@@ -163,3 +163,16 @@ def test_a_key_file_named_but_missing_or_unreadable_is_one_line_and_exit_2(
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert err.startswith("activeface: error: cannot read the API key file"), err
     assert str(key_file) in err
+
+
+def test_the_edge_dashboard_without_a_key_is_one_line_and_exit_2(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("ACTIVEFACE_API_KEY", raising=False)
+    argv = ["edge", "--controller", "static", "--server", "http://127.0.0.1:9", "--dashboard"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert (
+        err
+        == "activeface: error: --dashboard needs a recognize key: ACTIVEFACE_API_KEY or a file\n"
+    )

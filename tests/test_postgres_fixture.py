@@ -12,9 +12,6 @@ from postgres import PostgresCluster
 
 pytestmark = pytest.mark.integration
 
-# The database of test_table_stays_in_its_database, which the test after it expects gone.
-earlier_database: list[str] = []
-
 
 def dbname(url: str) -> str:
     return url.rsplit("/", 1)[1]
@@ -26,31 +23,33 @@ def test_database_accepts_a_connection(postgres_url: str) -> None:
         assert row.fetchone() == (dbname(postgres_url), "UTF8")
 
 
+def database_names(cluster: PostgresCluster) -> set[str]:
+    with psycopg.connect(cluster.url("postgres")) as connection:
+        return {row[0] for row in connection.execute("SELECT datname FROM pg_database")}
+
+
 def test_table_stays_in_its_database(postgres_url: str, postgres_cluster: PostgresCluster) -> None:
     with psycopg.connect(postgres_url) as connection:
         connection.execute("CREATE TABLE faces (name text)")
         connection.execute("INSERT INTO faces VALUES ('hopper')")
-    other_url = postgres_cluster.create_database()
-    try:
+    with postgres_cluster.fresh_database() as other_url:
         assert dbname(other_url) != dbname(postgres_url)
         with psycopg.connect(other_url) as connection:
             assert connection.execute("SELECT to_regclass('faces')").fetchone() == (None,)
-    finally:
-        postgres_cluster.drop_database(dbname(other_url))
-    earlier_database.append(dbname(postgres_url))
 
 
-def test_next_test_gets_a_new_database_and_the_old_one_is_dropped(
-    postgres_url: str, postgres_cluster: PostgresCluster
-) -> None:
-    if not earlier_database:
-        pytest.skip("runs after test_table_stays_in_its_database")
-    with psycopg.connect(postgres_url) as connection:
-        assert connection.execute("SELECT to_regclass('faces')").fetchone() == (None,)
-    with psycopg.connect(postgres_cluster.url("postgres")) as connection:
-        names = {row[0] for row in connection.execute("SELECT datname FROM pg_database")}
-    assert dbname(postgres_url) in names
-    assert earlier_database[0] not in names
+def test_each_database_is_new_and_dropped_after_its_test(postgres_cluster: PostgresCluster) -> None:
+    # The fixture's own context manager, entered twice in turn as two tests would.
+    with postgres_cluster.fresh_database() as first_url:
+        with psycopg.connect(first_url) as connection:
+            connection.execute("CREATE TABLE faces (name text)")
+        assert dbname(first_url) in database_names(postgres_cluster)
+    assert dbname(first_url) not in database_names(postgres_cluster)
+    with postgres_cluster.fresh_database() as second_url:
+        assert dbname(second_url) != dbname(first_url)
+        with psycopg.connect(second_url) as connection:
+            assert connection.execute("SELECT to_regclass('faces')").fetchone() == (None,)
+    assert dbname(second_url) not in database_names(postgres_cluster)
 
 
 def listening_addresses(port: int) -> set[str]:

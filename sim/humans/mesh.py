@@ -127,10 +127,6 @@ FACE_SPREAD = 0.7
 #: Tighter clip for modifiers whose extremes look like caricatures (by name prefix).
 TARGET_CLIP = {"nose": 0.7, "chin": 0.7}
 
-Vec3 = NDArray[np.float64]
-"""A 3-vector (x, y, z)."""
-
-
 @dataclass(frozen=True)
 class BaseMesh:
     """The hm08 base mesh, triangulated and restricted to :data:`KEEP_GROUPS`.

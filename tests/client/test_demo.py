@@ -119,8 +119,9 @@ def test_demo_flies_missions_and_the_dashboard_fills_live(
                                 "recognizer_calls"}  # fmt: skip
         assert mission["recognized_as"] == mission["person"]
         assert 0 < mission["confidence"] <= 1 and mission["recognizer_calls"] >= 1
-    assert report["latency"]["frame_to_cmd_ms_p50"] > 0
-    assert report["latency"]["recognition_ms_p50"] > 0
+    # A policy step is milliseconds; a recognition is an upload, a detection and a match.
+    latency = report["latency"]
+    assert 0 < latency["frame_to_cmd_ms_p50"] < latency["recognition_ms_p50"] < 60_000
 
 
 def _processes_mentioning(text: str) -> list[int]:

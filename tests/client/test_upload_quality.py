@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from activeface.cli import main
 from activeface.client.controllers import StaticController
 from activeface.client.edge import EdgeNode, MissionSummary
-from activeface.client.http import RecognitionClient, fitted_upload
+from activeface.client.http import RecognitionClient, UploadDoesNotFit, fitted_upload
 from activeface.client.settings import EdgeSettings
 from activeface.process import free_port
 from activeface.protocol import FrameInfo
@@ -54,6 +54,13 @@ def test_a_quality_outside_1_to_100_is_refused() -> None:
             EdgeSettings(upload_jpeg_quality=quality)
     assert EdgeSettings(upload_jpeg_quality=1).upload_jpeg_quality == 1
     assert EdgeSettings().upload_jpeg_quality == 90
+
+
+def test_an_image_that_fits_no_body_limit_is_a_typed_error() -> None:
+    # A 2 KB body: not even a 64 px JPEG of a photo fits; the edge counts it as refused.
+    tiny = LIMITS.model_copy(update={"max_body_bytes": 2_000})
+    with pytest.raises(UploadDoesNotFit, match="2000 bytes"):
+        fitted_upload(_photo(), tiny, "png", 90)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -176,15 +177,19 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     options = GalleryBenchOptions(
         identities=300, queries=30, writes=5, cache_dir=tmp_path, progress=False
     )
+    started = time.perf_counter()
     report = run_gallery_benchmark(options)
+    elapsed_s = time.perf_counter() - started
     rows = {row["index"]: row for row in report["results"]}
     assert set(rows) == {"exact", "hnsw"}
     figures = ("match_ms_p50", "match_ms_p99", "enrol_ms_p50", "get_ms_p50", "list_page_ms_p50",
                "count_ms_p50", "delete_ms_p50")  # fmt: skip
     for row in rows.values():
         assert all(row[name] > 0 for name in figures), row
-        assert row["match_ms_p50"] <= row["match_ms_p99"] and row["build_s"] >= 0
+        assert row["match_ms_p50"] <= row["match_ms_p99"]
         assert "rss_mb" in row
+    # Seconds, within the run that measured them (a figure in ms or made up would not fit).
+    assert sum(row["build_s"] for row in rows.values()) <= elapsed_s
     assert rows["exact"]["recall_at_1"] == 1.0 and rows["hnsw"]["recall_at_1"] >= 0.9
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
 

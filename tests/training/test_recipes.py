@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -49,10 +50,14 @@ def test_a_recipe_runs_every_stage_then_resumes_without_redoing_them(
         models=tmp_path / "models",
         recognitions=tmp_path / "recognitions",
     )
+    started = time.perf_counter()
     record = run_recipe(recipe, paths, until="export")
+    elapsed_s = time.perf_counter() - started
     stages = record["stages"]
     assert list(stages) == ["people", "cache", "train", "export"]
-    assert all(stage["wall_s"] >= 0 for stage in stages.values())
+    # Each stage's own time (rounded to 0.1 s), together within the call's: not made up, not in ms.
+    assert stages["cache"]["wall_s"] > 0 and stages["train"]["wall_s"] > 0
+    assert sum(stage["wall_s"] for stage in stages.values()) <= elapsed_s + 0.2
     assert stages["people"]["count"] == 3 and stages["cache"]["scenes"] == 3
     card = json.loads((tmp_path / "models" / "policy-setup1.json").read_text())
     assert card["training"]["recipe"] == "setup1"
