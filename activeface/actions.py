@@ -36,6 +36,9 @@ STEP_M = 0.1
 #: The angle around the person of a left or right move, in degrees: the simulator's default arc
 #: step (``WorldConfig.arc_step_deg``; a policy's card names the one it was trained with).
 ARC_STEP_DEG = 5.0
+#: Commands in one evaluation episode or edge mission, the final stay included: the budget of
+#: the tables, the oracle and the recipes' training episodes (docs/results.md).
+STEP_BUDGET = 400
 
 Setup = Literal[1, 2]
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import types
 import typing
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
@@ -227,13 +227,20 @@ def options_from_args(model: type[ModelT], args: argparse.Namespace) -> ModelT:
 
 
 def forwarded_flags(
-    model: type[BaseModel], args: argparse.Namespace, names: Iterable[str]
+    model: type[BaseModel],
+    values: argparse.Namespace | Mapping[str, Any],
+    names: Iterable[str] | None = None,
 ) -> tuple[str, ...]:
-    """The flags of ``names`` set in ``args``, as the command line of another process that
-    takes the same flags (a benchmark's ``activeface server``)."""
+    """The flags of ``names`` (default: every one in ``values``) whose value is set (not None),
+    as the command line of another process whose settings are ``model`` (a benchmark's
+    ``activeface server``, the demo's sim and edge). Each name must be a field of ``model``,
+    so a renamed field fails here and not as an unknown flag in a child's log."""
+    given = vars(values) if isinstance(values, argparse.Namespace) else values
     words: list[str] = []
-    for name in names:
-        value = getattr(args, name, None)
+    for name in given if names is None else names:
+        if name not in model.model_fields:
+            raise ValueError(f"{model.__name__} has no field {name!r}")
+        value = given.get(name)
         if value is None:
             continue
         flag = flag_name(name)

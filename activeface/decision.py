@@ -9,6 +9,9 @@ from __future__ import annotations
 
 from typing import Final
 
+import numpy as np
+from numpy.typing import NDArray
+
 #: dlib's documented operating point for real photos (LFW): same person when d < 0.6.
 DEFAULT_CUTOFF_DISTANCE = 0.6
 
@@ -30,10 +33,15 @@ def confidence(distance: float, cutoff_distance: float) -> float:
 
     Returns a value in ``[0, 1)``: ``1 - d/a`` when ``d < a``, else ``0``.
     """
-    if cutoff_distance <= 0:
-        raise ValueError(f"cutoff_distance must be positive, got {cutoff_distance}")
     if distance < 0:
         raise ValueError(f"distance must be non-negative, got {distance}")
-    if distance >= cutoff_distance:
-        return 0.0
-    return 1.0 - distance / cutoff_distance
+    return float(confidences(np.float64(distance), cutoff_distance))
+
+
+def confidences(distances: NDArray[np.float64], cutoff_distance: float) -> NDArray[np.float64]:
+    """:func:`confidence` of every distance at once (any shape): ``1 - d/a`` where ``d < a``,
+    0 elsewhere, also where ``d`` is NaN (no face)."""
+    if cutoff_distance <= 0:
+        raise ValueError(f"cutoff_distance must be positive, got {cutoff_distance}")
+    with np.errstate(invalid="ignore"):
+        return np.where(distances < cutoff_distance, 1.0 - distances / cutoff_distance, 0.0)

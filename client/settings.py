@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from activeface.actions import STEP_BUDGET
 from activeface.config import SERVER_URL_PATTERN, cli
 from activeface.paths import default_data_dir
 from activeface.policies import resolve_optional_policy
@@ -103,7 +104,7 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     target_confidence: float = Field(
         default=0.5, ge=0, le=1, description="A recognition of the target this confident ends."
     )
-    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
+    max_steps: int = Field(default=STEP_BUDGET, gt=0, description="Commands per mission.")
     missions: int = Field(default=1, ge=0, description="0: one mission after another, forever.")
     frame_timeout_s: float = Field(
         default=10.0,
@@ -219,7 +220,7 @@ class DemoSettings(BaseSettings):
     max_distance_m: float = Field(
         default=5.0, gt=0, description="Farthest start, within the shipped policy's range."
     )
-    max_steps: int = Field(default=400, gt=0, description="Commands per mission.")
+    max_steps: int = Field(default=STEP_BUDGET, gt=0, description="Commands per mission.")
     target_confidence: float = Field(
         default=0.2, ge=0, le=1, description="A correct recognition this confident ends a mission."
     )

@@ -26,10 +26,13 @@ from typing import TYPE_CHECKING, Literal
 
 from activeface import protocol
 from activeface.client.http import RecognitionClient
+from activeface.client.settings import EdgeSettings
+from activeface.config import forwarded_flags
 from activeface.errors import ActivefaceError
 from activeface.people import people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.protocol import DroneState, SimReset
+from activeface.sim.settings import DroneSettings
 from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -141,12 +144,19 @@ class LocalStack:
         self._enroll()
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         sim_args = [
-            "sim", "--drone", options.drone, "--human", str(self._people_root),
-            "--mode", options.sim_mode, "--setup", str(options.setup),
-            "--zenoh-listen", self.endpoint,
-        ]  # fmt: skip
-        if options.fps is not None:
-            sim_args += ["--fps", str(options.fps)]
+            "sim",
+            *forwarded_flags(
+                DroneSettings,
+                {
+                    "drone": options.drone,
+                    "human": self._people_root,
+                    "mode": options.sim_mode,
+                    "setup": options.setup,
+                    "zenoh_listen": [self.endpoint],
+                    "fps": options.fps,
+                },
+            ),
+        ]
         self._stack.enter_context(
             ChildProcess(sim_args, self.logs / "sim.log", {**self.child_env, **options.sim_env})
         )
@@ -202,17 +212,19 @@ class LocalStack:
         upload_encoding: Literal["jpeg", "png"] = "jpeg",
     ) -> list[str]:
         """The ``activeface edge`` command line of one mission against this stack."""
-        args = [
-            "edge", "--drone", self.options.drone, "--server", self.server_url,
-            "--controller", controller, "--setup", str(self.options.setup), "--target", target,
-            "--target-confidence", str(target_confidence), "--max-steps", str(max_steps),
-            "--missions", "1", "--upload-encoding", upload_encoding,
-            "--zenoh-connect", self.endpoint,
-        ]  # fmt: skip
-        if policy is not None:
-            args += ["--policy", str(policy)]
-        if summary is not None:
-            args += ["--summary", str(summary)]
-        if dashboard:
-            args.append("--dashboard")
-        return args
+        values = {
+            "drone": self.options.drone,
+            "server_url": self.server_url,
+            "controller": controller,
+            "setup": self.options.setup,
+            "target": target,
+            "target_confidence": target_confidence,
+            "max_steps": max_steps,
+            "missions": 1,
+            "upload_encoding": upload_encoding,
+            "zenoh_connect": [self.endpoint],
+            "policy": policy,
+            "summary_path": summary,
+            "dashboard": dashboard or None,
+        }
+        return ["edge", *forwarded_flags(EdgeSettings, values)]

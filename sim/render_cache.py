@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.decision import confidences
 from activeface.digests import sha256_file
 from activeface.errors import ActivefaceError
 from activeface.protocol import Pose
@@ -745,9 +746,8 @@ class RenderCache:
         """Eq. 3's reward for staying at each cached pose of ``scene``, shape (n_radius_steps,
         n_arcs) (rows from ``config.min_radius_steps`` up, columns in ``spec.arcs`` order): the
         confidence when the nearest identity is the scene's person and d < a, else 0."""
-        distance = self._distance[scene].astype(np.float64)
-        correct = (self._nearest[scene] == self.scene_person[scene]) & (distance < cutoff_distance)
-        return np.where(correct, 1.0 - distance / cutoff_distance, 0.0)
+        recognised = confidences(self._distance[scene].astype(np.float64), cutoff_distance)
+        return np.where(self._nearest[scene] == self.scene_person[scene], recognised, 0.0)
 
     def pose(self, scene: int, grid: GridPose) -> Pose:
         """The world pose, as :meth:`World.pose` gives it, without a PyBullet client."""

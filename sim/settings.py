@@ -11,7 +11,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from activeface.actions import ARC_STEP_DEG, STEP_M
+from activeface.actions import ARC_STEP_DEG, STEP_BUDGET, STEP_M
 from activeface.config import JsonOutput, cli, parse_size
 from activeface.frames import RESIZE_METHODS, ResizeMethod
 from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
@@ -279,7 +279,7 @@ class CacheOracleOptions(BaseModel):
     dir: Path = Field(
         description="A built render cache.", json_schema_extra=cli(positional=True, metavar="CACHE")
     )
-    budget: int = Field(default=400, ge=1, description="Steps, the final stay included.")
+    budget: int = Field(default=STEP_BUDGET, ge=1, description="Steps, the final stay included.")
     cutoff_distance: float | None = Field(
         default=None, gt=0, description="Cut-off a (default: the simulator's, activeface.decision)."
     )

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 
+import pytest
 from pydantic import BaseModel
 
 from activeface.cli import build_parser
@@ -72,3 +73,27 @@ def test_every_training_and_evaluation_option_can_be_set_from_the_command_line()
     ):
         dests = {a.dest for a in _arguments(leaves[command])}
         assert set(model.model_fields) - set_by_the_command <= dests, command
+
+
+def test_forwarded_flags_parse_back_to_the_values_they_were_made_from() -> None:
+    """What the demo's stack and the benchmarks hand a child process: every kind of field."""
+    from pathlib import Path
+
+    from activeface.client.settings import EdgeSettings
+    from activeface.config import forwarded_flags
+    from activeface.sim.settings import DroneSettings
+
+    edge = {
+        "server_url": "http://127.0.0.1:9", "setup": 1, "target_confidence": 0.25,
+        "zenoh_connect": ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"], "summary_path": Path("/s.jsonl"),
+        "dashboard": True, "policy": None,
+    }  # fmt: skip
+    parsed = vars(build_parser().parse_args(["edge", *forwarded_flags(EdgeSettings, edge)]))
+    assert {name: parsed[name] for name in edge} == {**edge, "summary_path": Path("/s.jsonl")}
+    drone = {"human": Path("/people"), "mode": "realtime", "fps": 12.5, "zenoh_listen": ["tcp/a:1"]}
+    parsed = vars(build_parser().parse_args(["sim", *forwarded_flags(DroneSettings, drone)]))
+    assert {name: parsed[name] for name in drone} == drone
+    # Off is said as such; a name the model lacks is the caller's bug, named at once.
+    assert forwarded_flags(EdgeSettings, {"dashboard": False}) == ("--no-dashboard",)
+    with pytest.raises(ValueError, match="no field 'dashbord'"):
+        forwarded_flags(EdgeSettings, {"dashbord": True})

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from activeface.actions import Action
+from activeface.actions import STEP_BUDGET, Action
 from activeface.client.controllers import Controller, Decision
 from activeface.decision import confidence
 from activeface.sim.env import CachedActiveFaceEnv
@@ -240,7 +240,7 @@ def evaluate_on_cache(
     scenes: list[int],
     starts_m: list[float],
     angles_deg: list[float] | None = None,
-    max_steps: int = 400,
+    max_steps: int = STEP_BUDGET,
 ) -> dict[str, Any]:
     """A quick check during training: every scene x start distance (x start angle for setup 2)
     on a render cache; per-start means and overall, each beside the oracle's (the best any

@@ -14,6 +14,7 @@ from typing import Literal, cast
 
 from pydantic import BaseModel, Field, model_validator
 
+from activeface.actions import STEP_BUDGET
 from activeface.config import JsonOutput, cli
 from activeface.server.settings import DetectorName
 from activeface.sim.settings import PAPER_GRID
@@ -157,7 +158,7 @@ class EvalOptions(BaseModel):
     episodes_per_cell: int = Field(
         default=1, ge=1, description="Episodes per person and cell (seeded headings and lights)."
     )
-    max_steps: int = Field(default=400, ge=1, description="Step budget of an episode.")
+    max_steps: int = Field(default=STEP_BUDGET, ge=1, description="Step budget of an episode.")
     stop_confidence: float | None = Field(
         default=None,
         gt=0,

@@ -27,11 +27,16 @@ import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from activeface.actions import STEP_BUDGET
 from activeface.errors import ActivefaceError
 from activeface.sim.reach import SIMULATED_REACH, ReachRule
 from activeface.sim.settings import WorldConfig
+
+if TYPE_CHECKING:
+    from activeface.sim.render_cache import RenderCache
+    from activeface.training.options import TrainOptions
 
 STAGES = ("people", "cache", "train", "export", "evaluate")
 
@@ -64,7 +69,7 @@ class Recipe:
     eval_humans_seed: int = 2
     eval_humans: int = 4
     eval_gallery: int = 6
-    eval_max_steps: int = 400
+    eval_max_steps: int = STEP_BUDGET
     cache_workers: int = 2
 
 
@@ -84,7 +89,7 @@ _TRAIN_COMMON: dict[str, Any] = {
     "seed": 1,
     "envs": 8,
     "holdout": 4,
-    "episode_steps": 400,
+    "episode_steps": STEP_BUDGET,
     "stay_ends_episode": True,
     "gamma": 0.995,
     "learning_rate": 1e-4,
@@ -160,29 +165,37 @@ def _people_complete(root: Path, count: int) -> bool:
     return (root / f"person_{count - 1:02d}" / "identity.json").is_file()
 
 
-def run_recipe(
-    recipe: Recipe, paths: RecipePaths, *, until: str = "evaluate", steps: int | None = None
-) -> dict[str, Any]:
-    """Run ``recipe``'s stages up to and including ``until`` (see the module docstring);
-    returns what ``recipe.json`` holds. ``steps`` overrides the recipe's training steps (for a
-    quick try; the card records the steps)."""
-    if until not in STAGES:
-        raise ValueError(f"no stage {until!r}: one of {', '.join(STAGES)}")
-    from activeface.people import people_dirs
-    from activeface.reporting import progress_console
-    from activeface.sim.humans import build_people
-    from activeface.sim.render_cache import (
-        RenderCache,
-        build_with_progress,
-        check_manifest,
-        plan_cache,
-    )
-    from activeface.training.export import export_policy
-    from activeface.training.options import EvalOptions, TrainOptions
-    from activeface.training.table_report import write_json, write_markdown, write_plot
-    from activeface.training.tables import evaluate_table
-    from activeface.training.train import train
+@dataclass
+class _RecipeRun:
+    """One run of a recipe: its record (``recipe.json``), updated as each stage ends."""
 
+    recipe: Recipe
+    paths: RecipePaths
+    record: dict[str, Any]
+
+    @property
+    def record_path(self) -> Path:
+        return self.paths.run / "recipe.json"
+
+    def save(self) -> None:
+        self.record_path.write_text(json.dumps(self.record, indent=1))
+
+    def stage_done(self, name: str, started: float, **facts: Any) -> None:
+        from activeface.reporting import progress_console
+
+        wall_s = round(time.perf_counter() - started, 1)
+        previous = self.record["stages"].get(name, {})
+        self.record["stages"][name] = {
+            **facts,
+            "wall_s": wall_s,
+            "wall_s_all_runs": round(previous.get("wall_s_all_runs", 0.0) + wall_s, 1),
+        }
+        self.save()
+        progress_console().print(f"[bold]{self.recipe.name}: {name}[/] done in {wall_s:.0f} s")
+
+
+def _open_run(recipe: Recipe, paths: RecipePaths) -> _RecipeRun:
+    """The run directory's record, refused when it is another recipe's."""
     paths.run.mkdir(parents=True, exist_ok=True)
     record_path = paths.run / "recipe.json"
     record: dict[str, Any] = (
@@ -191,28 +204,33 @@ def run_recipe(
     if record.get("recipe", recipe.name) != recipe.name:
         raise RecipeMismatch(f"{paths.run} holds recipe {record['recipe']!r}, not {recipe.name!r}")
     record["recipe"] = recipe.name
+    return _RecipeRun(recipe, paths, record)
 
-    def stage_done(name: str, started: float, **facts: Any) -> None:
-        wall_s = round(time.perf_counter() - started, 1)
-        previous = record["stages"].get(name, {})
-        record["stages"][name] = {
-            **facts,
-            "wall_s": wall_s,
-            "wall_s_all_runs": round(previous.get("wall_s_all_runs", 0.0) + wall_s, 1),
-        }
-        record_path.write_text(json.dumps(record, indent=1))
-        progress_console().print(f"[bold]{recipe.name}: {name}[/] done in {wall_s:.0f} s")
+
+def _people_stage(run: _RecipeRun) -> list[Path]:
+    from activeface.people import people_dirs
+    from activeface.sim.humans import build_people
 
     started = time.perf_counter()
+    recipe, paths = run.recipe, run.paths
     people_root = paths.people(recipe)
     if not _people_complete(people_root, recipe.people_count):
         build_people(seed=recipe.people_seed, count=recipe.people_count, out_root=paths.people_root)
     people = [p.resolve() for p in people_dirs(people_root)][: recipe.people_count]
-    stage_done("people", started, seed=recipe.people_seed, count=len(people))
-    if until == "people":
-        return record
+    run.stage_done("people", started, seed=recipe.people_seed, count=len(people))
+    return people
+
+
+def _cache_stage(run: _RecipeRun, people: list[Path]) -> RenderCache:
+    from activeface.sim.render_cache import (
+        RenderCache,
+        build_with_progress,
+        check_manifest,
+        plan_cache,
+    )
 
     started = time.perf_counter()
+    recipe, paths = run.recipe, run.paths
     spec = plan_cache(
         recipe.world,
         people,
@@ -230,7 +248,7 @@ def run_recipe(
     poses = len(spec.scenes) * spec.poses_per_scene
     content_sha256 = cache.content_digest()
     check_cache_digest(paths.digest(recipe), content_sha256, poses)
-    stage_done(
+    run.stage_done(
         "cache",
         started,
         scenes=len(spec.scenes),
@@ -240,45 +258,60 @@ def run_recipe(
         rows_recognised=stats.rows_recognised,
         rows_from_table=stats.rows_from_table,
     )
-    if until == "cache":
-        return record
+    return cache
+
+
+def _train_stage(run: _RecipeRun, steps: int | None) -> TrainOptions:
+    from activeface.training.options import TrainOptions
+    from activeface.training.train import train
 
     started = time.perf_counter()
+    recipe, paths = run.recipe, run.paths
     options = TrainOptions(
         setup=recipe.setup,
         out=paths.run / "train",
-        cache=cache_dir,
+        cache=paths.cache(recipe),
         recipe=recipe.name,
         resume=(paths.run / "train" / "checkpoints").is_dir(),
         **{**recipe.train, **({"steps": steps} if steps is not None else {})},
     )
     # A run directory trained with other options is not this recipe's: refuse to go on with it.
     wanted = options.model_dump(mode="json", exclude={"resume"})
-    before = record.get("train_options")
+    before = run.record.get("train_options")
     if before is not None and before != wanted:
         changed = sorted(k for k in wanted if before.get(k) != wanted[k])
         raise RecipeMismatch(
             f"{options.out} was trained with other options ({', '.join(changed)}): "
             "give the recipe another --out"
         )
-    record["train_options"] = wanted
-    record_path.write_text(json.dumps(record, indent=1))
+    run.record["train_options"] = wanted
+    run.save()
     summary_path = options.out / "summary.json"
     done = summary_path.exists() and json.loads(summary_path.read_text())["steps"] >= options.steps
-    summary = json.loads(summary_path.read_text()) if done else train(options)
     if not done:
-        stage_done("train", started, steps=summary["steps"], train_wall_s=summary["wall_s"])
-    if until == "train":
-        return record
+        summary = train(options)
+        run.stage_done("train", started, steps=summary["steps"], train_wall_s=summary["wall_s"])
+    return options
+
+
+def _export_stage(run: _RecipeRun, options: TrainOptions, cache: RenderCache) -> None:
+    from activeface.training.export import export_policy
 
     started = time.perf_counter()
+    card = export_policy(options.out, run.paths.policy(run.recipe), frames_from=cache)
+    run.stage_done("export", started, files=card["files"], parity=card["parity"])
+
+
+def _evaluate_stage(run: _RecipeRun, options: TrainOptions, cache: RenderCache) -> None:
+    """The live table with the policy alone, then the export again with it in the card."""
+    from activeface.training.export import export_policy
+    from activeface.training.options import EvalOptions
+    from activeface.training.table_report import write_json, write_markdown, write_plot
+    from activeface.training.tables import evaluate_table
+
+    started = time.perf_counter()
+    recipe, paths = run.recipe, run.paths
     policy = paths.policy(recipe)
-    card = export_policy(options.out, policy, frames_from=cache)
-    stage_done("export", started, files=card["files"], parity=card["parity"])
-    if until == "export":
-        return record
-
-    started = time.perf_counter()
     report = evaluate_table(
         EvalOptions(
             table=recipe.table,
@@ -311,8 +344,32 @@ def run_recipe(
         },
     }
     card = export_policy(options.out, policy, frames_from=cache, evaluation_live=live)
-    stage_done("evaluate", started, table=str(table_json.name), files=card["files"])
-    return record
+    run.stage_done("evaluate", started, table=str(table_json.name), files=card["files"])
+
+
+def run_recipe(
+    recipe: Recipe, paths: RecipePaths, *, until: str = "evaluate", steps: int | None = None
+) -> dict[str, Any]:
+    """Run ``recipe``'s stages up to and including ``until`` (see the module docstring);
+    returns what ``recipe.json`` holds. ``steps`` overrides the recipe's training steps (for a
+    quick try; the card records the steps)."""
+    if until not in STAGES:
+        raise ValueError(f"no stage {until!r}: one of {', '.join(STAGES)}")
+    run = _open_run(recipe, paths)
+    people = _people_stage(run)
+    if until == "people":
+        return run.record
+    cache = _cache_stage(run, people)
+    if until == "cache":
+        return run.record
+    options = _train_stage(run, steps)
+    if until == "train":
+        return run.record
+    _export_stage(run, options, cache)
+    if until == "export":
+        return run.record
+    _evaluate_stage(run, options, cache)
+    return run.record
 
 
 def recipe_named(name: str, **overrides: Any) -> Recipe:

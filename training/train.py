@@ -28,6 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+from activeface.actions import STEP_BUDGET
 from activeface.decision import SIMULATED_CUTOFF_DISTANCE
 from activeface.machine import code_commit, describe_machine
 from activeface.sim.env import CachedActiveFaceEnv
@@ -186,7 +187,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
             setup=options.setup,
             scenes=held_scenes or train_scenes,
             starts_m=[float(s) for s in starts],
-            max_steps=400,
+            max_steps=STEP_BUDGET,
         )
 
     evaluations = HeldOutEvaluation(evaluate, out, options.eval_every, checkpoint is not None)

@@ -127,6 +127,7 @@ FACE_SPREAD = 0.7
 #: Tighter clip for modifiers whose extremes look like caricatures (by name prefix).
 TARGET_CLIP = {"nose": 0.7, "chin": 0.7}
 
+
 @dataclass(frozen=True)
 class BaseMesh:
     """The hm08 base mesh, triangulated and restricted to :data:`KEEP_GROUPS`.
