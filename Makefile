@@ -99,7 +99,7 @@ $(OTHER_PYTHONS:%=test-py%): test-py%: $(VENV)/py%/.deps-edge
 # `make test` runs them and every other test.
 test-fast: $(VENV)/.deps-dev
 	$(BIN)/pip install --quiet $(EDITABLE)
-	$(BIN)/pytest -m "not integration and not slow" -q
+	$(BIN)/pytest -m "not integration and not slow" -q --no-processes
 
 lint: $(VENV)/.deps-dev
 	$(BIN)/ruff check .

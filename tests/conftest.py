@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
+from no_processes import PROCESS_FIXTURES, SLOW_FIXTURES, refuse_processes
 
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
@@ -18,6 +19,31 @@ if TYPE_CHECKING:
     from activeface.sim.settings import WorldConfig
 
 API_KEY = "test-key-0123456789"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--no-processes",
+        action="store_true",
+        help="fail any test that starts a process or listens on a socket (make test-fast)",
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if config.getoption("--no-processes"):
+        refuse_processes()
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test by the fixtures it reaches (directly or through other fixtures), so a new
+    test that needs a server or generated people leaves ``make test-fast`` without a word."""
+    for item in items:
+        reached = set(getattr(item, "fixturenames", ()))
+        if reached & PROCESS_FIXTURES:
+            item.add_marker(pytest.mark.integration)
+        if reached & SLOW_FIXTURES:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="session")

@@ -33,7 +33,7 @@ def _sqlite(path: Path, index: IndexChoice = "auto") -> Gallery:
     return Gallery(SqliteStore(path), index=index)
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.integration)])
 def gallery_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     """A new, empty gallery of each store."""
     if request.param == "sqlite":
@@ -547,6 +547,7 @@ def test_the_runner_up_is_found_past_an_identity_with_many_embeddings(gallery: G
     assert match.runner_up_distance == pytest.approx(float(np.linalg.norm(np.full(128, 0.05))))
 
 
+@pytest.mark.integration  # starts a process
 def test_closing_while_other_threads_read_never_crashes(tmp_path: Path) -> None:
     """The server closes its gallery at shut-down while the model loader may still be counting
     identities: closing must not pull a connection from under a running query (that crashed

@@ -162,6 +162,7 @@ def test_vectors_of_the_wrong_shape_are_refused() -> None:
             index.add(np.arange(3), np.zeros((2, DIM), np.float32))
 
 
+@pytest.mark.integration  # starts a process
 def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> None:
     """``bench gallery`` on a small gallery, the real set given in the cache (rendering it takes
     minutes): every figure is there, the exact row is its own reference."""
@@ -194,6 +195,7 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
 
 
+@pytest.mark.integration  # starts a process
 def test_onnxruntime_imports_after_usearch() -> None:
     """The service imports onnxruntime (its recognizer) after a large gallery has built its HNSW
     index: usearch 2.26's extension made that import segfault (pyproject pins below it)."""

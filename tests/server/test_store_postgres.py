@@ -113,6 +113,7 @@ def test_an_unreachable_database_is_one_line_without_the_password() -> None:
     assert describe(url) == "postgresql://alice@127.0.0.1:1/gallery"
 
 
+@pytest.mark.integration  # starts a process
 def test_a_database_restart_is_a_503_then_served_again() -> None:
     """While the database is down, reads and writes are StoreUnavailable (503, retryable), not
     internal errors; once it is back, the pool reconnects and the follower catches up."""
