@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # folders to activeface.<component>, which mypy can follow (the default import hook it cannot).
 EDITABLE := --no-deps -e . --config-settings editable_mode=strict
 
-.PHONY: demo test test-fast test-pythons lint typecheck bench-server clean
+.PHONY: demo test test-fast test-pythons lint typecheck bench-server bench-check clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -112,6 +112,13 @@ typecheck: $(VENV)/.deps-dev
 bench-server: $(VENV)/.deps-server
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/activeface bench server --json
+
+# The latency guard of a developer's stop (not CI): bench server, pipeline and recognizer against
+# docs/benchmarks.accepted.json, failing when a figure is more than 25 % worse. Run it on an idle
+# machine; `activeface bench check --update` makes an accepted change's figures the new ones.
+bench-check: $(VENV)/.deps-dev
+	$(BIN)/pip install --quiet $(EDITABLE)
+	$(BIN)/activeface bench check
 
 clean:
 	rm -rf $(VENV) build *.egg-info .mypy_cache .pytest_cache .ruff_cache

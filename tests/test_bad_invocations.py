@@ -35,6 +35,7 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "bench cache": (["bench", "cache", "--humans-seed", "2", "--humans", "1"], "humans"),
         "bench pipeline": (["bench", "pipeline", "--distances-m", "near"], "invalid float"),
         "bench camera": (["bench", "camera", "--frames", "many"], "invalid int"),
+        "bench check": (["bench", "check", "--tolerance", "lots"], "invalid float"),
         "camera": (["camera", "--source", missing], "no such file"),
         "mavlink": (["mavlink", "--connect", "udp://x:1"], "connect"),
         "ros2": (["ros2", "--cmd-topic", "cmd_vel"], "cmd_topic"),

@@ -34,6 +34,11 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         "sim (lockstep) + edge + server over Zenoh and HTTP, per controller",
         run_bench_pipeline, o.PipelineBenchOptions,
     )  # fmt: skip
+    add_command(
+        bench_subparsers, "check",
+        "bench server, pipeline and recognizer against the accepted figures (25 %% worse fails)",
+        run_bench_check, o.BenchCheckOptions,
+    )  # fmt: skip
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -102,6 +107,20 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
     )
     print_report(report, as_json=options.json_output)
     return 0
+
+
+def run_bench_check(args: argparse.Namespace) -> int:
+    from activeface.config import options_from_args
+    from activeface.training.bench_check import REGRESSED_EXIT_CODE, check, print_check
+    from activeface.training.options import BenchCheckOptions
+
+    options = options_from_args(BenchCheckOptions, args)
+    report = check(options.accepted, options.tolerance, options.update)
+    if options.json_output:
+        print(json.dumps(report))
+    else:
+        print_check(report, options.accepted)
+    return REGRESSED_EXIT_CODE if report.get("regressed") else 0
 
 
 def run_eval_table(args: argparse.Namespace) -> int:

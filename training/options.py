@@ -127,6 +127,21 @@ class PipelineBenchOptions(JsonOutput):
     max_steps: int = Field(default=60, ge=1, description="Commands per episode.")
 
 
+class BenchCheckOptions(JsonOutput):
+    """``activeface bench check`` (:mod:`activeface.training.bench_check`)."""
+
+    accepted: Path = Field(
+        default=Path("docs/benchmarks.accepted.json"),
+        description="The accepted figures (JSON), compared with and, with --update, rewritten.",
+    )
+    tolerance: float = Field(
+        default=0.25, gt=0, le=10, description="How much worse a figure may be (0.25: 25 %%)."
+    )
+    update: bool = Field(
+        default=False, description="Record the measured figures as the accepted ones."
+    )
+
+
 @dataclass(frozen=True)
 class Grid:
     setup: Literal[1, 2]
