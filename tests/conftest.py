@@ -3,6 +3,7 @@ PostgreSQL cluster."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -32,6 +33,30 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     if config.getoption("--no-processes"):
         refuse_processes()
+
+
+#: Every test's time of each run (set-up + call + teardown, slowest first): where the suite's
+#: minutes go, kept for the next change that wants to cut them (docs/benchmarks.md).
+DURATIONS_FILE = (
+    Path(__file__).resolve().parents[1]
+    / "build"
+    / f"test-durations-py{sys.version_info.major}.{sys.version_info.minor}.txt"
+)
+_durations: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    _durations[report.nodeid] = _durations.get(report.nodeid, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    if not _durations or hasattr(session.config, "workerinput"):  # xdist workers: the main one
+        return
+    DURATIONS_FILE.parent.mkdir(exist_ok=True)
+    ranked = sorted(_durations.items(), key=lambda item: -item[1])
+    lines = [f"{seconds:8.2f} s  {nodeid}" for nodeid, seconds in ranked]
+    total = sum(_durations.values())
+    DURATIONS_FILE.write_text(f"{total:8.1f} s in {len(ranked)} tests\n" + "\n".join(lines) + "\n")
 
 
 @pytest.hookimpl(tryfirst=True)
