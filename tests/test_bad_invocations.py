@@ -177,3 +177,13 @@ def test_the_edge_dashboard_without_a_key_is_one_line_and_exit_2(
         err
         == "activeface: error: --dashboard needs a recognize key: ACTIVEFACE_API_KEY or a file\n"
     )
+
+
+@pytest.mark.parametrize("table", ["table1", "table2"])
+@pytest.mark.parametrize("flag", ["--episodes", "--episodes-per-cell", "--humans"])
+def test_an_evaluation_of_no_one_is_one_line_and_exit_2(
+    table: str, flag: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", table, flag, "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("activeface: error: bad option: ") and err.count("\n") == 1, err

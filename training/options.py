@@ -171,7 +171,11 @@ class EvalOptions(BaseModel):
     humans: int = Field(default=4, ge=1, description="People evaluated (--quick: 2).")
     gallery: int = Field(default=6, ge=1, description="Identities enrolled (at least humans).")
     episodes_per_cell: int = Field(
-        default=1, ge=1, description="Episodes per person and cell (seeded headings and lights)."
+        default=1,
+        ge=1,
+        description="Episodes per person and cell (seeded headings and lights): more narrow "
+        "the intervals (docs/results.md).",
+        json_schema_extra=cli(aliases=["--episodes"]),
     )
     max_steps: int = Field(default=STEP_BUDGET, ge=1, description="Step budget of an episode.")
     stop_confidence: float | None = Field(

@@ -75,6 +75,11 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         + " | ".join(f"**{report[m]['mean_confidence']:.2f}**" for m in methods)
         + " |" * (len(paper_rows) + 1)
     )
+    lines.append(
+        "| 95 % interval | "
+        + " | ".join(_interval_text(report[m]) for m in methods)
+        + " |" * (len(paper_rows) + 1)
+    )
     episodic = [m for m in methods if m != "oracle"]
     for label, field_name, form in (
         ("recognizer calls / episode", "recognizer_calls_per_episode", "{:.1f}"),
@@ -91,8 +96,47 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
             for a in above
         )
         lines += ["", f"Above the oracle: {cells}. Why: {ABOVE_ORACLE_WHY}."]
+    comparisons = report.get("proposed", {}).get("paired", {})
+    if comparisons:
+        lines += [
+            "",
+            "proposed against each row on the same scenes and starts (confidence difference "
+            "per episode; interval: 95 % bootstrap over people and episodes):",
+            "",
+            "| against | wins | ties | losses | mean difference | 95 % interval |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for other, comparison in comparisons.items():
+            low, high = comparison["mean_difference_ci95"]
+            lines.append(
+                f"| {other} | {comparison['wins']} | {comparison['ties']} | "
+                f"{comparison['losses']} | {comparison['mean_difference']:+.3f} | "
+                f"[{low:+.3f}, {high:+.3f}] |"
+            )
     lines += ["", f"Wall time: {meta['wall_s']:.0f} s."]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _interval_text(row: dict[str, Any]) -> str:
+    low, high = row["mean_ci95"]
+    return f"[{low:.2f}, {high:.2f}]"
+
+
+def _plot_means(
+    ax: Any, report: dict[str, Any], methods: list[str], colors: dict[str, str]
+) -> None:
+    """Each row's mean confidence with its 95 % interval as error bars."""
+    means = [report[m]["mean_confidence"] for m in methods]
+    intervals = [
+        report[m].get("mean_ci95", [mean, mean]) for m, mean in zip(methods, means, strict=True)
+    ]
+    below = [max(0.0, mean - low) for mean, (low, _) in zip(means, intervals, strict=True)]
+    above = [max(0.0, high - mean) for mean, (_, high) in zip(means, intervals, strict=True)]
+    ax.bar(methods, means, yerr=[below, above], capsize=4, color=[colors[m] for m in methods])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("mean confidence (95 % interval)")
+    ax.tick_params(axis="x", labelrotation=30)
+    ax.grid(alpha=0.3, axis="y")
 
 
 def write_plot(report: dict[str, Any], path: Path) -> None:
@@ -114,7 +158,9 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
         return [v[PAPER_ROWS[method]] for v in values if v is not None]
 
     if meta["grid"]["setup"] == 1:
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, (ax, means_ax) = plt.subplots(
+            1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]}
+        )
         for method in methods:
             cells = report[method]["cells"]
             distances = [c["distance_m"] for c in cells]
@@ -132,10 +178,13 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
         ax.set_title("Table I (setup 1): confidence vs start distance (dashed: paper)")
     else:
         distances = meta["grid"]["distances_m"]
-        fig, axes = plt.subplots(
-            1, len(distances), figsize=(4 * len(distances), 4), subplot_kw={"projection": "polar"}
-        )
-        for ax, distance_m in zip(np.atleast_1d(axes), distances, strict=True):
+        fig = plt.figure(figsize=(4 * (len(distances) + 1), 4))
+        axes = [
+            fig.add_subplot(1, len(distances) + 1, index + 1, projection="polar")
+            for index in range(len(distances))
+        ]
+        means_ax = fig.add_subplot(1, len(distances) + 1, len(distances) + 1)
+        for ax, distance_m in zip(axes, distances, strict=True):
             for method in methods:
                 cells = [c for c in report[method]["cells"] if c["distance_m"] == distance_m]
                 angles = np.radians([c["angle_deg"] for c in cells] + [cells[0]["angle_deg"]])
@@ -147,11 +196,12 @@ def write_plot(report: dict[str, Any], path: Path) -> None:
                             color=colors[method], alpha=0.6)  # fmt: skip
             ax.set_ylim(0, 1)
             ax.set_title(f"start {distance_m:g} m")
-        np.atleast_1d(axes)[-1].legend(loc="lower right", bbox_to_anchor=(1.3, -0.1))
+        axes[-1].legend(loc="lower right", bbox_to_anchor=(1.3, -0.1))
         fig.suptitle(
             "Table II (setup 2): confidence vs start angle (0° = in front of the face; "
             "dashed: paper)"
         )
+    _plot_means(means_ax, report, methods, colors)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -51,6 +51,7 @@ from activeface.sim.person_scene import random_light
 from activeface.sim.render_cache import person_digest
 from activeface.sim.world import Scene
 from activeface.training.episodes import EpisodeTracker, Outcome, run_episode, summarize_cells
+from activeface.training.intervals import mean_ci95, paired
 from activeface.training.options import EvalOptions
 from activeface.training.rows import ALIASES, EDGE_CONTROLLER, PAPER_ROWS
 from activeface.training.table_report import write_json
@@ -367,7 +368,15 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             ),
             "wall_s_per_episode": float(np.mean(wall_s[method])),
             "controller_ms_mean": float(np.mean([r["controller_ms_mean"] for r in runs[method]])),
+            "mean_ci95": mean_ci95(runs[method]),
             "episodes": runs[method],
+        }
+    if "proposed" in runs:
+        # The learned row against every other on the same scenes and starts (intervals.py).
+        report["proposed"]["paired"] = {
+            other: paired(runs["proposed"], report[other]["episodes"])
+            for other in report
+            if other != "proposed"
         }
     above_oracle = _cells_above_oracle(report)
     for alias, row in ALIASES.items():
@@ -419,7 +428,7 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     only shrink the face. It holds no policy frames (the oracle reads none)."""
     from activeface.decision import SIMULATED_CUTOFF_DISTANCE
     from activeface.paths import default_cache_dir
-    from activeface.sim.oracle import oracle_cells, oracle_grids
+    from activeface.sim.oracle import oracle_cells, oracle_grids, start_index
     from activeface.sim.reach import SIMULATED_REACH
     from activeface.sim.render_cache import CacheSpec, RenderCache, build_with_progress
     from activeface.sim.settings import WorldConfig
@@ -447,13 +456,23 @@ def oracle_row(options: EvalOptions, people: list[Path]) -> dict[str, Any]:
     grids = oracle_grids(
         cache, options.max_steps, SIMULATED_CUTOFF_DISTANCE, list(range(len(scenes)))
     )
-    cells = oracle_cells(
-        cache, grids, (tuple(map(float, grid.distances_m)), tuple(map(float, grid.angles_deg)))
-    )
+    starts = (tuple(map(float, grid.distances_m)), tuple(map(float, grid.angles_deg)))
+    cells = oracle_cells(cache, grids, starts)
+    # Its best confidence per scene and start, as the other rows' episodes (for the intervals).
+    episodes = [
+        {"person": owners[scene], "distance_m": distance_m, "angle_deg": angle_deg,
+         "episode": scene // options.humans, "confidence": float(grids[scene].confidence[index])}
+        for scene in range(len(scenes))
+        for distance_m in starts[0]
+        for angle_deg in starts[1]
+        if (index := start_index(cache, distance_m, angle_deg)) is not None
+    ]  # fmt: skip
     return {
         "cells": cells,
         "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
         "success_rate": float(np.mean([c["success_rate"] for c in cells])),
+        "mean_ci95": mean_ci95(episodes),
+        "episodes": episodes,
         "cache_sha256": key,
         "wall_s": round(time.perf_counter() - started, 1),
         "source": "render cache of the evaluated scenes, face-window recognitions",

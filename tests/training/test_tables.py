@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -88,7 +89,7 @@ def test_the_oracle_cache_is_reused_by_scene_digest(
     assert {p: p.stat().st_mtime_ns for p in oracle_cache.rglob("*") if p.is_file()} == built
 
 
-def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) -> None:
+def test_outputs_are_written(local_report: dict[str, Any], tmp_path: Path) -> None:
     write_json(local_report, tmp_path / "t.json")
     write_markdown(local_report, tmp_path / "t.md")
     write_plot(local_report, tmp_path / "t.png")
@@ -103,6 +104,18 @@ def test_outputs_are_written(local_report: dict[str, object], tmp_path: Path) ->
     row = next(line for line in markdown.splitlines() if line.startswith("| 15 m |"))
     assert row.rstrip(" |").endswith("0.00 | 0.00 | 0.68")
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
+    # Every row's mean with its interval; the learned row paired with every other.
+    assert "| 95 % interval |" in markdown and "| static |" in markdown
+    rows = ("static", "rule_paper", "rule_search", "proposed", "oracle")
+    for method in rows:
+        low, high = local_report[method]["mean_ci95"]
+        assert low <= local_report[method]["mean_confidence"] <= high, method
+    pairs = local_report["proposed"]["paired"]
+    assert set(pairs) == set(rows) - {"proposed"}
+    for comparison in pairs.values():
+        assert (
+            comparison["wins"] + comparison["ties"] + comparison["losses"] == comparison["episodes"]
+        )
 
 
 def test_a_rerun_with_the_same_seed_gives_the_same_numbers(
