@@ -96,7 +96,7 @@ def _readable(images: list[Path]) -> list[Path]:
 
 
 def _run_gallery_copy(args: argparse.Namespace) -> int:
-    from activeface.server.gallery_copy import run_gallery_copy
+    from activeface.server.gallery.copy import run_gallery_copy
 
     return run_gallery_copy(args)
 

@@ -24,7 +24,7 @@ from activeface import __version__
 from activeface.server import schemas
 from activeface.server.admission import PixelAdmission
 from activeface.server.errors import ApiError
-from activeface.server.gallery import open_gallery
+from activeface.server.gallery.gallery import open_gallery
 from activeface.server.metrics import ServerMetrics
 from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend

@@ -27,7 +27,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         subparsers, "server", "run the recognition service (uvicorn)", run_server, ServerSettings
     )
 
-    from activeface.server import bench_options as bo
+    from activeface.server.bench import options as bo
 
     for name, model, run, recognizer, help_text in (
         ("server", bo.ServerBenchOptions, run_bench, True,
@@ -85,9 +85,9 @@ def run_server(args: argparse.Namespace) -> int:
         import uvicorn
 
         from activeface.server.app import create_app
+        from activeface.server.gallery.store import GalleryUnavailable
         from activeface.server.heap import tune_allocator
         from activeface.server.http_protocol import guarded_protocol
-        from activeface.server.store import GalleryUnavailable
 
         tune_allocator()
         try:
@@ -123,8 +123,8 @@ def _server_args(args: argparse.Namespace) -> tuple[str, ...]:
 def run_bench(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench import run_server_benchmark
-    from activeface.server.bench_options import ServerBenchOptions
+    from activeface.server.bench.options import ServerBenchOptions
+    from activeface.server.bench.server import run_server_benchmark
 
     options = options_from_args(ServerBenchOptions, args)
     options = options.model_copy(update={"server_args": _server_args(args)})
@@ -142,8 +142,8 @@ def run_bench_load(args: argparse.Namespace) -> int:
     from activeface.errors import CommandError
     from activeface.private import read_key_file
     from activeface.reporting import print_report
-    from activeface.server.bench_load import run_load_benchmark
-    from activeface.server.bench_options import LoadBenchOptions
+    from activeface.server.bench.load import run_load_benchmark
+    from activeface.server.bench.options import LoadBenchOptions
 
     options = options_from_args(LoadBenchOptions, args)
     api_key = os.environ.get("ACTIVEFACE_API_KEY") or None
@@ -168,8 +168,8 @@ def run_bench_load(args: argparse.Namespace) -> int:
 def run_bench_memory(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench_memory import run_memory_benchmark
-    from activeface.server.bench_options import MemoryBenchOptions
+    from activeface.server.bench.memory import run_memory_benchmark
+    from activeface.server.bench.options import MemoryBenchOptions
 
     options = options_from_args(MemoryBenchOptions, args)
     options = options.model_copy(update={"server_args": _server_args(args)})
@@ -181,8 +181,8 @@ def run_bench_memory(args: argparse.Namespace) -> int:
 def run_bench_recognizer(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench_options import RecognizerBenchOptions
-    from activeface.server.bench_recognizer import run_recognizer_benchmark
+    from activeface.server.bench.options import RecognizerBenchOptions
+    from activeface.server.bench.recognizer import run_recognizer_benchmark
 
     options = options_from_args(RecognizerBenchOptions, args)
     report = run_recognizer_benchmark(
@@ -197,8 +197,8 @@ def run_bench_gallery(args: argparse.Namespace) -> int:
 
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench_gallery import run_gallery_benchmark
-    from activeface.server.bench_options import GalleryBenchOptions
+    from activeface.server.bench.gallery import run_gallery_benchmark
+    from activeface.server.bench.options import GalleryBenchOptions
 
     options = options_from_args(GalleryBenchOptions, args)
     options = options.model_copy(update={"progress": options.progress and sys.stderr.isatty()})
@@ -212,7 +212,7 @@ def run_convert(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.errors import CommandError
     from activeface.paths import default_cache_dir
-    from activeface.server.bench_options import ModelsConvertOptions
+    from activeface.server.bench.options import ModelsConvertOptions
     from activeface.server.onnx.model_cache import ensure_models, read_manifest
 
     options = options_from_args(ModelsConvertOptions, args)

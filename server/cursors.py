@@ -1,9 +1,9 @@
 """Paging cursors of ``GET /v1/identities``: the gallery's page key, HMAC-signed.
 
-A gallery cursor (:func:`activeface.server.store.encode_cursor`) is a readable position in the
-listing; on its own anyone could write one, and a forged cursor would be taken as a position
-the service never handed out. Over HTTP the cursor is ``<gallery cursor>.<signature>``: an
-HMAC-SHA256 of it with a key derived from the keys file's ``token_secret``, so every replica
+A gallery cursor (:func:`activeface.server.gallery.store.encode_cursor`) is a readable position
+in the listing; on its own anyone could write one, and a forged cursor would be taken as a
+position the service never handed out. Over HTTP the cursor is ``<gallery cursor>.<signature>``:
+an HMAC-SHA256 of it with a key derived from the keys file's ``token_secret``, so every replica
 that shares the keys file accepts the others' cursors, and a cursor not handed out (forged,
 edited, or of another service) is ``400 invalid_cursor`` (docs/api.md, Paging).
 
@@ -18,8 +18,8 @@ import hashlib
 import hmac
 import secrets
 
+from activeface.server.gallery.store import InvalidCursor
 from activeface.server.keys import KeyRing
-from activeface.server.store import InvalidCursor
 
 #: Keeps cursor signatures apart from the dashboard tokens signed with the same secret.
 _PURPOSE = b"activeface gallery cursor v1"

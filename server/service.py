@@ -10,13 +10,13 @@ import numpy as np
 from activeface.decision import confidence
 from activeface.server import schemas
 from activeface.server.errors import ApiError, EnrollmentRejected
-from activeface.server.gallery import Gallery
+from activeface.server.gallery.gallery import Gallery
+from activeface.server.gallery.store import IdentityRecord
 from activeface.server.imaging import decode_image, probe_image, size_within
 from activeface.server.metrics import ServerMetrics
 from activeface.server.names import validate_name
 from activeface.server.recognizer import FaceObservation, Recognizer
 from activeface.server.settings import ServerSettings
-from activeface.server.store import IdentityRecord
 
 
 @dataclass(frozen=True)

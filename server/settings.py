@@ -17,7 +17,7 @@ from activeface.decision import (
 )
 from activeface.paths import default_cache_dir, default_data_dir
 
-#: What a gallery URL starts with (open_store in server/gallery.py reads the rest).
+#: What a gallery URL starts with (open_store in server/gallery/gallery.py reads the rest).
 GALLERY_URL_PATTERN = r"^sqlite:///.|^postgres(ql)?://"
 
 BackendName = Literal["onnx", "dlib"]

@@ -30,7 +30,7 @@ from activeface.server.errors import (
     MissingApiKey,
     NotReady,
 )
-from activeface.server.gallery import Gallery
+from activeface.server.gallery.gallery import Gallery
 from activeface.server.heap import LARGE_REQUEST_PIXELS, release_free_memory
 from activeface.server.keys import KeyRecord, KeyRing, Scope
 from activeface.server.metrics import ServerMetrics

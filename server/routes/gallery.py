@@ -9,11 +9,11 @@ from fastapi.concurrency import run_in_threadpool
 
 from activeface.server import schemas
 from activeface.server.cursors import cursor_key, sign_cursor, verify_cursor
+from activeface.server.gallery.store import MAX_PAGE_LIMIT
 from activeface.server.names import validate_name
 from activeface.server.routes.deps import GalleryDep, Runtime, Service, requires
 from activeface.server.routes.openapi import AUTH_ERRORS, DUPLICATE_NAME, ERRORS, INTERNAL_ERROR
 from activeface.server.service import UploadedImage, to_identity
-from activeface.server.store import MAX_PAGE_LIMIT
 
 #: Identities on a page when the request names no ``limit``.
 DEFAULT_PAGE_LIMIT = 100

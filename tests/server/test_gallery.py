@@ -16,10 +16,10 @@ import pytest
 
 from activeface.process import python_argv
 from activeface.server.errors import DuplicateName, IdentityNotFound, InvalidName
-from activeface.server.gallery import Gallery, IndexChoice, open_store
+from activeface.server.gallery.gallery import Gallery, IndexChoice, open_store
+from activeface.server.gallery.sqlite import IDENTITY_COLUMNS, SqliteStore
+from activeface.server.gallery.store import InvalidCursor
 from activeface.server.names import validate_name
-from activeface.server.store import InvalidCursor
-from activeface.server.store_sqlite import IDENTITY_COLUMNS, SqliteStore
 
 MODEL = "model-a"
 
@@ -308,7 +308,7 @@ def test_rows_written_without_a_key_get_one_when_the_gallery_opens(tmp_path: Pat
 
 def _clustered(count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``count`` identities' embeddings and a second view of each (the index tests' recipe)."""
-    from activeface.server.gallery_data import synthetic_identities
+    from activeface.server.bench.gallery_data import synthetic_identities
     from tests.server.test_index import clustered_real_set
 
     synthetic = synthetic_identities(clustered_real_set(), count, seed=seed)
@@ -554,8 +554,8 @@ def test_closing_while_other_threads_read_never_crashes(tmp_path: Path) -> None:
     script = f"""
 import threading, numpy as np
 from pathlib import Path
-from activeface.server.gallery import Gallery
-from activeface.server.store_sqlite import SqliteStore
+from activeface.server.gallery.gallery import Gallery
+from activeface.server.gallery.sqlite import SqliteStore
 for round in range(20):
     gallery = Gallery(SqliteStore(Path({str(tmp_path)!r}) / f"g{{round}}.sqlite3"))
     record = gallery.enroll("ann", "m", np.ones((1, 128), np.float32))

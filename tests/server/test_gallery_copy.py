@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from activeface.process import python_argv
-from activeface.server.gallery import Gallery, open_store
-from activeface.server.gallery_copy import copy_gallery
+from activeface.server.gallery.copy import copy_gallery
+from activeface.server.gallery.gallery import Gallery, open_store
 
 MODEL = "model-a"
 

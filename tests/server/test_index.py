@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from activeface.server.gallery_data import RealSet, synthetic_identities
-from activeface.server.index import NO_LABEL, ExactIndex, HnswIndex, IndexKind, create_index
+from activeface.server.bench.gallery_data import RealSet, synthetic_identities
+from activeface.server.gallery.index import NO_LABEL, ExactIndex, HnswIndex, IndexKind, create_index
 
 DIM = 128
 
@@ -164,9 +164,9 @@ def test_vectors_of_the_wrong_shape_are_refused() -> None:
 def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> None:
     """``bench gallery`` on a small gallery, the real set given in the cache (rendering it takes
     minutes): every figure is there, the exact row is its own reference."""
-    from activeface.server.bench_gallery import run_gallery_benchmark
-    from activeface.server.bench_options import GalleryBenchOptions
-    from activeface.server.gallery_data import RealSetRecipe, real_set_path
+    from activeface.server.bench.gallery import run_gallery_benchmark
+    from activeface.server.bench.gallery_data import RealSetRecipe, real_set_path
+    from activeface.server.bench.options import GalleryBenchOptions
     from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
     real = clustered_real_set()

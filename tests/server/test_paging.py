@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from activeface.process import ServerProcess
-from activeface.server.gallery import Gallery, open_store
+from activeface.server.gallery.gallery import Gallery, open_store
 from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
 if TYPE_CHECKING:
@@ -100,7 +100,7 @@ def test_a_forged_cursor_is_refused_and_a_handed_out_one_is_not(
     from datetime import datetime, timezone
 
     from activeface.server.cursors import sign_cursor
-    from activeface.server.store import encode_cursor
+    from activeface.server.gallery.store import encode_cursor
 
     client, ids = paged
     first = client.get("/v1/identities", params={"limit": 10}).json()

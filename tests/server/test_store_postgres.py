@@ -9,9 +9,9 @@ import psycopg
 import pytest
 from waiting import within
 
-from activeface.server.gallery import Gallery, open_store
-from activeface.server.store import GalleryUnavailable, StoreUnavailable
-from activeface.server.store_postgres import MIGRATIONS, describe
+from activeface.server.gallery.gallery import Gallery, open_store
+from activeface.server.gallery.postgres import MIGRATIONS, describe
+from activeface.server.gallery.store import GalleryUnavailable, StoreUnavailable
 
 MODEL = "model-a"
 

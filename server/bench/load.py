@@ -36,8 +36,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from activeface.machine import describe_machine
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg, variant
-from activeface.server.bench import benchmark_image
-from activeface.server.bench_options import LoadBenchOptions
+from activeface.server.bench.options import LoadBenchOptions
+from activeface.server.bench.server import benchmark_image
 
 OPERATIONS = ("identify", "list_identities", "get_identity", "enroll")
 READER_CYCLE = ("identify", "list_identities", "get_identity")

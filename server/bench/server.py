@@ -20,7 +20,7 @@ from activeface.machine import describe_machine
 from activeface.process import ServerProcess
 from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_jpeg
-from activeface.server.bench_options import ServerBenchOptions
+from activeface.server.bench.options import ServerBenchOptions
 
 IMAGE_SIZE = (640, 480)
 BENCH_KEY = "bench"

@@ -17,8 +17,8 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
-from activeface.server.gallery import open_store
-from activeface.server.store import GalleryUnavailable, PageKey, StoredIdentity
+from activeface.server.gallery.gallery import open_store
+from activeface.server.gallery.store import GalleryUnavailable, PageKey, StoredIdentity
 
 #: Identities read and written per transaction.
 COPY_BATCH = 1000
@@ -75,8 +75,8 @@ def run_gallery_copy(args: argparse.Namespace) -> int:
     from activeface.errors import CommandError
     from activeface.reporting import progress_console
     from activeface.server.errors import DuplicateName
+    from activeface.server.gallery.postgres import describe
     from activeface.server.settings import GalleryCopyOptions
-    from activeface.server.store_postgres import describe
 
     options = options_from_args(GalleryCopyOptions, args)
     with Progress(console=progress_console(), transient=True, disable=not options.progress) as bar:

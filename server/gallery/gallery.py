@@ -3,12 +3,12 @@
 Every embedding is stored with the id of the model that produced it, and matching only ever
 compares embeddings of one model: vectors of different networks live in different spaces.
 
-The store (:mod:`activeface.server.store`) is the truth; each model's index
-(:mod:`activeface.server.index`: exact up to ``exact_max_embeddings`` vectors, HNSW above) is
-built from it at start and kept in step after: with the changes of each write (SQLite: one
-writer), or by following the store's change log (PostgreSQL: every replica writes; a follower
-thread applies what the others committed within milliseconds of their commit, and each write
-catches up before it returns). Index updates are serialised by one lock, in commit order.
+The store (:mod:`.store`) is the truth; each model's index (:mod:`.index`: exact up to
+``exact_max_embeddings`` vectors, HNSW above) is built from it at start and kept in step after:
+with the changes of each write (SQLite: one writer), or by following the store's change log
+(PostgreSQL: every replica writes; a follower thread applies what the others committed within
+milliseconds of their commit, and each write catches up before it returns). Index updates are
+serialised by one lock, in commit order.
 
 Reads take no gallery lock: the store reads through connections of their own and the index's
 search is lock-free. A match resolves the index's labels (embedding ids) to identities in the
@@ -33,7 +33,7 @@ from urllib.parse import unquote
 import numpy as np
 from numpy.typing import NDArray
 
-from activeface.server.index import (
+from activeface.server.gallery.index import (
     NO_LABEL,
     EmbeddingIndex,
     ExactIndex,
@@ -41,8 +41,7 @@ from activeface.server.index import (
     IndexKind,
     ProgressCallback,
 )
-from activeface.server.names import name_key, validate_name
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     EMBEDDING_DIM,
     MAX_PAGE_LIMIT,
     Change,
@@ -53,6 +52,7 @@ from activeface.server.store import (
     decode_cursor,
     encode_cursor,
 )
+from activeface.server.names import name_key, validate_name
 
 log = logging.getLogger(__name__)
 
@@ -109,11 +109,11 @@ def open_store(url: str, *, pool_size: int = 8, create: bool = True) -> GalleryS
         path = url.removeprefix("sqlite:///")
         if path == url or not path:
             raise GalleryUnavailable(f"a SQLite gallery URL is sqlite:///PATH, not {url!r}")
-        from activeface.server.store_sqlite import SqliteStore
+        from activeface.server.gallery.sqlite import SqliteStore
 
         return SqliteStore(Path(unquote(path)), create=create)
     if scheme in ("postgresql", "postgres"):
-        from activeface.server.store_postgres import PostgresStore
+        from activeface.server.gallery.postgres import PostgresStore
 
         return PostgresStore(url, pool_size=pool_size, create=create)
     raise GalleryUnavailable(

@@ -1,11 +1,11 @@
 """Where the gallery is kept: the store protocol its backends implement, and their shared types.
 
 A store holds identities and their embeddings, durably; it is the truth.
-:class:`activeface.server.gallery.Gallery` keeps each model's in-memory index in step with it.
-Two backends, chosen by URL (:func:`activeface.server.gallery.open_gallery`):
+:class:`~.gallery.Gallery` keeps each model's in-memory index in step with it. Two backends,
+chosen by URL (:func:`~.gallery.open_store`):
 
-- ``sqlite:///path`` (:mod:`activeface.server.store_sqlite`): one file, one server process.
-- ``postgresql://...`` (:mod:`activeface.server.store_postgres`): shared by replicas. Every
+- ``sqlite:///path`` (:mod:`.sqlite`): one file, one server process.
+- ``postgresql://...`` (:mod:`.postgres`): shared by replicas. Every
   write also appends to a change log, which each replica's gallery follows (``shared``).
 
 Embedding rows carry an int64 id, the label under which the indexes hold their vector.

@@ -39,8 +39,7 @@ from psycopg.conninfo import conninfo_to_dict
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from activeface.server.errors import DuplicateName, IdentityNotFound
-from activeface.server.names import name_key
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -54,6 +53,7 @@ from activeface.server.store import (
     new_identity_id,
     removals,
 )
+from activeface.server.names import name_key
 
 log = logging.getLogger(__name__)
 

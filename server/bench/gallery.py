@@ -1,6 +1,6 @@
 """``activeface bench gallery``: the gallery's stores and indexes at up to a million identities.
 
-Identities: :func:`~activeface.server.gallery_data.synthetic_identities` from the real set
+Identities: :func:`~activeface.server.bench.gallery_data.synthetic_identities` from the real set
 (the recognizer's embeddings of rendered people, cached; see that module for the recipe), one
 embedding each, enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a
 temporary folder and, with ``--postgres-url``, into that PostgreSQL database (a new one, left
@@ -38,16 +38,16 @@ from rich.progress import Progress, TaskID
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.paths import default_cache_dir
 from activeface.reporting import progress_console
-from activeface.server.bench_options import GalleryBenchOptions
-from activeface.server.gallery import Gallery, IndexChoice, open_store
-from activeface.server.gallery_data import (
+from activeface.server.bench.gallery_data import (
     RealSetRecipe,
     real_embeddings,
     real_set_path,
     synthetic_identities,
 )
+from activeface.server.bench.options import GalleryBenchOptions
+from activeface.server.gallery.gallery import Gallery, IndexChoice, open_store
+from activeface.server.gallery.index import IndexKind
 from activeface.server.heap import tune_allocator
-from activeface.server.index import IndexKind
 from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
 BATCH = 10_000

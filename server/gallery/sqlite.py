@@ -35,8 +35,7 @@ import numpy as np
 
 from activeface.private import create_private_file, make_private, private_dir
 from activeface.server.errors import DuplicateName, IdentityNotFound
-from activeface.server.names import name_key
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -49,6 +48,7 @@ from activeface.server.store import (
     new_identity_id,
     removals,
 )
+from activeface.server.names import name_key
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS identities (

@@ -18,7 +18,7 @@ from activeface.machine import describe_machine
 from activeface.paths import default_cache_dir
 from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_array
-from activeface.server.bench import IMAGE_SIZE
+from activeface.server.bench.server import IMAGE_SIZE
 from activeface.server.onnx.model_cache import ensure_models
 from activeface.server.recognizer import DlibBackend, OnnxBackend, Recognizer, align_chip
 

@@ -21,8 +21,8 @@ import httpx
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg
-from activeface.server.bench import BENCH_KEY
-from activeface.server.bench_options import MemoryBenchOptions
+from activeface.server.bench.options import MemoryBenchOptions
+from activeface.server.bench.server import BENCH_KEY
 
 IMAGE_SIZE = (4000, 3000)
 FACE_PHOTO_HEIGHT_PX = 1500
