@@ -1,4 +1,10 @@
-"""``activeface server`` and ``activeface bench server``."""
+"""``activeface server``, ``activeface bench server|load|memory|recognizer`` and ``activeface
+models convert``.
+
+``bench gallery`` is the service's benchmark too, but its command is the simulator's
+(:mod:`activeface.sim.commands`): its real set is rendered there, and the server imports no
+simulator.
+"""
 
 from __future__ import annotations
 
@@ -38,8 +44,6 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
          "server RSS under 12 MP JPEG uploads, one at a time then all at once"),
         ("recognizer", bo.RecognizerBenchOptions, run_bench_recognizer, False,
          "ONNX vs dlib-bin: embedding and MMOD detection speed and parity"),
-        ("gallery", bo.GalleryBenchOptions, run_bench_gallery, False,
-         "gallery store and indexes (exact, HNSW) at up to a million identities"),
     ):  # fmt: skip
         parser = add_command(bench_subparsers, name, help_text, run, model)
         if recognizer:
@@ -189,20 +193,6 @@ def run_bench_recognizer(args: argparse.Namespace) -> int:
         runs=options.runs, min_face_px=options.min_face_px, onnx_threads=options.onnx_threads
     )
     print_report(report, as_json=options.json_output)
-    return 0
-
-
-def run_bench_gallery(args: argparse.Namespace) -> int:
-    import sys
-
-    from activeface.config import options_from_args
-    from activeface.reporting import print_report
-    from activeface.server.bench.gallery import run_gallery_benchmark
-    from activeface.server.bench.options import GalleryBenchOptions
-
-    options = options_from_args(GalleryBenchOptions, args)
-    options = options.model_copy(update={"progress": options.progress and sys.stderr.isatty()})
-    print_report(run_gallery_benchmark(options), as_json=options.json_output)
     return 0
 
 

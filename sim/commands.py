@@ -1,5 +1,11 @@
 """``activeface humans build | check | preview``, ``activeface sim`` (drone node, render cache),
-``activeface bench sim``."""
+``activeface bench sim | cache`` and ``activeface bench gallery``.
+
+``bench gallery`` measures the service's gallery (:mod:`activeface.server.bench.gallery`); its
+command is here because its real set is the simulator's renders (:mod:`activeface.sim.real_set`),
+and the server imports no simulator. Registered first, it keeps its place in ``bench --help``,
+after the server's benchmarks.
+"""
 
 from __future__ import annotations
 
@@ -35,7 +41,11 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         add_command(actions, name, help_text, run, model)
 
     _register_sim(subparsers)
+    from activeface.server.bench.options import GalleryBenchOptions
+
     for name, bench_model, bench_run, help_text in (
+        ("gallery", GalleryBenchOptions, run_bench_gallery,
+         "gallery store and indexes (exact, HNSW) at up to a million identities"),
         ("sim", settings.SimBenchOptions, run_bench_sim, "renderer, live env and cached env speed"),
         ("cache", settings.CacheBenchOptions, run_bench_cache,
          "face-window vs full-frame recognition parity, and cache build speed"),
@@ -246,6 +256,21 @@ def run_cache_oracle(args: argparse.Namespace) -> int:
             Path(target).write_text(text)
     if options.plot_path is not None:
         write_oracle_plot(report, options.plot_path)
+    return 0
+
+
+def run_bench_gallery(args: argparse.Namespace) -> int:
+    import sys
+
+    from activeface.config import options_from_args
+    from activeface.reporting import print_report
+    from activeface.server.bench.gallery import run_gallery_benchmark
+    from activeface.server.bench.options import GalleryBenchOptions
+    from activeface.sim.real_set import render_real_set
+
+    options = options_from_args(GalleryBenchOptions, args)
+    options = options.model_copy(update={"progress": options.progress and sys.stderr.isatty()})
+    print_report(run_gallery_benchmark(options, render_real_set), as_json=options.json_output)
     return 0
 
 

@@ -1,13 +1,13 @@
 """``activeface bench gallery``: the gallery's stores and indexes at up to a million identities.
 
-Identities: :func:`~activeface.server.bench.gallery_data.synthetic_identities` from the real set
-(the recognizer's embeddings of rendered people, cached; see that module for the recipe), one
-embedding each, enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a
-temporary folder and, with ``--postgres-url``, into that PostgreSQL database (a new one, left
-filled for the user to drop; after the fill it is vacuumed, analysed and checkpointed, so the
-timings are of a settled database). Then, for each store and index kind (exact, hnsw), the
-gallery is opened with that index (``build_s``: reading the store and building the index;
-``rss_mb``: the process's resident memory growth while it did) and measured, in this order:
+Identities: :func:`~.gallery_data.synthetic_identities` from the real set (the recognizer's
+embeddings of rendered people, cached; see that module for the recipe), one embedding each,
+enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a temporary folder
+and, with ``--postgres-url``, into that PostgreSQL database (a new one, left filled for the user
+to drop; after the fill it is vacuumed, analysed and checkpointed, so the timings are of a
+settled database). Then, for each store and index kind (exact, hnsw), the gallery is opened with
+that index (``build_s``: reading the store and building the index; ``rss_mb``: the process's
+resident memory growth while it did) and measured, in this order:
 
 - match: ``queries`` single-query :meth:`Gallery.match` calls (index search + store lookup of
   the candidates), p50/p99; ``recall_at_1``: the fraction whose top-1 identity equals the exact
@@ -40,6 +40,7 @@ from activeface.paths import default_cache_dir
 from activeface.reporting import progress_console
 from activeface.server.bench.gallery_data import (
     RealSetRecipe,
+    RenderRealSet,
     real_embeddings,
     real_set_path,
     synthetic_identities,
@@ -178,11 +179,13 @@ def _measure(
     }, top1
 
 
-def run_gallery_benchmark(options: GalleryBenchOptions) -> dict[str, Any]:
+def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -> dict[str, Any]:
+    """The report of the module docstring; ``render`` makes the real set when the cache has none
+    (the simulator's :func:`activeface.sim.real_set.render_real_set`)."""
     tune_allocator()  # as ``activeface server`` does: rss_mb is then what a server would keep
     cache_dir = options.cache_dir or default_cache_dir()
     recipe = RealSetRecipe()
-    real = real_embeddings(cache_dir, recipe)
+    real = real_embeddings(cache_dir, render, recipe)
     rng = np.random.default_rng(options.seed)
     synthetic = synthetic_identities(real, options.identities + options.writes, options.seed)
     enrolled = synthetic.enrolled[: options.identities]

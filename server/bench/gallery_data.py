@@ -2,6 +2,8 @@
 
 The real set: the recognizer's embeddings of simulated people rendered at varied poses and
 lights (:func:`real_embeddings`, cached under the cache dir by a digest of its recipe). The
+rendering is the simulator's (:func:`activeface.sim.real_set.render_real_set`), handed in by the
+command: the server imports no simulator (docs/architecture.md), so a cached set needs none. The
 synthetic identities (:func:`synthetic_identities`): many identities made from the real set, so a
 gallery of a million spreads like real people do, not like isotropic noise:
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -68,10 +71,15 @@ def real_set_path(cache_dir: Path, recipe: RealSetRecipe, model_id: str) -> Path
     return cache_dir / "bench" / "gallery" / f"real-{recipe.digest(model_id)}.npz"
 
 
-def real_embeddings(cache_dir: Path, recipe: RealSetRecipe | None = None) -> RealSet:
-    """The real set of ``recipe``, from the cache or rendered and embedded now (about 0.5-1 s per
-    view on 2 cores; the people are built first when missing, see ``activeface humans build``).
-    Views where no face is found are left out; a person keeps at least two views or is dropped."""
+RenderRealSet = Callable[[RealSetRecipe], RealSet]
+"""Renders and embeds the real set of a recipe (the simulator's, see the module docstring)."""
+
+
+def real_embeddings(
+    cache_dir: Path, render: RenderRealSet, recipe: RealSetRecipe | None = None
+) -> RealSet:
+    """The real set of ``recipe``, from the cache or made now by ``render`` (minutes) and cached:
+    written under a temporary name and renamed, so a crash leaves no half file."""
     from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
     recipe = recipe or RealSetRecipe()
@@ -79,49 +87,12 @@ def real_embeddings(cache_dir: Path, recipe: RealSetRecipe | None = None) -> Rea
     if path.is_file():
         with np.load(path) as data:
             return RealSet(data["embeddings"].astype(np.float32), data["person"].astype(np.int64))
-    real = _render_and_embed(recipe)
+    real = render(recipe)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(".partial.npz")
     np.savez(partial, embeddings=real.embeddings, person=real.person)
-    partial.rename(path)  # a crash leaves no half file under the final name
+    partial.rename(path)
     return real
-
-
-def _render_and_embed(recipe: RealSetRecipe) -> RealSet:
-    from rich.progress import track
-
-    from activeface.people import ensure_people
-    from activeface.reporting import progress_console
-    from activeface.sim.person_scene import PersonScene, random_light
-    from activeface.sim.reward import simulated_recognizer
-
-    dirs = ensure_people(recipe.people_seed, recipe.people)
-    recognizer = simulated_recognizer()
-    rng = np.random.default_rng(np.random.SeedSequence([recipe.view_seed, 0x6A11]))
-    rows: list[NDArray[np.float32]] = []
-    person: list[int] = []
-    views = [(p, d) for p, d in enumerate(dirs) for _ in range(recipe.views)]
-    with PersonScene() as scene:
-        loaded = -1
-        for p, directory in track(
-            views, description="rendering and embedding people", console=progress_console()
-        ):
-            if p != loaded:
-                scene.load_person(directory)
-                loaded = p
-            distance_m = float(rng.uniform(recipe.min_distance_m, recipe.max_distance_m))
-            yaw_deg = float(rng.uniform(-recipe.max_yaw_deg, recipe.max_yaw_deg))
-            faces = recognizer.run(scene.render(distance_m, yaw_deg, random_light(rng))).faces
-            if faces and faces[0].embedding is not None:
-                rows.append(faces[0].embedding)
-                person.append(p)
-    labels = np.array(person, dtype=np.int64)
-    kept = [p for p in np.unique(labels) if np.count_nonzero(labels == p) >= 2]
-    if len(kept) < 2:
-        raise RuntimeError("fewer than two people with two detected views: no real set")
-    mask = np.isin(labels, kept)
-    renumbered = np.searchsorted(np.array(kept), labels[mask])
-    return RealSet(np.stack(rows)[mask].astype(np.float32), renumbered.astype(np.int64))
 
 
 @dataclass(frozen=True)

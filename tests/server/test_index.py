@@ -169,6 +169,9 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     from activeface.server.bench.options import GalleryBenchOptions
     from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
+    def render(recipe: RealSetRecipe) -> RealSet:
+        raise AssertionError("the real set is in the cache: nothing is rendered")
+
     real = clustered_real_set()
     path = real_set_path(tmp_path, RealSetRecipe(), DLIB_RESNET_MODEL_ID)
     path.parent.mkdir(parents=True)
@@ -176,7 +179,7 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     options = GalleryBenchOptions(
         identities=300, queries=30, writes=5, cache_dir=tmp_path, progress=False
     )
-    report = run_gallery_benchmark(options)
+    report = run_gallery_benchmark(options, render)
     rows = {row["index"]: row for row in report["results"]}
     assert set(rows) == {"exact", "hnsw"}
     figures = ("match_ms_p50", "match_ms_p99", "enrol_ms_p50", "get_ms_p50", "list_page_ms_p50",
