@@ -1,4 +1,8 @@
-"""``activeface gallery …``, ``activeface identify`` and ``activeface demo`` (all over HTTP)."""
+"""``activeface gallery …``, ``activeface identify`` and ``activeface demo``, all over HTTP.
+
+``gallery copy`` (store to store, no HTTP) is the server's: its registration is
+:func:`activeface.server.commands.register_gallery_copy`.
+"""
 
 from __future__ import annotations
 
@@ -26,12 +30,9 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         ("delete", DeleteOptions, "delete an identity by id"),
     ):
         add_command(actions, action, help_text, run_gallery, model)
-    from activeface.server.settings import GalleryCopyOptions
+    from activeface.server.commands import register_gallery_copy
 
-    add_command(
-        actions, "copy", "copy a gallery store into another, empty one (SQLite -> PostgreSQL)",
-        _run_gallery_copy, GalleryCopyOptions,
-    )  # fmt: skip
+    register_gallery_copy(actions)
     add_command(
         subparsers, "identify", "identify the faces in an image", run_identify, IdentifyOptions
     )
@@ -93,12 +94,6 @@ def _readable(images: list[Path]) -> list[Path]:
         if not image.is_file():
             raise CommandError(f"cannot read {image}: no such file")
     return images
-
-
-def _run_gallery_copy(args: argparse.Namespace) -> int:
-    from activeface.server.gallery.copy import run_gallery_copy
-
-    return run_gallery_copy(args)
 
 
 def run_gallery(args: argparse.Namespace) -> int:

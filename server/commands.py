@@ -1,5 +1,5 @@
-"""``activeface server``, ``activeface bench server|load|memory|recognizer`` and ``activeface
-models convert``.
+"""``activeface server``, ``activeface bench server|load|memory|recognizer``, ``activeface
+models convert``, ``activeface keys`` (:mod:`.keys_commands`) and ``activeface gallery copy``.
 
 ``bench gallery`` is the service's benchmark too, but its command is the simulator's
 (:mod:`activeface.sim.commands`): its real set is rendered there, and the server imports no
@@ -65,6 +65,27 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     from activeface.server import keys_commands
 
     keys_commands.register(subparsers)
+
+
+def register_gallery_copy(gallery_actions: Any) -> None:
+    """``activeface gallery copy``: an action of the client's ``gallery`` command (whose others
+    speak HTTP) that works on the stores themselves, so it is defined here and the client only
+    calls this (docs/architecture.md: the client imports no other server module but its wire
+    schemas)."""
+    from activeface.config import add_command
+    from activeface.server.settings import GalleryCopyOptions
+
+    add_command(
+        gallery_actions, "copy",
+        "copy a gallery store into another, empty one (SQLite -> PostgreSQL)",
+        _run_gallery_copy, GalleryCopyOptions,
+    )  # fmt: skip
+
+
+def _run_gallery_copy(args: argparse.Namespace) -> int:
+    from activeface.server.gallery.copy import run_gallery_copy
+
+    return run_gallery_copy(args)
 
 
 def run_server(args: argparse.Namespace) -> int:
