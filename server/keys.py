@@ -319,6 +319,3 @@ class KeyRing:
         """The dashboard tokens' HMAC secret (None while the keys file is missing or broken)."""
         keys_file = self._refresh()
         return keys_file.token_secret if keys_file is not None else None
-
-    def has_admin_key(self) -> bool:
-        return any(record.scope == "admin" for record in self._by_hash.values())

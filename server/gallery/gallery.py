@@ -49,6 +49,7 @@ from activeface.server.gallery.store import (
     GalleryUnavailable,
     IdentityRecord,
     NewIdentity,
+    SharedGalleryStore,
     decode_cursor,
     encode_cursor,
 )
@@ -149,6 +150,9 @@ class Gallery:
         progress: ProgressCallback | None = None,
     ) -> None:
         self.store = store
+        #: The store again when other processes write it too (PostgreSQL): its change log is
+        #: what the indexes follow, by the follower thread and after each write.
+        self._shared = store if isinstance(store, SharedGalleryStore) else None
         self._index_choice = index
         self._exact_max = exact_max_embeddings
         self._lock = threading.Lock()  # index updates, in commit order
@@ -161,19 +165,20 @@ class Gallery:
         self._closing = threading.Event()
         self.rebuild_index(progress)
         self._follower: threading.Thread | None = None
-        if store.shared:
+        if self._shared is not None:
             self._follower = threading.Thread(
-                target=self._follow, name="gallery-follower", daemon=True
+                target=self._follow, args=(self._shared,), name="gallery-follower", daemon=True
             )
             self._follower.start()
 
     def close(self) -> None:
         self._closing.set()
-        if self._follower is not None:
+        if self._shared is not None:
             try:
-                self.store.wake()
+                self._shared.wake()
             except Exception:  # the database away: the follower's poll ends it
                 log.debug("could not wake the gallery follower", exc_info=True)
+        if self._follower is not None:
             self._follower.join(timeout=FOLLOW_POLL_S * 4 + FOLLOW_BACKOFF_MAX_S)
         self.settle()
         with self._lock:
@@ -214,14 +219,17 @@ class Gallery:
         self._position = position
 
     def catch_up(self) -> None:
-        """Apply what the store's log holds past this gallery's position (shared stores; a
-        log pruned past it reloads everything)."""
+        """Apply what a shared store's log holds past this gallery's position (a log pruned
+        past it reloads everything). Nothing to do for an unshared store: its changes come back
+        from this gallery's own writes."""
+        if self._shared is None:
+            return
         with self._lock:
-            self._catch_up()
+            self._catch_up(self._shared)
 
-    def _catch_up(self) -> None:
+    def _catch_up(self, shared: SharedGalleryStore) -> None:
         while True:
-            result = self.store.changes_since(self._position)
+            result = shared.changes_since(self._position)
             if result is None:
                 log.warning("the gallery's change log was pruned past this replica: reloading")
                 self._rebuild()
@@ -232,13 +240,13 @@ class Gallery:
                 return
             self._position = position
 
-    def _follow(self) -> None:
+    def _follow(self, shared: SharedGalleryStore) -> None:
         """The follower thread: wait for a notification (or the poll), catch up; on a failure,
         log it and retry with back-off (the log holds what was missed meanwhile)."""
         backoff_s = FOLLOW_BACKOFF_S
         while not self._closing.is_set():
             try:
-                self.store.wait_for_changes(FOLLOW_POLL_S)
+                shared.wait_for_changes(FOLLOW_POLL_S)
                 if self._closing.is_set():
                     return
                 self.catch_up()
@@ -251,8 +259,8 @@ class Gallery:
     def _after_write(self, changes: list[Change]) -> None:
         """Under the lock, after a commit: an unshared store's changes go to the indexes; a
         shared one's come from its log, in commit order among the other writers'."""
-        if self.store.shared:
-            self._catch_up()
+        if self._shared is not None:
+            self._catch_up(self._shared)
         else:
             self._apply(changes)
 

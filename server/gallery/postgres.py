@@ -149,12 +149,11 @@ _IDENTITY_COLUMNS = (
 
 
 class PostgresStore:
-    """The gallery in the PostgreSQL database at ``url`` (see the module docstring).
+    """The gallery in the PostgreSQL database at ``url`` (see the module docstring): a
+    :class:`~.store.SharedGalleryStore`.
 
     ``pool_size``: connections for reads and writes (the listener has one more).
     """
-
-    shared = True
 
     def __init__(self, url: str, *, pool_size: int = 8, create: bool = True) -> None:
         self._url = url

@@ -123,8 +123,6 @@ class SqliteStore:
     False) a missing file or a SQLite database without a gallery in it; nothing is written to
     such a path."""
 
-    shared = False
-
     def __init__(self, path: Path, *, create: bool = True) -> None:
         self.path = path
         self.description = f"sqlite:///{path}"
@@ -367,15 +365,6 @@ class SqliteStore:
             rows = self._db.execute("SELECT model_id, id, vector FROM embeddings ORDER BY id")
             while batch := rows.fetchmany(batch_rows):
                 yield from batches_by_model(batch)
-
-    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
-        return position, []  # one writer: its changes come back from its writes
-
-    def wait_for_changes(self, timeout_s: float) -> None:
-        raise NotImplementedError("an unshared store has no other writers to wait for")
-
-    def wake(self) -> None:
-        """Nothing waits on an unshared store."""
 
 
 def _refuse_duplicate(db: sqlite3.Connection, key: str) -> None:

@@ -1,12 +1,12 @@
-"""Where the gallery is kept: the store protocol its backends implement, and their shared types.
+"""Where the gallery is kept: the store protocols its backends implement, and their shared types.
 
 A store holds identities and their embeddings, durably; it is the truth.
 :class:`~.gallery.Gallery` keeps each model's in-memory index in step with it. Two backends,
 chosen by URL (:func:`~.gallery.open_store`):
 
-- ``sqlite:///path`` (:mod:`.sqlite`): one file, one server process.
-- ``postgresql://...`` (:mod:`.postgres`): shared by replicas. Every
-  write also appends to a change log, which each replica's gallery follows (``shared``).
+- ``sqlite:///path`` (:mod:`.sqlite`): one file, one server process: a :class:`GalleryStore`.
+- ``postgresql://...`` (:mod:`.postgres`): shared by replicas: a :class:`SharedGalleryStore`.
+  Every write also appends to a change log, which each replica's gallery follows.
 
 Embedding rows carry an int64 id, the label under which the indexes hold their vector.
 """
@@ -19,7 +19,7 @@ import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -151,14 +151,12 @@ def decode_cursor(cursor: str) -> PageKey:
 class GalleryStore(Protocol):
     """Durable identities and embeddings (see the module docstring).
 
-    Writes are one transaction each and return the changes they committed (an unshared store's
-    gallery applies them to its indexes; a shared one's follows the log, which orders them among
-    the other writers'); a write that raises has stored nothing. Reads may run in any thread,
-    beside writes.
+    Writes are one transaction each and return the changes they committed (the gallery applies
+    them to its indexes; over a :class:`SharedGalleryStore` it follows the log instead, which
+    orders them among the other writers'); a write that raises has stored nothing. Reads may run
+    in any thread, beside writes.
     """
 
-    #: Whether other processes write it too: the gallery then follows :meth:`changes_since`.
-    shared: bool
     #: What the logs call it (no password).
     description: str
 
@@ -211,8 +209,20 @@ class GalleryStore(Protocol):
 
     def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
         """Every stored embedding, in batches, and the change-log position they reflect (0 for
-        an unshared store). The iterator must be drained before the next call."""
+        a store without a log). The iterator must be drained before the next call."""
         ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class SharedGalleryStore(GalleryStore, Protocol):
+    """A store that other processes write too, with the change log their galleries follow.
+
+    Only such a store has a log to wait on, so only it has these methods: the type checker keeps
+    a gallery from waiting on a store that no one else writes (it tells the two apart once, with
+    ``isinstance``).
+    """
 
     def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
         """Changes committed after ``position`` in commit order (a bounded batch: call again
@@ -227,5 +237,3 @@ class GalleryStore(Protocol):
     def wake(self) -> None:
         """Make a :meth:`wait_for_changes` in progress return now (the gallery closing)."""
         ...
-
-    def close(self) -> None: ...
