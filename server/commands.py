@@ -110,15 +110,11 @@ def run_server(args: argparse.Namespace) -> int:
         import uvicorn
 
         from activeface.server.app import create_app
-        from activeface.server.gallery.store import GalleryUnavailable
         from activeface.server.heap import tune_allocator
         from activeface.server.http_protocol import guarded_protocol
 
         tune_allocator()
-        try:
-            app = create_app(settings)
-        except GalleryUnavailable as error:
-            raise CommandError(str(error)) from None
+        app = create_app(settings)  # a gallery that cannot be opened: GalleryUnavailable
         refused = app.state.metrics.connections_refused
         protocol = guarded_protocol(
             settings.max_header_bytes,

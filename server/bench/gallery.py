@@ -3,8 +3,9 @@
 Identities: :func:`~.gallery_data.synthetic_identities` from the real set (the recognizer's
 embeddings of rendered people, cached; see that module for the recipe), one embedding each,
 enrolled by ``enroll_many`` batches of :data:`BATCH` into a SQLite gallery in a temporary folder
-and, with ``--postgres-url``, into that PostgreSQL database (a new one, left filled for the user
-to drop; after the fill it is vacuumed, analysed and checkpointed, so the timings are of a
+and, with ``--postgres-url``, into that PostgreSQL database (a new one, checked first: one that
+cannot be opened or holds identities is refused before anything is made; left filled for the
+user to drop; after the fill it is vacuumed, analysed and checkpointed, so the timings are of a
 settled database). Then, for each store and index kind (exact, hnsw), the gallery is opened with
 that index (``build_s``: reading the store and building the index; ``rss_mb``: the process's
 resident memory growth while it did) and measured, in this order:
@@ -48,6 +49,7 @@ from activeface.server.bench.gallery_data import (
 from activeface.server.bench.options import GalleryBenchOptions
 from activeface.server.gallery.gallery import Gallery, IndexChoice, open_store
 from activeface.server.gallery.index import IndexKind
+from activeface.server.gallery.store import GalleryNotEmpty
 from activeface.server.heap import tune_allocator
 from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
@@ -90,9 +92,6 @@ def _fill_store(
     ids: list[str] = []
     start = time.perf_counter()
     gallery = Gallery(open_store(url), index="exact")
-    if gallery.count():
-        gallery.close()
-        raise ValueError(f"the benchmark's gallery must be empty: {gallery.store.description}")
     try:
         for first in range(0, len(enrolled), BATCH):
             batch = [
@@ -105,6 +104,21 @@ def _fill_store(
         gallery.close()
     progress.remove_task(task)
     return ids, time.perf_counter() - start
+
+
+def _check_empty(url: str) -> None:
+    """Before anything is rendered or enrolled: the database opens (else GalleryUnavailable)
+    and holds no identities (else GalleryNotEmpty), so the timings are of the benchmark's own
+    fill, and a mistyped URL fails in a second, not after the SQLite rows."""
+    store = open_store(url)
+    try:
+        if held := store.count():
+            raise GalleryNotEmpty(
+                f"the benchmark's database {store.description} holds {held} identities: give "
+                "--postgres-url a new, empty database"
+            )
+    finally:
+        store.close()
 
 
 def _settle(url: str) -> None:
@@ -182,6 +196,8 @@ def _measure(
 def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -> dict[str, Any]:
     """The report of the module docstring; ``render`` makes the real set when the cache has none
     (the simulator's :func:`activeface.sim.real_set.render_real_set`)."""
+    if options.postgres_url:
+        _check_empty(options.postgres_url)
     tune_allocator()  # as ``activeface server`` does: rss_mb is then what a server would keep
     cache_dir = options.cache_dir or default_cache_dir()
     recipe = RealSetRecipe()

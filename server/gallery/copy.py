@@ -18,7 +18,12 @@ import argparse
 from collections.abc import Callable
 
 from activeface.server.gallery.gallery import open_store
-from activeface.server.gallery.store import GalleryUnavailable, PageKey, StoredIdentity
+from activeface.server.gallery.store import (
+    GalleryNotEmpty,
+    GalleryUnavailable,
+    PageKey,
+    StoredIdentity,
+)
 
 #: Identities read and written per transaction.
 COPY_BATCH = 1000
@@ -28,8 +33,8 @@ def copy_gallery(
     source_url: str, target_url: str, progress: Callable[[int, int], object] | None = None
 ) -> tuple[int, int]:
     """Copy ``source_url``'s identities into the empty gallery ``target_url``; (identities,
-    embeddings) copied. GalleryUnavailable when the target holds identities, or when the
-    totals disagree at the end."""
+    embeddings) copied. GalleryNotEmpty when the target holds identities, GalleryUnavailable
+    when either cannot be opened or when the totals disagree at the end."""
     source = open_store(source_url, create=False)  # a source that is not there: no new file
     try:
         target = open_store(target_url)
@@ -38,7 +43,7 @@ def copy_gallery(
         raise
     try:
         if held := target.count():
-            raise GalleryUnavailable(
+            raise GalleryNotEmpty(
                 f"the target {target.description} holds {held} identities: copy into an "
                 "empty gallery"
             )
@@ -87,7 +92,7 @@ def run_gallery_copy(args: argparse.Namespace) -> int:
                 options.target,
                 lambda done, total: bar.update(task, completed=done, total=total),
             )
-        except (GalleryUnavailable, DuplicateName) as error:
+        except DuplicateName as error:  # an API error; the gallery's own are ActivefaceErrors
             raise CommandError(str(error)) from None
     shown = [
         describe(url) if url.startswith("postgres") else url

@@ -24,6 +24,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.errors import ActivefaceError
 from activeface.server.errors import ApiError
 
 EMBEDDING_DIM = 128
@@ -115,13 +116,21 @@ PageKey = tuple[str, str]
 """Where a page starts: after the identity with this (created_at ISO 8601, id)."""
 
 
-class GalleryUnavailable(RuntimeError):
+class GalleryUnavailable(ActivefaceError, RuntimeError):
     """The gallery cannot be opened: a bad URL, an unreachable or refusing database, or a
-    schema this version does not know. Its message is one line, without a password."""
+    schema this version does not know. Its message is one line, without a password, which a
+    command prints as it is (activeface.errors)."""
 
 
-class StoreUnavailable(ApiError):
-    """The gallery's database cannot be reached now (503): the request may be retried."""
+class GalleryNotEmpty(ActivefaceError):
+    """A gallery that a command fills holds identities already (the copy's target, the gallery
+    benchmark's database); nothing was written to it."""
+
+
+class StoreUnavailable(ApiError, ActivefaceError):
+    """The gallery's database cannot be reached now (503): the request may be retried. Over
+    HTTP the ApiError handler answers it (the app has none for ActivefaceError); a command
+    that loses its database midway reports it in one line."""
 
     status_code = 503
     code = "gallery_unavailable"

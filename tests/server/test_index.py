@@ -192,6 +192,54 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
 
 
+def _bench_gallery_main(
+    capsys: pytest.CaptureFixture[str], cache_dir: Path, postgres_url: str
+) -> tuple[int, str]:
+    """``activeface bench gallery --postgres-url`` as the command line runs it: exit status and
+    stderr (stdout must stay empty: no report)."""
+    from activeface.cli import main
+
+    status = main(["bench", "gallery", "--identities", "10", "--cache-dir", str(cache_dir),
+                   "--postgres-url", postgres_url, "--no-progress"])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert out == "", out
+    return status, err
+
+
+def test_bench_gallery_on_a_database_that_is_down_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Refused before the real set is rendered (the cache stays empty), the password left out."""
+    from activeface.process import free_port
+
+    closed = f"postgresql://someone:pw@127.0.0.1:{free_port()}/gallery"
+    status, err = _bench_gallery_main(capsys, tmp_path / "cache", closed)
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error: cannot open"), err
+    assert "pw@" not in err and "Traceback" not in err
+    assert not (tmp_path / "cache").exists()
+
+
+def test_bench_gallery_on_a_database_that_holds_identities_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], postgres_url: str
+) -> None:
+    """The benchmark fills a new database: one with identities is refused, untouched, before
+    anything is rendered."""
+    from activeface.server.gallery.gallery import Gallery, open_store
+
+    gallery = Gallery(open_store(postgres_url))
+    gallery.enroll("dana", "model-a", np.ones((1, DIM), np.float32))
+    gallery.close()
+    status, err = _bench_gallery_main(capsys, tmp_path / "cache", postgres_url)
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error: "), err
+    assert "holds 1 identities" in err and "new, empty database" in err and "Traceback" not in err
+    assert not (tmp_path / "cache").exists()
+    store = open_store(postgres_url, create=False)
+    assert [record.name for record in store.list_all()] == ["dana"]
+    store.close()
+
+
 def test_onnxruntime_imports_after_usearch() -> None:
     """The service imports onnxruntime (its recognizer) after a large gallery has built its HNSW
     index: usearch 2.26's extension made that import segfault (pyproject pins below it)."""

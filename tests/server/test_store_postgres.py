@@ -1,14 +1,20 @@
 """What is PostgreSQL's own (the test run's server): schema versions checked at open, replicas'
 galleries following the change log (also after their listener's connection is killed, and
-after the log was pruned past them), and a password never shown."""
+after the log was pruned past them), a database down at request time answered 503 over HTTP,
+and a password never shown."""
 
 from __future__ import annotations
+
+import threading
+from pathlib import Path
 
 import numpy as np
 import psycopg
 import pytest
+from fastapi.testclient import TestClient
 from waiting import within
 
+from activeface.errors import ActivefaceError
 from activeface.server.gallery.gallery import Gallery, open_store
 from activeface.server.gallery.postgres import MIGRATIONS, describe
 from activeface.server.gallery.store import GalleryUnavailable, StoreUnavailable
@@ -137,3 +143,36 @@ def test_a_database_restart_is_a_503_then_served_again() -> None:
         within(15.0, lambda: _named(gallery, vectors[1]) == "hal")
         gallery.close()
         other.close()
+
+
+def test_a_database_down_at_request_time_is_a_503_over_http(tmp_path: Path) -> None:
+    """StoreUnavailable is also an ActivefaceError (a command that loses its database says so in
+    one line), yet over HTTP it stays the API's 503 ``gallery_unavailable``, not a 500."""
+    from postgres import PostgresCluster
+
+    from activeface.server.app import create_app
+    from activeface.server.recognizer import FaceBackend
+    from activeface.server.settings import ServerSettings
+
+    release = threading.Event()
+
+    def never_loads() -> FaceBackend:
+        release.wait()
+        raise RuntimeError("the gallery routes need no models")
+
+    assert issubclass(StoreUnavailable, ActivefaceError)
+    with PostgresCluster() as cluster:
+        settings = ServerSettings(
+            data_dir=tmp_path, api_key="a-key", gallery=cluster.create_database()
+        )
+        try:
+            with TestClient(create_app(settings, never_loads)) as client:
+                headers = {"X-API-Key": "a-key"}
+                assert client.get("/v1/identities", headers=headers).status_code == 200
+                cluster.stop()
+                down = client.get("/v1/identities", headers=headers)
+                assert down.status_code == 503, down.text
+                assert down.json()["error"]["code"] == "gallery_unavailable"
+                cluster.start()  # the app's gallery closes with a database to say goodbye to
+        finally:
+            release.set()
