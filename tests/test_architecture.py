@@ -1,6 +1,7 @@
-"""docs/architecture: every module the picture's source names exists (the picture cannot drift
-into naming files that were moved or removed), and the rendered picture is there; and every
-import of every component, those inside functions too, goes the way the document says."""
+"""docs/architecture: every module the picture's source and the document's change map name
+exists (neither can drift into naming files that were moved or removed), the rendered picture is
+there, and every import of every component, those inside functions too, goes the way the
+document says."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "docs" / "architecture" / "architecture.dot"
+DOCUMENT = REPO / "docs" / "architecture.md"
 COMPONENTS = ("activeface", "client", "robots", "server", "sim", "training")
 
 
@@ -25,6 +27,45 @@ def test_every_module_the_picture_names_exists() -> None:
         name = name.rstrip("/")
         assert name in paths or any(p.endswith("/" + name) for p in paths), name
     assert (SOURCE.parent / "architecture.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _sections() -> dict[str, str]:
+    """The document's ``## `` sections by heading."""
+    parts = re.split(r"^## (.+)$", DOCUMENT.read_text(), flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2], strict=True))
+
+
+def _named_files(heading: str, text: str) -> Iterator[tuple[str, Path, str | None]]:
+    """(as written, the file, a class or function it must define) for each path in backticks:
+    ``x.py``, ``folder/``, or ``module.Name`` (``robots/frames.HiresQueryable``). A component's
+    section names files in its folder unless the path starts with a top-level folder."""
+    component = re.fullmatch(r"`(\w+)/`:.*", heading)
+    tops = {p.name for p in REPO.iterdir() if p.is_dir()}
+    for token in re.findall(r"`([\w./]+)`", text):
+        attribute = re.fullmatch(r"((?:\w+/)+\w+)\.([A-Z]\w*)", token)
+        path = f"{attribute[1]}.py" if attribute else token
+        if not path.endswith((".py", "/")):
+            continue  # a name, a key, a setting
+        if component and path.split("/")[0] not in tops:
+            path = f"{component[1]}/{path}"
+        yield token, REPO / path, attribute[2] if attribute else None
+
+
+def test_every_file_the_change_map_names_exists() -> None:
+    """The component sections and "Where a change goes": each file or folder they name in
+    backticks is there, and each ``module.Name`` is defined in its module."""
+    sections = _sections()
+    mapped = {h: s for h, s in sections.items() if h == "Where a change goes" or ":" in h}
+    assert len(mapped) == 7, sorted(sections)  # six components and the change map
+    checked = 0
+    for heading, text in mapped.items():
+        for token, path, name in _named_files(heading, text):
+            where = f"docs/architecture.md, {heading!r}: `{token}`"
+            assert path.exists(), f"{where} names {path.relative_to(REPO)}, which is not there"
+            if name is not None:
+                assert re.search(rf"^(class|def) {name}\b", path.read_text(), re.M), where
+            checked += 1
+    assert checked > 60
 
 
 # -- the import direction (docs/architecture.md) ------------------------------------------------
