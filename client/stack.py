@@ -32,7 +32,6 @@ from activeface.errors import ActivefaceError
 from activeface.people import people_dirs
 from activeface.process import ChildProcess, ServerProcess, free_port
 from activeface.protocol import DroneState, SimReset
-from activeface.sim.settings import DroneSettings
 from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -127,6 +126,8 @@ class LocalStack:
         self._stack.close()
 
     def _start(self) -> None:
+        from activeface.sim.settings import DroneSettings  # the flags of the sim it starts
+
         options = self.options
         self.logs = options.log_dir or Path(
             self._stack.enter_context(tempfile.TemporaryDirectory(prefix="activeface-stack-"))

@@ -1,4 +1,10 @@
-"""``activeface server`` and ``activeface bench server``."""
+"""``activeface server``, ``activeface bench server|load|memory|recognizer``, ``activeface
+models convert``, ``activeface keys`` (:mod:`.keys_commands`) and ``activeface gallery copy``.
+
+``bench gallery`` is the service's benchmark too, but its command is the simulator's
+(:mod:`activeface.sim.commands`): its real set is rendered there, and the server imports no
+simulator.
+"""
 
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         subparsers, "server", "run the recognition service (uvicorn)", run_server, ServerSettings
     )
 
-    from activeface.server import bench_options as bo
+    from activeface.server.bench import options as bo
 
     for name, model, run, recognizer, help_text in (
         ("server", bo.ServerBenchOptions, run_bench, True,
@@ -38,8 +44,6 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
          "server RSS under 12 MP JPEG uploads, one at a time then all at once"),
         ("recognizer", bo.RecognizerBenchOptions, run_bench_recognizer, False,
          "ONNX vs dlib-bin: embedding and MMOD detection speed and parity"),
-        ("gallery", bo.GalleryBenchOptions, run_bench_gallery, False,
-         "gallery store and indexes (exact, HNSW) at up to a million identities"),
     ):  # fmt: skip
         parser = add_command(bench_subparsers, name, help_text, run, model)
         if recognizer:
@@ -61,6 +65,27 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
     from activeface.server import keys_commands
 
     keys_commands.register(subparsers)
+
+
+def register_gallery_copy(gallery_actions: Any) -> None:
+    """``activeface gallery copy``: an action of the client's ``gallery`` command (whose others
+    speak HTTP) that works on the stores themselves, so it is defined here and the client only
+    calls this (docs/architecture.md: the client imports no other server module but its wire
+    schemas)."""
+    from activeface.config import add_command
+    from activeface.server.settings import GalleryCopyOptions
+
+    add_command(
+        gallery_actions, "copy",
+        "copy a gallery store into another, empty one (SQLite -> PostgreSQL)",
+        _run_gallery_copy, GalleryCopyOptions,
+    )  # fmt: skip
+
+
+def _run_gallery_copy(args: argparse.Namespace) -> int:
+    from activeface.server.gallery.copy import run_gallery_copy
+
+    return run_gallery_copy(args)
 
 
 def run_server(args: argparse.Namespace) -> int:
@@ -87,13 +112,9 @@ def run_server(args: argparse.Namespace) -> int:
         from activeface.server.app import create_app
         from activeface.server.heap import tune_allocator
         from activeface.server.http_protocol import guarded_protocol
-        from activeface.server.store import GalleryUnavailable
 
         tune_allocator()
-        try:
-            app = create_app(settings)
-        except GalleryUnavailable as error:
-            raise CommandError(str(error)) from None
+        app = create_app(settings)  # a gallery that cannot be opened: GalleryUnavailable
         refused = app.state.metrics.connections_refused
         protocol = guarded_protocol(
             settings.max_header_bytes,
@@ -123,8 +144,8 @@ def _server_args(args: argparse.Namespace) -> tuple[str, ...]:
 def run_bench(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench import run_server_benchmark
-    from activeface.server.bench_options import ServerBenchOptions
+    from activeface.server.bench.options import ServerBenchOptions
+    from activeface.server.bench.server import run_server_benchmark
 
     options = options_from_args(ServerBenchOptions, args)
     options = options.model_copy(update={"server_args": _server_args(args)})
@@ -142,8 +163,8 @@ def run_bench_load(args: argparse.Namespace) -> int:
     from activeface.errors import CommandError
     from activeface.private import read_key_file
     from activeface.reporting import print_report
-    from activeface.server.bench_load import run_load_benchmark
-    from activeface.server.bench_options import LoadBenchOptions
+    from activeface.server.bench.load import run_load_benchmark
+    from activeface.server.bench.options import LoadBenchOptions
 
     options = options_from_args(LoadBenchOptions, args)
     api_key = os.environ.get("ACTIVEFACE_API_KEY") or None
@@ -168,8 +189,8 @@ def run_bench_load(args: argparse.Namespace) -> int:
 def run_bench_memory(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench_memory import run_memory_benchmark
-    from activeface.server.bench_options import MemoryBenchOptions
+    from activeface.server.bench.memory import run_memory_benchmark
+    from activeface.server.bench.options import MemoryBenchOptions
 
     options = options_from_args(MemoryBenchOptions, args)
     options = options.model_copy(update={"server_args": _server_args(args)})
@@ -181,8 +202,8 @@ def run_bench_memory(args: argparse.Namespace) -> int:
 def run_bench_recognizer(args: argparse.Namespace) -> int:
     from activeface.config import options_from_args
     from activeface.reporting import print_report
-    from activeface.server.bench_options import RecognizerBenchOptions
-    from activeface.server.bench_recognizer import run_recognizer_benchmark
+    from activeface.server.bench.options import RecognizerBenchOptions
+    from activeface.server.bench.recognizer import run_recognizer_benchmark
 
     options = options_from_args(RecognizerBenchOptions, args)
     report = run_recognizer_benchmark(
@@ -192,27 +213,13 @@ def run_bench_recognizer(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_bench_gallery(args: argparse.Namespace) -> int:
-    import sys
-
-    from activeface.config import options_from_args
-    from activeface.reporting import print_report
-    from activeface.server.bench_gallery import run_gallery_benchmark
-    from activeface.server.bench_options import GalleryBenchOptions
-
-    options = options_from_args(GalleryBenchOptions, args)
-    options = options.model_copy(update={"progress": options.progress and sys.stderr.isatty()})
-    print_report(run_gallery_benchmark(options), as_json=options.json_output)
-    return 0
-
-
 def run_convert(args: argparse.Namespace) -> int:
     import json
 
     from activeface.config import options_from_args
     from activeface.errors import CommandError
     from activeface.paths import default_cache_dir
-    from activeface.server.bench_options import ModelsConvertOptions
+    from activeface.server.bench.options import ModelsConvertOptions
     from activeface.server.onnx.model_cache import ensure_models, read_manifest
 
     options = options_from_args(ModelsConvertOptions, args)

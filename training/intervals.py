@@ -46,9 +46,8 @@ def _grid(values: dict[EpisodeKey, float]) -> NDArray[np.float64]:
     episodes = sorted({key[3] for key in values})
     if len(values) != len(people) * len(cells) * len(episodes):
         raise ValueError("the episodes do not cover every person x cell x episode once")
-    return np.array(
-        [[[values[(p, *c, e)] for e in episodes] for c in cells] for p in people], dtype=np.float64
-    )
+    rows = [[[values[(p, d, a, e)] for e in episodes] for d, a in cells] for p in people]
+    return np.array(rows, dtype=np.float64)
 
 
 def _bootstrap(grid: NDArray[np.float64], seed: int) -> NDArray[np.float64]:

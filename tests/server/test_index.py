@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from activeface.server.gallery_data import RealSet, synthetic_identities
-from activeface.server.index import NO_LABEL, ExactIndex, HnswIndex, IndexKind, create_index
+from activeface.server.bench.gallery_data import RealSet, synthetic_identities
+from activeface.server.gallery.index import NO_LABEL, ExactIndex, HnswIndex, IndexKind, create_index
 
 DIM = 128
 
@@ -166,10 +166,13 @@ def test_vectors_of_the_wrong_shape_are_refused() -> None:
 def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> None:
     """``bench gallery`` on a small gallery, the real set given in the cache (rendering it takes
     minutes): every figure is there, the exact row is its own reference."""
-    from activeface.server.bench_gallery import run_gallery_benchmark
-    from activeface.server.bench_options import GalleryBenchOptions
-    from activeface.server.gallery_data import RealSetRecipe, real_set_path
+    from activeface.server.bench.gallery import run_gallery_benchmark
+    from activeface.server.bench.gallery_data import RealSetRecipe, real_set_path
+    from activeface.server.bench.options import GalleryBenchOptions
     from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
+
+    def render(recipe: RealSetRecipe) -> RealSet:
+        raise AssertionError("the real set is in the cache: nothing is rendered")
 
     real = clustered_real_set()
     path = real_set_path(tmp_path, RealSetRecipe(), DLIB_RESNET_MODEL_ID)
@@ -179,7 +182,7 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
         identities=300, queries=30, writes=5, cache_dir=tmp_path, progress=False
     )
     started = time.perf_counter()
-    report = run_gallery_benchmark(options)
+    report = run_gallery_benchmark(options, render)
     elapsed_s = time.perf_counter() - started
     rows = {row["index"]: row for row in report["results"]}
     assert set(rows) == {"exact", "hnsw"}
@@ -193,6 +196,54 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     assert sum(row["build_s"] for row in rows.values()) <= elapsed_s
     assert rows["exact"]["recall_at_1"] == 1.0 and rows["hnsw"]["recall_at_1"] >= 0.9
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
+
+
+def _bench_gallery_main(
+    capsys: pytest.CaptureFixture[str], cache_dir: Path, postgres_url: str
+) -> tuple[int, str]:
+    """``activeface bench gallery --postgres-url`` as the command line runs it: exit status and
+    stderr (stdout must stay empty: no report)."""
+    from activeface.cli import main
+
+    status = main(["bench", "gallery", "--identities", "10", "--cache-dir", str(cache_dir),
+                   "--postgres-url", postgres_url, "--no-progress"])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert out == "", out
+    return status, err
+
+
+def test_bench_gallery_on_a_database_that_is_down_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Refused before the real set is rendered (the cache stays empty), the password left out."""
+    from activeface.process import free_port
+
+    closed = f"postgresql://someone:pw@127.0.0.1:{free_port()}/gallery"
+    status, err = _bench_gallery_main(capsys, tmp_path / "cache", closed)
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error: cannot open"), err
+    assert "pw@" not in err and "Traceback" not in err
+    assert not (tmp_path / "cache").exists()
+
+
+def test_bench_gallery_on_a_database_that_holds_identities_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], postgres_url: str
+) -> None:
+    """The benchmark fills a new database: one with identities is refused, untouched, before
+    anything is rendered."""
+    from activeface.server.gallery.gallery import Gallery, open_store
+
+    gallery = Gallery(open_store(postgres_url))
+    gallery.enroll("dana", "model-a", np.ones((1, DIM), np.float32))
+    gallery.close()
+    status, err = _bench_gallery_main(capsys, tmp_path / "cache", postgres_url)
+    assert status == 2, err
+    assert err.count("\n") == 1 and err.startswith("activeface: error: "), err
+    assert "holds 1 identities" in err and "new, empty database" in err and "Traceback" not in err
+    assert not (tmp_path / "cache").exists()
+    store = open_store(postgres_url, create=False)
+    assert [record.name for record in store.list_all()] == ["dana"]
+    store.close()
 
 
 @pytest.mark.integration  # starts a process

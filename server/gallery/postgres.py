@@ -39,8 +39,7 @@ from psycopg.conninfo import conninfo_to_dict
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from activeface.server.errors import DuplicateName, IdentityNotFound
-from activeface.server.names import name_key
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -54,6 +53,7 @@ from activeface.server.store import (
     new_identity_id,
     removals,
 )
+from activeface.server.names import name_key
 
 log = logging.getLogger(__name__)
 
@@ -149,12 +149,11 @@ _IDENTITY_COLUMNS = (
 
 
 class PostgresStore:
-    """The gallery in the PostgreSQL database at ``url`` (see the module docstring).
+    """The gallery in the PostgreSQL database at ``url`` (see the module docstring): a
+    :class:`~.store.SharedGalleryStore`.
 
     ``pool_size``: connections for reads and writes (the listener has one more).
     """
-
-    shared = True
 
     def __init__(self, url: str, *, pool_size: int = 8, create: bool = True) -> None:
         self._url = url

@@ -3,12 +3,12 @@
 Every embedding is stored with the id of the model that produced it, and matching only ever
 compares embeddings of one model: vectors of different networks live in different spaces.
 
-The store (:mod:`activeface.server.store`) is the truth; each model's index
-(:mod:`activeface.server.index`: exact up to ``exact_max_embeddings`` vectors, HNSW above) is
-built from it at start and kept in step after: with the changes of each write (SQLite: one
-writer), or by following the store's change log (PostgreSQL: every replica writes; a follower
-thread applies what the others committed within milliseconds of their commit, and each write
-catches up before it returns). Index updates are serialised by one lock, in commit order.
+The store (:mod:`.store`) is the truth; each model's index (:mod:`.index`: exact up to
+``exact_max_embeddings`` vectors, HNSW above) is built from it at start and kept in step after:
+with the changes of each write (SQLite: one writer), or by following the store's change log
+(PostgreSQL: every replica writes; a follower thread applies what the others committed within
+milliseconds of their commit, and each write catches up before it returns). Index updates are
+serialised by one lock, in commit order.
 
 Reads take no gallery lock: the store reads through connections of their own and the index's
 search is lock-free. A match resolves the index's labels (embedding ids) to identities in the
@@ -33,7 +33,7 @@ from urllib.parse import unquote
 import numpy as np
 from numpy.typing import NDArray
 
-from activeface.server.index import (
+from activeface.server.gallery.index import (
     NO_LABEL,
     EmbeddingIndex,
     ExactIndex,
@@ -41,8 +41,7 @@ from activeface.server.index import (
     IndexKind,
     ProgressCallback,
 )
-from activeface.server.names import name_key, validate_name
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     EMBEDDING_DIM,
     MAX_PAGE_LIMIT,
     Change,
@@ -50,9 +49,11 @@ from activeface.server.store import (
     GalleryUnavailable,
     IdentityRecord,
     NewIdentity,
+    SharedGalleryStore,
     decode_cursor,
     encode_cursor,
 )
+from activeface.server.names import name_key, validate_name
 
 log = logging.getLogger(__name__)
 
@@ -109,11 +110,11 @@ def open_store(url: str, *, pool_size: int = 8, create: bool = True) -> GalleryS
         path = url.removeprefix("sqlite:///")
         if path == url or not path:
             raise GalleryUnavailable(f"a SQLite gallery URL is sqlite:///PATH, not {url!r}")
-        from activeface.server.store_sqlite import SqliteStore
+        from activeface.server.gallery.sqlite import SqliteStore
 
         return SqliteStore(Path(unquote(path)), create=create)
     if scheme in ("postgresql", "postgres"):
-        from activeface.server.store_postgres import PostgresStore
+        from activeface.server.gallery.postgres import PostgresStore
 
         return PostgresStore(url, pool_size=pool_size, create=create)
     raise GalleryUnavailable(
@@ -149,6 +150,9 @@ class Gallery:
         progress: ProgressCallback | None = None,
     ) -> None:
         self.store = store
+        #: The store again when other processes write it too (PostgreSQL): its change log is
+        #: what the indexes follow, by the follower thread and after each write.
+        self._shared = store if isinstance(store, SharedGalleryStore) else None
         self._index_choice = index
         self._exact_max = exact_max_embeddings
         self._lock = threading.Lock()  # index updates, in commit order
@@ -161,19 +165,20 @@ class Gallery:
         self._closing = threading.Event()
         self.rebuild_index(progress)
         self._follower: threading.Thread | None = None
-        if store.shared:
+        if self._shared is not None:
             self._follower = threading.Thread(
-                target=self._follow, name="gallery-follower", daemon=True
+                target=self._follow, args=(self._shared,), name="gallery-follower", daemon=True
             )
             self._follower.start()
 
     def close(self) -> None:
         self._closing.set()
-        if self._follower is not None:
+        if self._shared is not None:
             try:
-                self.store.wake()
+                self._shared.wake()
             except Exception:  # the database away: the follower's poll ends it
                 log.debug("could not wake the gallery follower", exc_info=True)
+        if self._follower is not None:
             self._follower.join(timeout=FOLLOW_POLL_S * 4 + FOLLOW_BACKOFF_MAX_S)
         self.settle()
         with self._lock:
@@ -214,14 +219,17 @@ class Gallery:
         self._position = position
 
     def catch_up(self) -> None:
-        """Apply what the store's log holds past this gallery's position (shared stores; a
-        log pruned past it reloads everything)."""
+        """Apply what a shared store's log holds past this gallery's position (a log pruned
+        past it reloads everything). Nothing to do for an unshared store: its changes come back
+        from this gallery's own writes."""
+        if self._shared is None:
+            return
         with self._lock:
-            self._catch_up()
+            self._catch_up(self._shared)
 
-    def _catch_up(self) -> None:
+    def _catch_up(self, shared: SharedGalleryStore) -> None:
         while True:
-            result = self.store.changes_since(self._position)
+            result = shared.changes_since(self._position)
             if result is None:
                 log.warning("the gallery's change log was pruned past this replica: reloading")
                 self._rebuild()
@@ -232,13 +240,13 @@ class Gallery:
                 return
             self._position = position
 
-    def _follow(self) -> None:
+    def _follow(self, shared: SharedGalleryStore) -> None:
         """The follower thread: wait for a notification (or the poll), catch up; on a failure,
         log it and retry with back-off (the log holds what was missed meanwhile)."""
         backoff_s = FOLLOW_BACKOFF_S
         while not self._closing.is_set():
             try:
-                self.store.wait_for_changes(FOLLOW_POLL_S)
+                shared.wait_for_changes(FOLLOW_POLL_S)
                 if self._closing.is_set():
                     return
                 self.catch_up()
@@ -251,8 +259,8 @@ class Gallery:
     def _after_write(self, changes: list[Change]) -> None:
         """Under the lock, after a commit: an unshared store's changes go to the indexes; a
         shared one's come from its log, in commit order among the other writers'."""
-        if self.store.shared:
-            self._catch_up()
+        if self._shared is not None:
+            self._catch_up(self._shared)
         else:
             self._apply(changes)
 

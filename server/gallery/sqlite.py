@@ -35,8 +35,7 @@ import numpy as np
 
 from activeface.private import create_private_file, make_private, private_dir
 from activeface.server.errors import DuplicateName, IdentityNotFound
-from activeface.server.names import name_key
-from activeface.server.store import (
+from activeface.server.gallery.store import (
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -49,6 +48,7 @@ from activeface.server.store import (
     new_identity_id,
     removals,
 )
+from activeface.server.names import name_key
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS identities (
@@ -122,8 +122,6 @@ class SqliteStore:
     no gallery: a folder, a device, a file that is not a SQLite database, or (``create``
     False) a missing file or a SQLite database without a gallery in it; nothing is written to
     such a path."""
-
-    shared = False
 
     def __init__(self, path: Path, *, create: bool = True) -> None:
         self.path = path
@@ -367,15 +365,6 @@ class SqliteStore:
             rows = self._db.execute("SELECT model_id, id, vector FROM embeddings ORDER BY id")
             while batch := rows.fetchmany(batch_rows):
                 yield from batches_by_model(batch)
-
-    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
-        return position, []  # one writer: its changes come back from its writes
-
-    def wait_for_changes(self, timeout_s: float) -> None:
-        raise NotImplementedError("an unshared store has no other writers to wait for")
-
-    def wake(self) -> None:
-        """Nothing waits on an unshared store."""
 
 
 def _refuse_duplicate(db: sqlite3.Connection, key: str) -> None:

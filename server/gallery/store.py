@@ -1,12 +1,12 @@
-"""Where the gallery is kept: the store protocol its backends implement, and their shared types.
+"""Where the gallery is kept: the store protocols its backends implement, and their shared types.
 
 A store holds identities and their embeddings, durably; it is the truth.
-:class:`activeface.server.gallery.Gallery` keeps each model's in-memory index in step with it.
-Two backends, chosen by URL (:func:`activeface.server.gallery.open_gallery`):
+:class:`~.gallery.Gallery` keeps each model's in-memory index in step with it. Two backends,
+chosen by URL (:func:`~.gallery.open_store`):
 
-- ``sqlite:///path`` (:mod:`activeface.server.store_sqlite`): one file, one server process.
-- ``postgresql://...`` (:mod:`activeface.server.store_postgres`): shared by replicas. Every
-  write also appends to a change log, which each replica's gallery follows (``shared``).
+- ``sqlite:///path`` (:mod:`.sqlite`): one file, one server process: a :class:`GalleryStore`.
+- ``postgresql://...`` (:mod:`.postgres`): shared by replicas: a :class:`SharedGalleryStore`.
+  Every write also appends to a change log, which each replica's gallery follows.
 
 Embedding rows carry an int64 id, the label under which the indexes hold their vector.
 """
@@ -19,11 +19,12 @@ import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
+from activeface.errors import ActivefaceError
 from activeface.server.errors import ApiError
 
 EMBEDDING_DIM = 128
@@ -115,13 +116,21 @@ PageKey = tuple[str, str]
 """Where a page starts: after the identity with this (created_at ISO 8601, id)."""
 
 
-class GalleryUnavailable(RuntimeError):
+class GalleryUnavailable(ActivefaceError, RuntimeError):
     """The gallery cannot be opened: a bad URL, an unreachable or refusing database, or a
-    schema this version does not know. Its message is one line, without a password."""
+    schema this version does not know. Its message is one line, without a password, which a
+    command prints as it is (activeface.errors)."""
 
 
-class StoreUnavailable(ApiError):
-    """The gallery's database cannot be reached now (503): the request may be retried."""
+class GalleryNotEmpty(ActivefaceError):
+    """A gallery that a command fills holds identities already (the copy's target, the gallery
+    benchmark's database); nothing was written to it."""
+
+
+class StoreUnavailable(ApiError, ActivefaceError):
+    """The gallery's database cannot be reached now (503): the request may be retried. Over
+    HTTP the ApiError handler answers it (the app has none for ActivefaceError); a command
+    that loses its database midway reports it in one line."""
 
     status_code = 503
     code = "gallery_unavailable"
@@ -151,14 +160,12 @@ def decode_cursor(cursor: str) -> PageKey:
 class GalleryStore(Protocol):
     """Durable identities and embeddings (see the module docstring).
 
-    Writes are one transaction each and return the changes they committed (an unshared store's
-    gallery applies them to its indexes; a shared one's follows the log, which orders them among
-    the other writers'); a write that raises has stored nothing. Reads may run in any thread,
-    beside writes.
+    Writes are one transaction each and return the changes they committed (the gallery applies
+    them to its indexes; over a :class:`SharedGalleryStore` it follows the log instead, which
+    orders them among the other writers'); a write that raises has stored nothing. Reads may run
+    in any thread, beside writes.
     """
 
-    #: Whether other processes write it too: the gallery then follows :meth:`changes_since`.
-    shared: bool
     #: What the logs call it (no password).
     description: str
 
@@ -211,8 +218,20 @@ class GalleryStore(Protocol):
 
     def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
         """Every stored embedding, in batches, and the change-log position they reflect (0 for
-        an unshared store). The iterator must be drained before the next call."""
+        a store without a log). The iterator must be drained before the next call."""
         ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class SharedGalleryStore(GalleryStore, Protocol):
+    """A store that other processes write too, with the change log their galleries follow.
+
+    Only such a store has a log to wait on, so only it has these methods: the type checker keeps
+    a gallery from waiting on a store that no one else writes (it tells the two apart once, with
+    ``isinstance``).
+    """
 
     def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
         """Changes committed after ``position`` in commit order (a bounded batch: call again
@@ -227,5 +246,3 @@ class GalleryStore(Protocol):
     def wake(self) -> None:
         """Make a :meth:`wait_for_changes` in progress return now (the gallery closing)."""
         ...
-
-    def close(self) -> None: ...
