@@ -6,6 +6,9 @@ BIN := $(VENV)/bin
 # The package is installed in strict editable mode: a link tree that maps the top-level component
 # folders to activeface.<component>, which mypy can follow (the default import hook it cannot).
 EDITABLE := --no-deps -e . --config-settings editable_mode=strict
+# The suite starts hundreds of `activeface` processes; without bytecode caches each one compiles
+# every module it imports again (~0.6 s a start here). __pycache__/ is ignored by git.
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: demo test test-fast test-pythons lint typecheck bench-server bench-check clean
 
