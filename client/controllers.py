@@ -1,10 +1,12 @@
 """Edge controllers: frame in, action out. The learned policy and the paper's two baselines.
 
 - :class:`PolicyController`: the exported ONNX policy (the paper's agent), greedy.
-- :class:`RuleController`: the rule-based agents. A face detector runs on every frame (the
-  recognition service's ``/v1/detect``, or one in-process); with a face off-centre it arcs to
-  centre it; otherwise it alternates recognising (*stay*) and moving forward while the
-  confidence rises, steps back once when it falls, and then holds (stays) at the maximum.
+- :class:`RuleController`: the rule-based agents. A face detector runs at every pose (the
+  recognition service's ``/v1/detect``, or one in-process), by default on the drone's
+  recognition camera, as a deployed rule agent would use its best camera (``rule_camera``);
+  with a face off-centre it arcs to centre it; otherwise it alternates recognising (*stay*) and
+  moving forward while the confidence rises, steps back once when it falls, and then holds
+  (stays) at the maximum.
   Without a face, ``search=True`` (``rule_search``, ours) searches (setup 2: arc moves; setup 1:
   forward); ``search=False`` (``rule_paper``, the paper's) hovers without recognising.
 - :class:`StaticController`: always *stay*.
@@ -137,8 +139,20 @@ class StaticController:
         return ()
 
 
-FaceBoxes = Callable[[NDArray[np.uint8]], list[tuple[int, int, int, int]]]
-"""A face detector: [x1, y1, x2, y2] boxes, largest first."""
+Box = tuple[float, float, float, float]
+"""A face box (x1, y1, x2, y2) as fractions of the width and height of the frame it was found in."""
+
+FaceBoxes = Callable[[NDArray[np.uint8]], list[Box]]
+"""The faces at the pose of a policy frame, largest first: found in that frame, or in the drone's
+recognition camera at the same pose (the frame is then only the moment)."""
+
+
+def fractions(
+    boxes_px: list[tuple[int, int, int, int]], width_px: int, height_px: int
+) -> list[Box]:
+    """Pixel boxes of a ``width_px`` x ``height_px`` frame as :data:`Box` fractions."""
+    return [(x1 / width_px, y1 / height_px, x2 / width_px, y2 / height_px)
+            for x1, y1, x2, y2 in boxes_px]  # fmt: skip
 
 
 class RuleController:
@@ -187,7 +201,7 @@ class RuleController:
                 return None
             return Action.RIGHT if self.setup == 2 else Action.FORWARD
         x1, _, x2, _ = boxes[0]
-        offset = ((x1 + x2) / 2 - frame.shape[1] / 2) / frame.shape[1]
+        offset = (x1 + x2) / 2 - 0.5
         if self.setup == 2 and abs(offset) > self.CENTER_TOLERANCE:
             # A face right of centre is seen from the person's left: move to the drone's left.
             return Action.LEFT if offset > 0 else Action.RIGHT

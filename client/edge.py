@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from activeface import protocol
 from activeface.actions import Action
-from activeface.client.controllers import Controller
+from activeface.client.controllers import Box, Controller
 from activeface.client.http import (
     RecognitionClient,
     ServiceError,
@@ -262,6 +262,34 @@ class _Metrics:
         )
 
 
+class HiresCamera:
+    """The drone's recognition camera: its frame at the current pose, asked for on
+    ``camera/hires`` (docs/protocol.md) through the session the edge runs on. Without a session
+    or an answer within ``hires_timeout_s`` (a drone with one camera), the policy frame."""
+
+    def __init__(self, settings: EdgeSettings) -> None:
+        self.settings = settings
+        self.session: zenoh.Session | None = None
+
+    def view(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        if self.session is None:
+            return frame
+        key = protocol.key(self.settings.drone, protocol.CAMERA_HIRES)
+        try:
+            for reply in self.session.get(key, timeout=self.settings.hires_timeout_s):
+                sample = reply.ok
+                if sample is None:
+                    continue
+                attachment = sample.attachment.to_bytes() if sample.attachment else None
+                image, _ = protocol.decode_frame(
+                    sample.payload.to_bytes(), attachment, self.settings.max_frame_pixels
+                )
+                return image
+        except MessageError as error:
+            log.warning("bad hires reply, using the policy frame: %s", error)
+        return frame
+
+
 class EdgeNode:
     """One drone's edge loop. :meth:`run` performs ``settings.missions`` missions."""
 
@@ -272,9 +300,12 @@ class EdgeNode:
         client: RecognitionClient,
         telemetry: TelemetryPoster | None = None,
         refusals: KeyRefusals | None = None,
+        camera: HiresCamera | None = None,
     ) -> None:
         self.settings = settings
         self.controller = controller
+        # Shared with a rule controller that looks through it (build_controller).
+        self.camera = camera or HiresCamera(settings)
         self.client = client
         self.telemetry = telemetry
         self.metrics = _Metrics()
@@ -333,6 +364,7 @@ class EdgeNode:
 
     def run(self, session: zenoh.Session) -> list[MissionSummary]:
         self.check_key()
+        self.camera.session = session
         drone = self.settings.drone
         subscriber = session.declare_subscriber(
             protocol.key(drone, protocol.CAMERA_RGB), self._on_frame
@@ -344,17 +376,16 @@ class EdgeNode:
         while not self._stopping.is_set():
             if self.settings.missions and mission >= self.settings.missions:
                 break
-            summary = self._mission(mission, session, cmd, recognition)
+            summary = self._mission(mission, cmd, recognition)
             self.summaries.append(summary)
             self._report(summary)
             mission += 1
         self._cmd = None
+        self.camera.session = None
         del subscriber
         return self.summaries
 
-    def _mission(
-        self, index: int, session: zenoh.Session, cmd: zenoh.Publisher, events: zenoh.Publisher
-    ) -> MissionSummary:
+    def _mission(self, index: int, cmd: zenoh.Publisher, events: zenoh.Publisher) -> MissionSummary:
         summary = MissionSummary(index, self.controller.name)
         self.controller.reset()
         dropped0, malformed0, repeated0 = self.slot.dropped, self.slot.malformed, self.slot.repeated
@@ -402,7 +433,7 @@ class EdgeNode:
             summary.steps += 1
             if decision.action is not Action.STAY or not decision.recognize:
                 continue
-            event = self._recognize(session, frame, info, summary)
+            event = self._recognize(frame, info, summary)
             if event is None:
                 continue
             events.put(event.to_json_bytes())
@@ -436,25 +467,8 @@ class EdgeNode:
             return False
         return self.settings.target is None or event.identity == self.settings.target
 
-    def _hires(self, session: zenoh.Session, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        key = protocol.key(self.settings.drone, protocol.CAMERA_HIRES)
-        try:
-            for reply in session.get(key, timeout=self.settings.hires_timeout_s):
-                sample = reply.ok
-                if sample is None:
-                    continue
-                attachment = sample.attachment.to_bytes() if sample.attachment else None
-                image, _ = protocol.decode_frame(
-                    sample.payload.to_bytes(), attachment, self.settings.max_frame_pixels
-                )
-                return image
-        except MessageError as error:
-            log.warning("bad hires reply, using the policy frame: %s", error)
-        return frame
-
     def _recognize(
         self,
-        session: zenoh.Session,
         frame: NDArray[np.uint8],
         info: FrameInfo,
         summary: MissionSummary,
@@ -464,7 +478,7 @@ class EdgeNode:
             summary.recognitions_skipped += 1
             return None
         start = time.perf_counter()
-        image = self._hires(session, frame)
+        image = self.camera.view(frame)
         summary.recognizer_calls += 1
         try:
             if self._limits is None:  # the service's own, so that a 4K frame is never a 413
@@ -530,16 +544,26 @@ def _refused(status: int) -> bool:
     return 400 <= status < 500 and status not in (401, 403, 429)
 
 
+def _policy_frame(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    return frame
+
+
 def build_controller(
-    settings: EdgeSettings, client: RecognitionClient, refusals: KeyRefusals | None = None
+    settings: EdgeSettings,
+    client: RecognitionClient,
+    refusals: KeyRefusals | None = None,
+    camera: HiresCamera | None = None,
 ) -> Controller:
-    """The controller of ``settings``; the rule-based ones detect faces through ``client``,
-    and ask no more while ``refusals`` says the service refuses the key."""
+    """The controller of ``settings``; the rule-based ones detect faces through ``client``, in
+    the frames of ``camera`` (the node's, so that it asks on the node's session) with
+    ``rule_camera: recognition``, and ask no more while ``refusals`` says the service refuses
+    the key."""
     from activeface.client.controllers import (
         OnnxPolicy,
         PolicyController,
         RuleController,
         StaticController,
+        fractions,
     )
     from activeface.policies import shipped_policy
 
@@ -551,12 +575,16 @@ def build_controller(
         )
     if settings.controller == "static":
         return StaticController(settings.setup)
+    if settings.rule_camera == "recognition" and camera is None:
+        raise ValueError("a rule controller on the recognition camera needs the node's camera")
+    look = camera.view if settings.rule_camera == "recognition" and camera else _policy_frame
 
-    def detect(frame: NDArray[np.uint8]) -> list[tuple[int, int, int, int]]:
+    def detect(frame: NDArray[np.uint8]) -> list[Box]:
         if refusals is not None and not refusals.allow():
             return []  # no face seen: the rule searches or hovers, as with no service
+        image = look(frame)
         try:
-            faces = client.detect(frame).faces
+            faces = client.detect(image).faces
         except ServiceError as error:
             if refusals is not None and refuses_key(error):
                 refusals.note_refusal(error, "POST /v1/detect")
@@ -565,7 +593,8 @@ def build_controller(
             return []
         if refusals is not None:
             refusals.note_accepted()
-        return [face.box for face in faces]
+        height_px, width_px = image.shape[:2]
+        return fractions([face.box for face in faces], width_px, height_px)
 
     return RuleController(detect, settings.setup, search=settings.controller == "rule")
 
@@ -613,8 +642,9 @@ def serve(settings: EdgeSettings) -> list[dict[str, Any]]:
             )
             clients.append(feed)
             telemetry = stack.enter_context(TelemetryPoster(feed, settings.drone, refusals))
-        controller = build_controller(settings, client, refusals)
-        node = EdgeNode(settings, controller, client, telemetry, refusals)
+        camera = HiresCamera(settings)
+        controller = build_controller(settings, client, refusals, camera)
+        node = EdgeNode(settings, controller, client, telemetry, refusals, camera)
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: node.stop())
         if settings.metrics_port:

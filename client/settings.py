@@ -17,6 +17,8 @@ from activeface.zenoh_session import DEFAULT_DRONE, ZenohSettings
 
 UploadEncoding = Literal["jpeg", "png"]
 """How the edge sends recognition images (:func:`activeface.client.http.fitted_upload`)."""
+RuleCamera = Literal["recognition", "policy"]
+"""The camera the rule-based controllers detect faces in (docs/edge.md)."""
 
 
 class ApiKeySettings(BaseSettings):
@@ -82,6 +84,11 @@ class EdgeSettings(ServiceSettings, ZenohSettings):
     controller: Literal["policy", "rule", "rule-paper", "static"] = Field(
         default="policy",
         description="rule: searches when it sees no face; rule-paper: hovers (the paper's).",
+    )
+    rule_camera: RuleCamera = Field(
+        default="recognition",
+        description="Where rule/rule-paper look for faces: the recognition camera (camera/hires "
+        "at every pose, as far as the recognizer sees) or the policy frame (camera/rgb).",
     )
     policy: Path | None = Field(
         default=None,

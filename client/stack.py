@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Literal
 
 from activeface import protocol
 from activeface.client.http import RecognitionClient
-from activeface.client.settings import EdgeSettings
+from activeface.client.settings import EdgeSettings, RuleCamera
 from activeface.config import forwarded_flags
 from activeface.errors import ActivefaceError
 from activeface.people import people_dirs
@@ -211,6 +211,7 @@ class LocalStack:
         summary: Path | None = None,
         dashboard: bool = False,
         upload_encoding: Literal["jpeg", "png"] = "jpeg",
+        rule_camera: RuleCamera = "recognition",
     ) -> list[str]:
         """The ``activeface edge`` command line of one mission against this stack."""
         values = {
@@ -223,6 +224,7 @@ class LocalStack:
             "max_steps": max_steps,
             "missions": 1,
             "upload_encoding": upload_encoding,
+            "rule_camera": rule_camera,
             "zenoh_connect": [self.endpoint],
             "policy": policy,
             "summary_path": summary,

@@ -244,6 +244,14 @@ class ActiveFaceEnv(_ActiveFaceBase):
     def _pose_info(self, grid: GridPose) -> dict[str, Any]:
         return {"pose": self.world.pose(grid).model_dump()}
 
+    def faces_in_view(self) -> list[tuple[float, float, float, float]]:
+        """The faces the recognition camera shows at the current pose, found by the
+        recognizer's own detector (:func:`activeface.sim.reward.faces_at`): what a rule agent
+        on the drone's best camera sees. Boxes as fractions of the frame, largest first."""
+        from activeface.sim.reward import faces_at
+
+        return faces_at(self.world, self.recognizer.pipeline, self._grid)
+
     def close(self) -> None:
         self.world.close()
 

@@ -61,13 +61,13 @@ class SimulatedRecognizer:
     def __init__(self, recognizer: Recognizer, gallery: NDArray[np.float32]) -> None:
         if gallery.ndim != 2 or gallery.shape[1] != 128:
             raise ValueError(f"gallery must be (n, 128), got {gallery.shape}")
-        self._recognizer = recognizer
+        self.pipeline = recognizer
         self.gallery = gallery
 
     def recognize(self, image: NDArray[np.uint8], min_face_px: int = 0) -> Recognition:
         """The largest face of ``image`` matched against the gallery (``min_face_px``: the
         pipeline's speed hint, see :meth:`Recognizer.run`)."""
-        faces = self._recognizer.run(image, min_face_px=min_face_px).faces
+        faces = self.pipeline.run(image, min_face_px=min_face_px).faces
         if not faces or faces[0].embedding is None:
             return Recognition(len(faces), None, None)
         distances = np.linalg.norm(self.gallery - faces[0].embedding, axis=1)
@@ -85,6 +85,28 @@ def recognize_at(
         return recognizer.recognize(image)
     floor_px = WINDOW_MIN_FACE_FRACTION * face_height_px(world.config, grid.distance_m)
     return recognizer.recognize(image, min_face_px=int(floor_px))
+
+
+def faces_at(
+    world: World, recognizer: Recognizer, grid: GridPose
+) -> list[tuple[float, float, float, float]]:
+    """The faces the recognizer's detector finds at ``grid`` in the recognition camera, as a
+    stay's recognition would see them (no embedding): boxes (x1, y1, x2, y2) as fractions of the
+    full recognition frame, largest first.
+
+    It looks through the face window, with the levels below its floor skipped, as
+    :func:`recognize_at` does: the camera aims at the person's eyes, so the face is in the
+    window, whose pixels are that crop of the full frame; the rest of the frame holds no face."""
+    window = world.render_hires_window(grid)
+    floor_px = WINDOW_MIN_FACE_FRACTION * face_height_px(world.config, grid.distance_m)
+    faces = recognizer.run(window, embed=False, min_face_px=int(floor_px)).faces
+    full_w, full_h = world.config.hires_width_px, world.config.hires_height_px
+    left, top = (full_w - window.shape[1]) / 2, (full_h - window.shape[0]) / 2
+    return [
+        ((f.detection.x1 + left) / full_w, (f.detection.y1 + top) / full_h,
+         (f.detection.x2 + left) / full_w, (f.detection.y2 + top) / full_h)
+        for f in faces
+    ]  # fmt: skip
 
 
 def simulated_recognizer(

@@ -36,6 +36,7 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "bench pipeline": (["bench", "pipeline", "--distances-m", "near"], "invalid float"),
         "bench camera": (["bench", "camera", "--frames", "many"], "invalid int"),
         "bench check": (["bench", "check", "--tolerance", "lots"], "invalid float"),
+        "bench rule-reach": (["bench", "rule-reach", "--distances-m", "30"], "0.5-20 m"),
         "camera": (["camera", "--source", missing], "no such file"),
         "mavlink": (["mavlink", "--connect", "udp://x:1"], "connect"),
         "ros2": (["ros2", "--cmd-topic", "cmd_vel"], "cmd_topic"),

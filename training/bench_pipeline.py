@@ -8,7 +8,8 @@ static) and each episode (person x start distance, in front of the face) the sim
 
 Reported: ``frame_to_cmd_ms`` (frame arrival at the edge to command published; p50/p99 over the
 policy controller's commands), ``policy_fps`` / ``rule_fps`` (1 / mean controller latency: the
-ONNX policy, or the rule-based agent's per-frame face detection through ``/v1/detect``),
+ONNX policy, or the rule-based agent's face detection at every pose: the recognition camera's
+frame asked for on ``camera/hires`` and sent to ``/v1/detect``),
 ``recognizer_calls_per_episode`` and ``mean_best_confidence`` per controller.
 """
 
@@ -20,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 from activeface.client.controllers import OnnxPolicy
-from activeface.client.edge import EdgeNode, build_controller
+from activeface.client.edge import EdgeNode, HiresCamera, build_controller
 from activeface.client.http import RecognitionClient
 from activeface.client.settings import EdgeSettings
 from activeface.client.stack import LocalStack, StackOptions
@@ -48,7 +49,9 @@ def _episode(
     with RecognitionClient(
         local.server_url, api_key=local.api_key, timeout_s=30.0, retries=1
     ) as client:
-        edge = EdgeNode(edge_settings, build_controller(edge_settings, client), client)
+        camera = HiresCamera(edge_settings)
+        controller = build_controller(edge_settings, client, camera=camera)
+        edge = EdgeNode(edge_settings, controller, client, camera=camera)
         with open_session(edge_settings) as edge_session:
             (summary,) = edge.run(edge_session)
     return {**summary.__dict__, "distance_m": distance_m, "person": person_dir.name}

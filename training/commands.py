@@ -35,6 +35,11 @@ def register(subparsers: Any, bench_subparsers: Any) -> None:
         run_bench_pipeline, o.PipelineBenchOptions,
     )  # fmt: skip
     add_command(
+        bench_subparsers, "rule-reach",
+        "how far the rule agents see: faces found per distance on each camera, and the cost",
+        run_bench_rule_reach, o.RuleReachOptions,
+    )  # fmt: skip
+    add_command(
         bench_subparsers, "check",
         "bench server, pipeline and recognizer against the accepted figures (25 %% worse fails)",
         run_bench_check, o.BenchCheckOptions,
@@ -106,6 +111,17 @@ def run_bench_pipeline(args: argparse.Namespace) -> int:
         options.policy, options.humans, options.distances_m, options.max_steps
     )
     print_report(report, as_json=options.json_output)
+    return 0
+
+
+def run_bench_rule_reach(args: argparse.Namespace) -> int:
+    from activeface.config import options_from_args
+    from activeface.reporting import print_report
+    from activeface.training.bench_rule_reach import measure_rule_reach
+    from activeface.training.options import RuleReachOptions
+
+    options = options_from_args(RuleReachOptions, args)
+    print_report(measure_rule_reach(options), as_json=options.json_output)
     return 0
 
 

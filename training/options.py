@@ -15,6 +15,7 @@ from typing import Literal, cast
 from pydantic import BaseModel, Field, model_validator
 
 from activeface.actions import STEP_BUDGET
+from activeface.client.settings import RuleCamera
 from activeface.config import JsonOutput, cli
 from activeface.server.settings import DetectorName
 from activeface.sim.settings import PAPER_GRID
@@ -127,6 +128,28 @@ class PipelineBenchOptions(JsonOutput):
     max_steps: int = Field(default=60, ge=1, description="Commands per episode.")
 
 
+class RuleReachOptions(JsonOutput):
+    """``activeface bench rule-reach`` (:mod:`activeface.training.bench_rule_reach`)."""
+
+    humans_seed: int = Field(default=2, description="People of this seed (the tables').")
+    humans: int = Field(default=4, ge=1, le=64, description="People.")
+    seed: int = Field(default=0, description="Headings and lights, as eval's --seed.")
+    distances_m: list[float] = Field(
+        default=[1.0, 1.5, 2.0, 3.0, 4.0, 4.5, 5.0, 6.0, 7.0, 8.0],
+        description="Distances from the face (0.5-20 m).",
+    )
+    angles_deg: list[float] = Field(default=[0.0], description="Angles around the person.")
+    rule_detector: DetectorName = Field(
+        default="hog", description="The detector on the policy frame (eval's --rule-detector)."
+    )
+
+    @model_validator(mode="after")
+    def _on_the_grid(self) -> RuleReachOptions:
+        if not all(0.5 <= d <= 20.0 for d in self.distances_m):
+            raise ValueError("distances_m must be within 0.5-20 m")
+        return self
+
+
 class BenchCheckOptions(JsonOutput):
     """``activeface bench check`` (:mod:`activeface.training.bench_check`)."""
 
@@ -205,9 +228,15 @@ class EvalOptions(BaseModel):
         description="Rows (rule_based: rule_search; oracle: from a render cache of the scenes).",
         json_schema_extra=cli(metavar="ROW"),
     )
+    rule_camera: RuleCamera = Field(
+        default="recognition",
+        description="Where the rule agents look for faces: the recognition camera (the "
+        "recognizer's own detector, as far as it sees) or the 400x300 policy frame.",
+    )
     rule_detector: DetectorName = Field(
         default="hog",
-        description="The rule agents' face detector on each 400x300 policy frame, upsampled once.",
+        description="The rule agents' face detector on the policy frame (--rule-camera "
+        "policy), upsampled once.",
     )
     oracle_cache: Path | None = Field(
         default=None,

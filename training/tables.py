@@ -38,11 +38,13 @@ from typing import Any
 import numpy as np
 
 from activeface.client.controllers import (
+    Box,
     Controller,
     OnnxPolicy,
     PolicyController,
     RuleController,
     StaticController,
+    fractions,
 )
 from activeface.people import ensure_people, people_dirs
 from activeface.process import ChildProcess
@@ -108,9 +110,14 @@ class _LocalRunner:
         )  # fmt: skip
         detector = simulated_recognizer(options.rule_detector, threads=threads)
 
-        def detect(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
+        def detect(frame: np.ndarray) -> list[Box]:
+            if options.rule_camera == "recognition":
+                return self.env.faces_in_view()
             faces = detector.run(frame, embed=False).faces
-            return [(f.detection.x1, f.detection.y1, f.detection.x2, f.detection.y2) for f in faces]
+            boxes = [
+                (f.detection.x1, f.detection.y1, f.detection.x2, f.detection.y2) for f in faces
+            ]
+            return fractions(boxes, frame.shape[1], frame.shape[0])
 
         self.controllers: dict[str, Controller] = {
             "static": StaticController(options.grid.setup),
@@ -216,6 +223,7 @@ class _ZenohRunner:
             policy=options.policy if job.method == "proposed" else None,
             # Lossless: the service then sees the pixels the local transport recognises.
             upload_encoding="png",
+            rule_camera=options.rule_camera,
         )
         tracker = EpisodeTracker(options.max_steps, options.stop_confidence)
         # The lockstep sim re-sends a frame (and its state) while it waits, and the edge

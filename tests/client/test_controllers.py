@@ -5,15 +5,31 @@ from __future__ import annotations
 import numpy as np
 
 from activeface.actions import Action
-from activeface.client.controllers import RuleController
+from activeface.client.controllers import Box, FaceBoxes, RuleController, fractions
 
 FRAME = np.zeros((300, 400, 3), np.uint8)
-CENTERED = [(180, 120, 220, 170)]
-RIGHT_OF_CENTER = [(300, 120, 340, 170)]
+# Boxes as fractions of the frame they were found in (a 400x300 one here).
+CENTERED = fractions([(180, 120, 220, 170)], 400, 300)
+RIGHT_OF_CENTER = fractions([(300, 120, 340, 170)], 400, 300)
 
 
-def fake_detector(boxes: list[tuple[int, int, int, int]]):  # type: ignore[no-untyped-def]
+def fake_detector(boxes: list[Box]) -> FaceBoxes:
     return lambda frame: boxes
+
+
+def test_pixel_boxes_become_fractions_of_their_frame() -> None:
+    assert fractions([(0, 0, 512, 384), (256, 192, 1024, 768)], 1024, 768) == [
+        (0.0, 0.0, 0.5, 0.5), (0.25, 0.25, 1.0, 1.0)
+    ]  # fmt: skip
+
+
+def test_the_offset_is_the_same_whatever_camera_found_the_face() -> None:
+    """A face right of centre in a 1024x768 recognition frame moves the drone as one right of
+    centre in the 400x300 policy frame does: the boxes carry no pixel size."""
+    hires = fractions([(760, 300, 860, 420)], 1024, 768)
+    assert RuleController(fake_detector(hires), setup=2).decide(FRAME).action is Action.LEFT
+    centred = fractions([(462, 300, 562, 420)], 1024, 768)
+    assert RuleController(fake_detector(centred), setup=2).decide(FRAME).action is Action.STAY
 
 
 def test_without_a_face_the_papers_rule_hovers_and_ours_searches() -> None:

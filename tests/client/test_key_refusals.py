@@ -262,7 +262,7 @@ def test_a_changed_key_file_ends_the_wait_at_once(tmp_path: Path) -> None:
 def test_detect_calls_and_the_dashboard_feed_wait_for_a_refused_key_too() -> None:
     """The rule controllers' per-frame detect and the telemetry thread share the edge's
     refusals: after a 403 neither asks again until the backoff's trial."""
-    from activeface.client.edge import build_controller
+    from activeface.client.edge import HiresCamera, build_controller
     from activeface.client.telemetry import TelemetryPoster
 
     asked: list[str] = []
@@ -279,7 +279,8 @@ def test_detect_calls_and_the_dashboard_feed_wait_for_a_refused_key_too() -> Non
     transport = httpx.MockTransport(fake_service)
     settings = EdgeSettings(controller="rule", setup=2)
     with RecognitionClient("http://fake", transport=transport, retries=0) as client:
-        controller = build_controller(settings, client, refusals)
+        # A camera without a session: the policy frame stands in for the recognition camera's.
+        controller = build_controller(settings, client, refusals, HiresCamera(settings))
         frame = np.zeros((300, 400, 3), np.uint8)
         for _ in range(20):  # twenty frames: one detect, refused; the rest search blind
             controller.decide(frame)

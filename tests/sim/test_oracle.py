@@ -283,7 +283,7 @@ def test_a_search_that_comes_round_again_unchanged_ends_the_episode(cache_dir: P
     cache = RenderCache.load(cache_dir)
     env = CachedActiveFaceEnv(cache, setup=2, episode_steps=400)
 
-    def fake_detector_that_sees_nobody(frame: np.ndarray) -> list[tuple[int, int, int, int]]:
+    def fake_detector_that_sees_nobody(frame: np.ndarray) -> list[tuple[float, ...]]:
         return []
 
     rule = RuleController(fake_detector_that_sees_nobody, setup=2)

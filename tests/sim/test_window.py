@@ -72,3 +72,25 @@ def test_window_and_full_frame_recognize_alike_on_a_sample_of_poses(people: list
     assert summary["recognized_full"] > 0  # the sample holds recognitions to compare
     assert summary["agreement"] >= 0.8
     assert summary["median_abs_reward_diff_recognized"] <= 0.08
+
+
+def test_the_rule_agents_see_in_the_window_what_the_full_frame_shows(people: list[Path]) -> None:
+    """``faces_at`` (the rule agents' recognition camera): the face the detector finds in the
+    whole 1024x768 frame, at the same place (as fractions of the frame), from the window; and
+    nobody where nobody is recognisable."""
+    from activeface.sim.reward import faces_at, simulated_recognizer
+
+    recognizer = simulated_recognizer()
+    with World(CONFIG) as world:
+        world.set_scene(Scene(people[0], 0.0, Light()))
+        near = GridPose(15, 0)  # 1.5 m in front
+        found = faces_at(world, recognizer, near)
+        full = recognizer.run(world.render_hires(near), embed=False).faces
+        far = faces_at(world, recognizer, GridPose(80, 0))  # 8 m
+        behind = faces_at(world, recognizer, GridPose(15, 36))  # 1.5 m, behind the head
+    assert len(found) == len(full) == 1
+    d = full[0].detection
+    expected = (d.x1 / 1024, d.y1 / 768, d.x2 / 1024, d.y2 / 768)
+    assert np.allclose(found[0], expected, atol=4 / 768), (found, expected)
+    assert abs((found[0][0] + found[0][2]) / 2 - 0.5) < 0.05  # the camera aims at the eyes
+    assert far == [] and behind == []
