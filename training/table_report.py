@@ -84,8 +84,14 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
     for label, field_name, form in (
         ("recognizer calls / episode", "recognizer_calls_per_episode", "{:.1f}"),
         ("controller ms / frame", "controller_ms_mean", "{:.2f}"),
+        ("decisions / s", "decisions_per_s", "{:,.0f}"),
     ):
-        values = [form.format(report[m][field_name]) if m in episodic else "-" for m in methods]
+        values = [
+            form.format(report[m][field_name])
+            if m in episodic and report[m][field_name] is not None
+            else "-"
+            for m in methods
+        ]
         lines.append(f"| {label} | " + " | ".join(values) + " |" * (len(paper_rows) + 1))
     above = meta.get("above_oracle", [])
     if above:

@@ -367,6 +367,7 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
             runs[method], [float(d) for d in grid.distances_m],
             [float(a) for a in grid.angles_deg], options.max_steps,
         )  # fmt: skip
+        controller_ms = float(np.mean([r["controller_ms_mean"] for r in runs[method]]))
         report[method] = {
             "cells": cells,
             "mean_confidence": float(np.mean([c["confidence"] for c in cells])),
@@ -375,7 +376,9 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
                 np.mean([r["recognizer_calls"] for r in runs[method]])
             ),
             "wall_s_per_episode": float(np.mean(wall_s[method])),
-            "controller_ms_mean": float(np.mean([r["controller_ms_mean"] for r in runs[method]])),
+            "controller_ms_mean": controller_ms,
+            # The paper's speed table (its 180 vs 62 FPS): the controller's own decisions.
+            "decisions_per_s": round(1000 / controller_ms, 1) if controller_ms > 0 else None,
             "mean_ci95": mean_ci95(runs[method]),
             "episodes": runs[method],
         }
