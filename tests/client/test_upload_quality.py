@@ -118,7 +118,8 @@ def test_the_edge_uploads_at_its_configured_quality() -> None:
         for quality in (90, 20):
             settings = EdgeSettings(upload_jpeg_quality=quality, hires_timeout_s=0.1)
             node = EdgeNode(settings, StaticController(), client)
-            event = node._recognize(session, frame, info, MissionSummary(0, "static"))
+            node.camera.session = session  # as run() does: the camera asks on the edge's session
+            event = node._recognize(frame, info, MissionSummary(0, "static"))
             assert event is not None and "422" in str(event.error)
     high, low = service.uploads
     assert high == fitted_upload(frame, LIMITS, "jpeg", 90)

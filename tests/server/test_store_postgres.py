@@ -146,6 +146,7 @@ def test_a_database_restart_is_a_503_then_served_again() -> None:
         other.close()
 
 
+@pytest.mark.integration  # starts a process
 def test_a_database_down_at_request_time_is_a_503_over_http(tmp_path: Path) -> None:
     """StoreUnavailable is also an ActivefaceError (a command that loses its database says so in
     one line), yet over HTTP it stays the API's 503 ``gallery_unavailable``, not a 500."""
