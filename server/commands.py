@@ -207,7 +207,10 @@ def run_bench_recognizer(args: argparse.Namespace) -> int:
 
     options = options_from_args(RecognizerBenchOptions, args)
     report = run_recognizer_benchmark(
-        runs=options.runs, min_face_px=options.min_face_px, onnx_threads=options.onnx_threads
+        runs=options.runs,
+        min_face_px=options.min_face_px,
+        onnx_threads=options.onnx_threads,
+        parity_frames=options.parity_frames,
     )
     print_report(report, as_json=options.json_output)
     return 0

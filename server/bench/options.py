@@ -100,6 +100,13 @@ class RecognizerBenchOptions(JsonOutput):
         default=0, ge=0, description="Also time ONNX MMOD with this minimum face size (0: no)."
     )
     onnx_threads: int = Field(default=0, ge=0, description="ONNX Runtime threads (0: all).")
+    parity_frames: int = Field(
+        default=0,
+        ge=0,
+        le=210,
+        description="Also check ONNX MMOD's detections against dlib's on this many frames of "
+        "7 sizes (21: the full sample; 0: no).",
+    )
 
 
 class GalleryBenchOptions(JsonOutput):

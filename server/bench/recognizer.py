@@ -3,6 +3,8 @@
 Embedding: one aligned 150x150 chip. Detection: MMOD on a 640x480 frame holding one face. Both
 are medians over ``runs`` calls after one warm-up call. ``embed_max_abs_diff`` is the largest
 absolute difference between ONNX and dlib embeddings over chips of the shipped photos.
+``--parity-frames N``: ``mmod_parity``, the detections of both on N frames of 7 sizes
+(:mod:`activeface.server.onnx.parity`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from activeface.paths import default_cache_dir
 from activeface.reporting import progress_console
 from activeface.samples import framed, load_photo, to_array
 from activeface.server.bench.server import IMAGE_SIZE
+from activeface.server.onnx import parity
 from activeface.server.onnx.model_cache import ensure_models
+from activeface.server.onnx.runtime import MmodDetector
 from activeface.server.recognizer import DlibBackend, OnnxBackend, Recognizer, align_chip
 
 
@@ -34,7 +38,7 @@ def _median_ms(call: Callable[[], object], runs: int, progress: Progress, label:
 
 
 def run_recognizer_benchmark(
-    runs: int = 20, min_face_px: int = 0, onnx_threads: int = 0
+    runs: int = 20, min_face_px: int = 0, onnx_threads: int = 0, parity_frames: int = 0
 ) -> dict[str, object]:
     paths = ensure_models(default_cache_dir())
     dlib_backend = DlibBackend(detector="mmod")
@@ -65,6 +69,10 @@ def run_recognizer_benchmark(
                     lambda: pruned.detect(frame), runs, progress, "mmod onnx pruned"
                 )
             }
+    if parity_frames:
+        exact = MmodDetector(paths["mmod"], max(1, onnx_threads), pyramid="numpy")
+        frames = parity.parity_frames(parity_frames)
+        report["mmod_parity"] = parity.mmod_parity(dlib_backend, onnx_backend, exact, frames)
     embed_ms = report["embed_ms"]
     detect_ms = report["detect_ms"]
     assert isinstance(embed_ms, dict) and isinstance(detect_ms, dict)

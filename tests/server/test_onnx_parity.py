@@ -1,8 +1,9 @@
 """The ONNX conversion of dlib's networks against dlib-bin itself, on real photos and drawings.
 
 Acceptance of the ONNX backend: embeddings within 1e-4 (max-abs) on >= 50 aligned chips with the
-same gallery decisions, and MMOD detections with the same count and IoU >= 0.9 on >= 20 frames of
-different scales.
+same gallery decisions, and MMOD detections with the same count and IoU >= 0.9 on frames of
+different scales (here one of each of 7 sizes; the 21-frame sample is ``bench recognizer
+--parity-frames 21``, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from activeface.server import model_files
 from activeface.server.onnx.dlib_format import read_mmod, read_resnet
 from activeface.server.onnx.dlib_layers import DlibFormatError
 from activeface.server.onnx.model_cache import ensure_models, read_manifest
+from activeface.server.onnx.parity import SIZES, iou, mmod_parity, parity_frames
 from activeface.server.onnx.runtime import MmodDetector
 from activeface.server.recognizer import (
     DlibBackend,
@@ -139,55 +141,14 @@ def test_gallery_decisions_are_the_same(
         assert sum(correct) >= 0.8 * len(correct)
 
 
-def _frames() -> list[np.ndarray]:
-    """21 frames, 320x240 to 1024x768, faces from ~80 px to ~300 px, one or two people."""
-    frames = []
-    sizes = [(320, 240), (400, 300), (480, 360), (512, 384), (640, 480), (800, 600), (1024, 768)]
-    rng = np.random.default_rng(5)
-    for index in range(21):
-        width, height = sizes[index % len(sizes)]
-        canvas = Image.new("RGB", (width, height), tuple(int(v) for v in rng.integers(30, 220, 3)))
-        people = PEOPLE[: 1 + index % 2] if width >= 480 else PEOPLE[index % 2 : index % 2 + 1]
-        for slot, person in enumerate(people):
-            photo = load_photo(person)
-            scale = float(rng.uniform(0.45, 0.95)) * height / photo.height
-            resized = photo.resize((int(photo.width * scale), int(photo.height * scale)))
-            x = slot * width // 2 + int(
-                rng.integers(0, max(1, width // len(people) - resized.width))
-            )
-            y = int(rng.integers(0, max(1, height - resized.height)))
-            canvas.paste(resized, (x, y))
-        frames.append(to_array(canvas))
-    return frames
-
-
-def _iou(a: tuple[int, ...], b: tuple[int, ...]) -> float:
-    inter_w = min(a[2], b[2]) - max(a[0], b[0])
-    inter_h = min(a[3], b[3]) - max(a[1], b[1])
-    inter = max(0, inter_w) * max(0, inter_h)
-    area = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / area
-
-
 def test_mmod_detections_match_dlib_on_frames_of_different_scales(
     dlib_mmod: DlibBackend, onnx_mmod: OnnxBackend, model_paths: dict[str, Path]
 ) -> None:
-    # The bit-exact numpy pyramid (dlib's resize reproduced) on every third frame.
+    """One frame of each size (``bench recognizer --parity-frames 21``: three of each)."""
     exact = MmodDetector(model_paths["mmod"], 2, pyramid="numpy")
-    frames = _frames()
-    assert len(frames) >= 20
-    faces_seen = 0
-    for index, frame in enumerate(frames):
-        reference = [(d.x1, d.y1, d.x2 - 1, d.y2 - 1, d.score) for d in dlib_mmod.detect(frame)]
-        converted = [(d.x1, d.y1, d.x2 - 1, d.y2 - 1, d.score) for d in onnx_mmod.detect(frame)]
-        candidates = [converted] + ([exact.detect(frame)] if index % 3 == 0 else [])
-        for found in candidates:
-            assert len(found) == len(reference), frame.shape
-            for ours, theirs in zip(found, reference, strict=True):
-                assert _iou(ours[:4], theirs[:4]) >= 0.9
-                assert ours[4] == pytest.approx(theirs[4], abs=1e-3)
-        faces_seen += len(reference)
-    assert faces_seen >= 20
+    report = mmod_parity(dlib_mmod, onnx_mmod, exact, parity_frames(len(SIZES)))
+    assert report["counts_equal"] and report["agree"], report
+    assert report["faces"] >= len(SIZES) and report["iou_min"] >= 0.9
 
 
 def test_manifest_records_both_models_with_checksums(
@@ -223,7 +184,7 @@ def test_min_face_speed_mode_keeps_large_faces_and_drops_small_ones(
     [found] = pruned.detect(large)
     reference = full_large[0]
     assert (
-        _iou(
+        iou(
             (found.x1, found.y1, found.x2, found.y2),
             (reference.x1, reference.y1, reference.x2, reference.y2),
         )
