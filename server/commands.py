@@ -13,8 +13,8 @@ from typing import Any
 
 #: The ``activeface server`` settings a benchmark takes and hands on to the server it starts.
 RECOGNIZER_FIELDS = (
-    "backend", "people", "detector", "upsample", "min_face_px", "max_face_px", "onnx_threads",
-    "onnx_providers", "cache_dir",
+    "backend", "people", "detector", "upsample", "min_face_px", "max_face_px", "max_faces",
+    "onnx_threads", "onnx_providers", "cache_dir",
 )  # fmt: skip
 
 

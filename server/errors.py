@@ -47,6 +47,13 @@ class EnrollmentRejected(ApiError):
     code = "enrollment_rejected"
 
 
+class InvalidParameter(ApiError):
+    """A request parameter outside the bounds this server sets (its settings)."""
+
+    status_code = 422
+    code = "invalid_parameter"
+
+
 class InvalidName(ApiError):
     status_code = 422
     code = "invalid_name"

@@ -347,9 +347,17 @@ class Recognizer:
         self.backend = backend
         self.detect_max_pixels = detect_max_pixels
 
-    def run(self, image: RgbImage, *, embed: bool = True, min_face_px: int = 0) -> PipelineResult:
+    def run(
+        self,
+        image: RgbImage,
+        *,
+        embed: bool = True,
+        min_face_px: int = 0,
+        max_faces: int | None = None,
+    ) -> PipelineResult:
         """Detect, align and embed the faces of ``image``; ``min_face_px``: the backend's speed
-        hint (see :meth:`FaceBackend.detect`).
+        hint (see :meth:`FaceBackend.detect`); ``max_faces``: only the largest this many are
+        aligned and embedded (a crowd's cost bounded).
 
         Detection runs on a copy of at most ``detect_max_pixels`` pixels (its memory and time
         grow with the pixels); landmarks and chips come from the original pixels."""
@@ -363,7 +371,7 @@ class Recognizer:
         if working is not image:
             found = [_scaled(d, scale) for d in found]
             del working
-        detections = sorted(found, key=lambda d: d.area_px, reverse=True)
+        detections = sorted(found, key=lambda d: d.area_px, reverse=True)[:max_faces]
         landmarks = [self.backend.landmarks(image, d) for d in detections]
         detect_done = time.perf_counter()
         embeddings: list[NDArray[np.float32] | None] = [None] * len(detections)

@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from activeface.decision import confidence
 from activeface.server import schemas
-from activeface.server.errors import ApiError, EnrollmentRejected
+from activeface.server.errors import ApiError, EnrollmentRejected, InvalidParameter
 from activeface.server.gallery.gallery import Gallery
 from activeface.server.gallery.store import IdentityRecord
 from activeface.server.imaging import decode_image, probe_image, size_within
 from activeface.server.metrics import ServerMetrics
 from activeface.server.names import validate_name
-from activeface.server.recognizer import FaceObservation, Recognizer
+from activeface.server.recognizer import FaceObservation, PipelineResult, Recognizer
 from activeface.server.settings import ServerSettings
 
 
@@ -29,6 +30,22 @@ class UploadedImage:
 
 def _ms_since(start: float) -> float:
     return (time.perf_counter() - start) * 1000.0
+
+
+@dataclass(frozen=True)
+class FaceRequest:
+    """What one identify or detect call asks of the detector (:meth:`Service.face_request`)."""
+
+    min_face_px: int
+    """Faces whose box's shorter side is smaller are not returned (and the detector's levels
+    that only find them are skipped)."""
+    max_faces: int
+    """The largest this many faces are returned (and embedded)."""
+
+
+def _short_side_px(face: FaceObservation) -> int:
+    d = face.detection
+    return min(d.x2 - d.x1, d.y2 - d.y1)
 
 
 def _detected(face: FaceObservation) -> schemas.DetectedFace:
@@ -87,11 +104,40 @@ class RecognitionService:
                 raise
         return total
 
-    def identify(self, data: bytes) -> schemas.IdentifyResponse:
+    def face_request(self, min_face_px: int | None, max_faces: int | None) -> FaceRequest:
+        """A request's ``min_face_px`` and ``max_faces``, the server's own where not given;
+        422 ``invalid_parameter`` outside the server's bounds (checked before any work)."""
+        floor_px, ceiling_px = self.settings.min_face_px, self.settings.max_face_px
+        if min_face_px is not None and (
+            min_face_px < floor_px or (ceiling_px and min_face_px > ceiling_px)
+        ):
+            bound = f"{floor_px}-{ceiling_px}" if ceiling_px else f"at least {floor_px}"
+            raise InvalidParameter(f"min_face_px {min_face_px} is not within {bound} here")
+        if max_faces is not None and max_faces > self.settings.max_faces:
+            raise InvalidParameter(
+                f"max_faces {max_faces} is more than this server's {self.settings.max_faces}"
+            )
+        return FaceRequest(
+            min_face_px=floor_px if min_face_px is None else min_face_px,
+            max_faces=self.settings.max_faces if max_faces is None else max_faces,
+        )
+
+    def _faces(self, image: NDArray[np.uint8], request: FaceRequest, embed: bool) -> PipelineResult:
+        """The pipeline on ``image`` within ``request``: faces of at least ``min_face_px`` (the
+        shorter side of the box), the largest ``max_faces`` of them."""
+        result = self.recognizer.run(
+            image, embed=embed, min_face_px=request.min_face_px, max_faces=request.max_faces
+        )
+        # Largest first: a face below the size can only be among the last (the detector's one
+        # level of slack), so dropping it after the cut keeps the largest ones.
+        kept = [face for face in result.faces if _short_side_px(face) >= request.min_face_px]
+        return replace(result, faces=kept)
+
+    def identify(self, data: bytes, request: FaceRequest | None = None) -> schemas.IdentifyResponse:
         start = time.perf_counter()
         image = decode_image(data, self.settings.max_pixels)
         decode_ms = _ms_since(start)
-        result = self.recognizer.run(image)
+        result = self._faces(image, request or self.face_request(None, None), embed=True)
         match_start = time.perf_counter()
         cutoff = self.settings.cutoff_distance
         faces: list[schemas.IdentifiedFace] = []
@@ -139,11 +185,11 @@ class RecognitionService:
             timing_ms=timing,
         )
 
-    def detect(self, data: bytes) -> schemas.DetectResponse:
+    def detect(self, data: bytes, request: FaceRequest | None = None) -> schemas.DetectResponse:
         start = time.perf_counter()
         image = decode_image(data, self.settings.max_pixels)
         decode_ms = _ms_since(start)
-        result = self.recognizer.run(image, embed=False)
+        result = self._faces(image, request or self.face_request(None, None), embed=False)
         timing = schemas.DetectTiming(
             decode=decode_ms, detect=result.detect_ms, total=_ms_since(start)
         )

@@ -108,6 +108,13 @@ class ServerSettings(BaseSettings):
         description="onnx MMOD: skip pyramid levels that only find faces larger than this "
         "(pixels); 0 keeps every level.",
     )
+    max_faces: int = Field(
+        default=16,
+        ge=1,
+        le=256,
+        description="Faces identified or detected per request at most, the largest first (a "
+        "crowd costs at most this many embeddings); a request's max_faces may ask for fewer.",
+    )
     detector: DetectorName = Field(
         default="mmod",
         description="mmod: dlib's CNN face detector; hog: dlib's HOG detector; hog+mmod: HOG, "

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Request, Security
+from fastapi import APIRouter, Query, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile as StarletteUploadFile
 
@@ -21,6 +21,28 @@ from activeface.server.imaging import check_declared_type
 from activeface.server.keys import KeyRecord
 from activeface.server.routes.deps import Runtime, Service, Telemetry, key_of, requires
 from activeface.server.routes.openapi import AUTH_ERRORS, ERRORS, IMAGE_BODY, INTERNAL_ERROR
+
+# Per request, within the server's bounds (--min-face-px, --max-face-px, --max-faces; 422
+# ``invalid_parameter`` outside them, before the body is read).
+MinFacePx = Annotated[
+    int | None,
+    Query(
+        ge=0,
+        le=100_000,
+        description="Only faces whose box's shorter side is at least this many pixels (the "
+        "detector skips the levels that only find smaller ones); default and lowest: the "
+        "server's --min-face-px.",
+    ),
+]
+MaxFaces = Annotated[
+    int | None,
+    Query(
+        ge=1,
+        le=100_000,
+        description="Only the largest this many faces; default and highest: the server's "
+        "--max-faces.",
+    ),
+]
 
 router = APIRouter(
     tags=["recognition"],
@@ -49,11 +71,17 @@ async def read_image_body(request: Request) -> bytes:
     openapi_extra=IMAGE_BODY,
 )
 async def identify(
-    request: Request, service: Service, runtime: Runtime, telemetry: Telemetry
+    request: Request,
+    service: Service,
+    runtime: Runtime,
+    telemetry: Telemetry,
+    min_face_px: MinFacePx = None,
+    max_faces: MaxFaces = None,
 ) -> schemas.IdentifyResponse:
+    faces = service.face_request(min_face_px, max_faces)
     data = await read_image_body(request)
     pixels = await run_in_threadpool(service.detection_pixels, data)
-    result = await runtime.admitted(pixels, service.identify, data)
+    result = await runtime.admitted(pixels, service.identify, data, faces)
     telemetry.add_server_stages(result.timing_ms.model_dump())
     return result
 
@@ -64,10 +92,17 @@ async def identify(
     response_model=schemas.DetectResponse,
     openapi_extra=IMAGE_BODY,
 )
-async def detect(request: Request, service: Service, runtime: Runtime) -> schemas.DetectResponse:
+async def detect(
+    request: Request,
+    service: Service,
+    runtime: Runtime,
+    min_face_px: MinFacePx = None,
+    max_faces: MaxFaces = None,
+) -> schemas.DetectResponse:
+    faces = service.face_request(min_face_px, max_faces)
     data = await read_image_body(request)
     pixels = await run_in_threadpool(service.detection_pixels, data)
-    return await runtime.admitted(pixels, service.detect, data)
+    return await runtime.admitted(pixels, service.detect, data, faces)
 
 
 # Its own router: it declares the refusals only (no body, no models: no 413/415/422/503).
