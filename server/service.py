@@ -36,9 +36,10 @@ def _ms_since(start: float) -> float:
 class FaceRequest:
     """What one identify or detect call asks of the detector (:meth:`Service.face_request`)."""
 
-    min_face_px: int
-    """Faces whose box's shorter side is smaller are not returned (and the detector's levels
-    that only find them are skipped)."""
+    min_face_px: int | None
+    """The request's: faces whose box's shorter side is smaller are not returned (and the
+    detector's levels that only find them are skipped). None: the server's detector as set
+    (its ``--min-face-px`` prunes MMOD's levels, with a level of slack, and filters nothing)."""
     max_faces: int
     """The largest this many faces are returned (and embedded)."""
 
@@ -118,7 +119,7 @@ class RecognitionService:
                 f"max_faces {max_faces} is more than this server's {self.settings.max_faces}"
             )
         return FaceRequest(
-            min_face_px=floor_px if min_face_px is None else min_face_px,
+            min_face_px=min_face_px,
             max_faces=self.settings.max_faces if max_faces is None else max_faces,
         )
 
@@ -126,8 +127,10 @@ class RecognitionService:
         """The pipeline on ``image`` within ``request``: faces of at least ``min_face_px`` (the
         shorter side of the box), the largest ``max_faces`` of them."""
         result = self.recognizer.run(
-            image, embed=embed, min_face_px=request.min_face_px, max_faces=request.max_faces
+            image, embed=embed, min_face_px=request.min_face_px or 0, max_faces=request.max_faces
         )
+        if request.min_face_px is None:
+            return result
         # Largest first: a face below the size can only be among the last (the detector's one
         # level of slack), so dropping it after the cut keeps the largest ones.
         kept = [face for face in result.faces if _short_side_px(face) >= request.min_face_px]

@@ -30,8 +30,8 @@ MinFacePx = Annotated[
         ge=0,
         le=100_000,
         description="Only faces whose box's shorter side is at least this many pixels (the "
-        "detector skips the levels that only find smaller ones); default and lowest: the "
-        "server's --min-face-px.",
+        "detector skips the levels that only find smaller ones); at least the server's "
+        "--min-face-px.",
     ),
 ]
 MaxFaces = Annotated[
