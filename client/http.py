@@ -195,19 +195,30 @@ class RecognitionClient:
 
     # -- recognition --------------------------------------------------------------------------
 
-    def identify(self, image: ImageInput) -> IdentifyResponse:
-        data, mime = encode_image(image)
-        response = self._request(
-            "POST", "/v1/identify", idempotent=True, content=data, headers={"Content-Type": mime}
-        )
+    def identify(
+        self, image: ImageInput, *, min_face_px: int | None = None, max_faces: int | None = None
+    ) -> IdentifyResponse:
+        """The faces of ``image``, largest first, each matched against the gallery; at most
+        ``max_faces``, each at least ``min_face_px`` (docs/api.md; the server's when None)."""
+        response = self._recognition("/v1/identify", image, min_face_px, max_faces)
         return IdentifyResponse.model_validate_json(response.content)
 
-    def detect(self, image: ImageInput) -> DetectResponse:
-        data, mime = encode_image(image)
-        response = self._request(
-            "POST", "/v1/detect", idempotent=True, content=data, headers={"Content-Type": mime}
-        )
+    def detect(
+        self, image: ImageInput, *, min_face_px: int | None = None, max_faces: int | None = None
+    ) -> DetectResponse:
+        """The faces of ``image`` (boxes, landmarks, scores), as :meth:`identify` finds them."""
+        response = self._recognition("/v1/detect", image, min_face_px, max_faces)
         return DetectResponse.model_validate_json(response.content)
+
+    def _recognition(
+        self, route: str, image: ImageInput, min_face_px: int | None, max_faces: int | None
+    ) -> httpx.Response:
+        data, mime = encode_image(image)
+        bounds = {"min_face_px": min_face_px, "max_faces": max_faces}
+        return self._request(
+            "POST", route, idempotent=True, content=data, headers={"Content-Type": mime},
+            params={name: value for name, value in bounds.items() if value is not None},
+        )  # fmt: skip
 
     # -- gallery ------------------------------------------------------------------------------
 

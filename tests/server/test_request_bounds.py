@@ -8,6 +8,8 @@ import httpx
 import pytest
 from PIL import Image
 
+from activeface.client.http import RecognitionClient, ServiceError
+from activeface.process import ServerProcess
 from activeface.samples import load_photo, to_jpeg
 
 JPEG = {"Content-Type": "image/jpeg"}
@@ -72,3 +74,15 @@ def test_a_bad_bound_is_a_422_with_a_json_error(
     error = response.json()["error"]
     assert error["code"] == code and "Traceback" not in response.text
     assert next(iter(params)) in error["message"]
+
+
+def test_the_python_client_passes_the_bounds(
+    server: ServerProcess, api_key: str, two_people_jpeg: bytes
+) -> None:
+    with RecognitionClient(server.url, api_key=api_key) as client:
+        assert len(client.identify(two_people_jpeg).faces) == 2
+        assert len(client.identify(two_people_jpeg, max_faces=1).faces) == 1
+        assert len(client.detect(two_people_jpeg, max_faces=1).faces) == 1
+        with pytest.raises(ServiceError) as refused:
+            client.detect(two_people_jpeg, max_faces=99)
+    assert (refused.value.status, refused.value.code) == (422, "invalid_parameter")
