@@ -285,6 +285,11 @@ class LatestFrame:
             self._condition.notify_all()
         return replaced
 
+    def discard(self) -> None:
+        """Count a frame taken but never published (the camera stopped first) as dropped."""
+        with self._condition:
+            self.dropped += 1
+
     def take(self, timeout_s: float) -> Captured | None:
         """The frame waiting (it is then taken), waiting up to ``timeout_s`` for one; None after
         that, or at once when closed with none waiting."""
@@ -534,8 +539,17 @@ class CameraNode:
             frame = self.slot.take(timeout_s=1.0)
             if frame is not None and not self._stopping.is_set():
                 self._publish(publisher, frame)
+            elif frame is not None:
+                self._discard()  # taken as the camera stopped
             elif self.slot.closed:
                 return
+        # Every captured frame is published or dropped: one still waiting was never published.
+        if self.slot.take(timeout_s=0.0) is not None:
+            self._discard()
+
+    def _discard(self) -> None:
+        self.slot.discard()
+        self.metrics.dropped.inc()
 
     # -- hires ------------------------------------------------------------------------------
 
