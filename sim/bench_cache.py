@@ -305,9 +305,8 @@ def run_cache_benchmark(
     skip_sample: int = 400,
 ) -> dict[str, Any]:
     """The report of the module docstring (people of ``humans_seed`` built once, cached)."""
-    from rich.progress import track
-
     from activeface.people import ensure_people
+    from activeface.reporting import track
 
     people = ensure_people(humans_seed, people_count)
     config = WorldConfig()

@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from rich.progress import track
 
 from activeface.decision import SIMULATED_DETECTOR, SIMULATED_UPSAMPLE
-from activeface.reporting import progress_console
+from activeface.reporting import progress_console, track
 from activeface.server.recognizer import Recognizer
 from activeface.sim.person_scene import Light, PersonScene, random_light
 from activeface.sim.reward import simulated_recognizer

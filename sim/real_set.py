@@ -20,10 +20,8 @@ def render_real_set(recipe: RealSetRecipe) -> RealSet:
     """Render and embed the views of ``recipe`` (about 0.5-1 s per view on 2 cores; the people
     are built first when missing, see ``activeface humans build``). Views where no face is found
     are left out; a person keeps at least two views or is dropped."""
-    from rich.progress import track
-
     from activeface.people import ensure_people
-    from activeface.reporting import progress_console
+    from activeface.reporting import progress_console, track
     from activeface.sim.person_scene import PersonScene, random_light
     from activeface.sim.reward import simulated_recognizer
 

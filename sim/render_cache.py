@@ -613,9 +613,7 @@ def build_with_progress(
 ) -> BuildStats:
     """:func:`build` with a progress bar (on stderr) counting poses, the rows already built
     included; returns the build's :class:`BuildStats`."""
-    from rich.progress import Progress
-
-    from activeface.reporting import progress_console
+    from activeface.reporting import Progress, progress_console
 
     stats = BuildStats()
     poses = len(spec.scenes) * spec.poses_per_scene

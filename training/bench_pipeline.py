@@ -60,8 +60,7 @@ def _episode(
 def run_pipeline_benchmark(
     policy: Path, humans: Path | None, distances_m: list[float], max_steps: int
 ) -> dict[str, Any]:
-    from rich.progress import track
-
+    from activeface.reporting import track
     from activeface.sim.bench import bench_people
 
     people = bench_people(humans)

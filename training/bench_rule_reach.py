@@ -24,10 +24,8 @@ from activeface.training.options import RuleReachOptions
 
 
 def measure_rule_reach(options: RuleReachOptions) -> dict[str, Any]:
-    from rich.progress import track
-
     from activeface.people import ensure_people
-    from activeface.reporting import progress_console
+    from activeface.reporting import progress_console, track
     from activeface.sim.reward import faces_at, simulated_recognizer
     from activeface.sim.settings import RADIUS_STEP_M, WorldConfig
     from activeface.sim.world import GridPose, World

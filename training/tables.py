@@ -313,7 +313,7 @@ def evaluate_table(options: EvalOptions, partial: Path | None = None) -> dict[st
     ``partial``: a JSON file rewritten every :data:`PARTIAL_EVERY_S` while the run goes on, with
     ``{"partial": true, "oracle": ..., "episodes": {row: [...]}}``, so an interrupted run keeps
     what it had (the caller writes the full report over it at the end)."""
-    from rich.progress import Progress
+    from activeface.reporting import Progress
 
     check_options(options)
     methods = [m for m in options.methods if m != "oracle" and (m != "proposed" or options.policy)]

@@ -253,7 +253,7 @@ def warm_start(
     of ``train_scenes`` for ``epochs`` passes (each over all of them, or over ``epoch_poses``
     drawn anew: setup 2 has ~130 k); returns per-epoch losses and accuracies (on the
     training poses and on ``held_scenes``' poses) and the wall time."""
-    from rich.progress import Progress
+    from activeface.reporting import Progress
 
     started = time.perf_counter()
     train_data = WarmStartData.from_cache(

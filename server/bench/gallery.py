@@ -34,11 +34,11 @@ from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from rich.progress import Progress, TaskID
+from rich.progress import TaskID
 
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.paths import default_cache_dir
-from activeface.reporting import progress_console
+from activeface.reporting import Progress, progress_console
 from activeface.server.bench.gallery_data import (
     RealSetRecipe,
     RenderRealSet,

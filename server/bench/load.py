@@ -31,10 +31,11 @@ from typing import Any
 import httpx
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, TextColumn, TimeRemainingColumn
 
 from activeface.machine import describe_machine
 from activeface.process import ServerProcess
+from activeface.reporting import Progress
 from activeface.samples import load_photo, to_jpeg, variant
 from activeface.server.bench.options import LoadBenchOptions
 from activeface.server.bench.server import benchmark_image

@@ -14,11 +14,10 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from rich.progress import Progress
 
 from activeface.machine import describe_machine
 from activeface.paths import default_cache_dir
-from activeface.reporting import progress_console
+from activeface.reporting import Progress, progress_console
 from activeface.samples import framed, load_photo, to_array
 from activeface.server.bench.server import IMAGE_SIZE
 from activeface.server.onnx import parity

@@ -14,11 +14,10 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from rich.progress import track
 
 from activeface.machine import describe_machine
 from activeface.process import ServerProcess
-from activeface.reporting import progress_console
+from activeface.reporting import progress_console, track
 from activeface.samples import framed, load_photo, to_jpeg
 from activeface.server.bench.options import ServerBenchOptions
 

@@ -74,11 +74,9 @@ def copy_gallery(
 
 
 def run_gallery_copy(args: argparse.Namespace) -> int:
-    from rich.progress import Progress
-
     from activeface.config import options_from_args
     from activeface.errors import CommandError
-    from activeface.reporting import progress_console
+    from activeface.reporting import Progress, progress_console
     from activeface.server.errors import DuplicateName
     from activeface.server.gallery.postgres import describe
     from activeface.server.settings import GalleryCopyOptions
