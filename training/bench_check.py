@@ -100,6 +100,11 @@ def compare(
 
 def read_accepted(path: Path) -> dict[str, Any]:
     """The accepted figures' file: ``figures`` (name -> value), ``machine`` and ``date``."""
+    if not path.exists():
+        raise CommandError(
+            f"no accepted figures at {path}: record them once with "
+            "`activeface bench check --update` on an idle machine"
+        )
     try:
         record = json.loads(path.read_bytes()[: 1 << 20])
     except (OSError, ValueError) as error:
