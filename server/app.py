@@ -23,8 +23,10 @@ from starlette.requests import ClientDisconnect
 from activeface import __version__
 from activeface.server import schemas
 from activeface.server.admission import PixelAdmission
+from activeface.server.dashboard import TelemetryFeed, TelemetryHub
 from activeface.server.errors import ApiError
-from activeface.server.gallery.gallery import open_gallery
+from activeface.server.gallery.gallery import Gallery, open_gallery
+from activeface.server.gallery.store import SharedGalleryStore
 from activeface.server.metrics import ServerMetrics
 from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
@@ -133,6 +135,7 @@ def _lifespan(
         )
         loader.start()
         yield
+        runtime.telemetry.close()
         runtime.gallery.close()
 
     return lifespan
@@ -161,6 +164,19 @@ def _redact_tokens_in_access_log() -> None:
         access_log.addFilter(RedactTokens())
 
 
+def _telemetry_feed(settings: ServerSettings, gallery: Gallery) -> TelemetryFeed:
+    """Shared through the database when the gallery is (replicas), else this process's own."""
+    if not isinstance(gallery.store, SharedGalleryStore):
+        return TelemetryHub()
+    from activeface.server.shared_telemetry import SharedTelemetry
+
+    return SharedTelemetry(
+        settings.gallery_url,
+        keep_s=settings.telemetry_keep_s,
+        rows_per_drone=settings.telemetry_rows_per_drone,
+    )
+
+
 def create_app(
     settings: ServerSettings, backend_factory: Callable[[], FaceBackend] | None = None
 ) -> FastAPI:
@@ -185,6 +201,7 @@ def create_app(
         gallery=gallery,
         keys=keys,
         admission=admission,
+        telemetry=_telemetry_feed(settings, gallery),
     )
     app = FastAPI(
         title="activeface recognition service",

@@ -3,10 +3,13 @@
 Edge processes post what they did (commands with policy and frame -> command latency,
 recognitions with their round trip, the latest camera frame) to ``POST /v1/telemetry``; the
 service adds its own pipeline stage timings. The page reads ``GET /v1/telemetry/stream`` (Server-
-Sent Events of :class:`TelemetrySnapshot` deltas). Everything is kept in memory, bounded, and lost
-on restart: the dashboard shows the last minutes, Prometheus keeps the history. The routes are
-in :mod:`activeface.server.routes.dashboard`; who may read them, :mod:`activeface.server.security`
-(a browser holds no key: it opens a link token once and then keeps a session cookie).
+Sent Events of :class:`TelemetrySnapshot` deltas). Everything is kept in memory, bounded: the
+dashboard shows the last minutes, Prometheus keeps the history. Over a PostgreSQL gallery the
+replicas share it (:mod:`activeface.server.shared_telemetry`): whichever replica an edge posts
+to, every replica's dashboard shows it, and a restarted replica reads back the last minutes.
+The routes are in :mod:`activeface.server.routes.dashboard`; who may read them,
+:mod:`activeface.server.security` (a browser holds no key: it opens a link token once and then
+keeps a session cookie).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import threading
 import time
 from collections import deque
 from importlib import resources
+from typing import Protocol
 
 from PIL import Image, UnidentifiedImageError
 from pydantic import BaseModel, Field
@@ -48,10 +52,30 @@ class NoFrame(ApiError):
     code = "no_frame"
 
 
+class TelemetryFeed(Protocol):
+    """What the routes feed and read: a :class:`TelemetryHub` (one process), or
+    :class:`~activeface.server.shared_telemetry.SharedTelemetry` (replicas)."""
+
+    def add_batch(self, batch: schemas.TelemetryBatch, frame_jpeg: bytes | None) -> None: ...
+
+    def add_server_stages(self, timing_ms: dict[str, float]) -> None: ...
+
+    def snapshot(self, after: int = 0) -> schemas.TelemetrySnapshot: ...
+
+    @property
+    def seq(self) -> int: ...
+
+    def frame(self) -> bytes | None: ...
+
+    def close(self) -> None: ...
+
+
 class TelemetryHub:
     """Recent live numbers, safe to feed from request handlers and worker threads at once.
 
-    Every point gets a sequence number so a reader asks only for what is newer than it has.
+    Every point gets a sequence number so a reader asks only for what is newer than it has:
+    the hub's own count, or (``seq=``) the id of the shared row it came from, which every
+    point of that row gets.
     """
 
     def __init__(self, max_points: int = MAX_POINTS) -> None:
@@ -64,12 +88,17 @@ class TelemetryHub:
         self._frame_jpeg: bytes | None = None
         self._frame_seq: int | None = None
 
+    def _next_seq(self, seq: int | None) -> None:
+        self._seq = self._seq + 1 if seq is None else max(self._seq, seq)
+
     def _add(self, series: str, stamp_s: float, value: float) -> None:
-        self._seq += 1
         self._points.append((self._seq, series, stamp_s, value))
 
-    def add_batch(self, batch: schemas.TelemetryBatch, frame_jpeg: bytes | None) -> None:
+    def add_batch(
+        self, batch: schemas.TelemetryBatch, frame_jpeg: bytes | None, seq: int | None = None
+    ) -> None:
         with self._lock:
+            self._next_seq(seq)
             for command in batch.commands:
                 self._add("policy_ms", command.stamp_s, command.policy_ms)
                 self._add("frame_to_cmd_ms", command.stamp_s, command.frame_to_cmd_ms)
@@ -79,16 +108,19 @@ class TelemetryHub:
                 self._last_recognition = recognition
             self._drones[batch.drone] = self._drones.get(batch.drone, 0) + len(batch.commands)
             if frame_jpeg is not None:
-                self._seq += 1
                 self._frame_jpeg = frame_jpeg
                 self._frame_seq = self._seq
 
-    def add_server_stages(self, timing_ms: dict[str, float]) -> None:
-        """One request's pipeline stage timings (decode, detect, embed, match, total)."""
-        now_s = time.time()
+    def add_server_stages(
+        self, timing_ms: dict[str, float], stamp_s: float | None = None, seq: int | None = None
+    ) -> None:
+        """One request's pipeline stage timings (decode, detect, embed, match, total), ended
+        at ``stamp_s`` (s since the epoch; None: now)."""
+        stamp_s = time.time() if stamp_s is None else stamp_s
         with self._lock:
+            self._next_seq(seq)
             for stage, ms in timing_ms.items():
-                self._add(f"server_{stage}_ms", now_s, ms)
+                self._add(f"server_{stage}_ms", stamp_s, ms)
 
     def snapshot(self, after: int = 0) -> schemas.TelemetrySnapshot:
         with self._lock:
@@ -116,6 +148,9 @@ class TelemetryHub:
     def frame(self) -> bytes | None:
         with self._lock:
             return self._frame_jpeg
+
+    def close(self) -> None:
+        """Nothing to release: the hub is memory only."""
 
 
 def decode_frame(frame_jpeg_b64: str) -> bytes:

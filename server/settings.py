@@ -73,6 +73,19 @@ class ServerSettings(BaseSettings):
         le=100,
         description="PostgreSQL gallery: connections this process keeps for reads and writes.",
     )
+    telemetry_keep_s: float = Field(
+        default=600.0,
+        gt=0,
+        le=86_400,
+        description="PostgreSQL gallery: the replicas' shared telemetry keeps this many seconds.",
+    )
+    telemetry_rows_per_drone: int = Field(
+        default=1_200,
+        ge=1,
+        le=100_000,
+        description="PostgreSQL gallery: shared telemetry batches kept per drone (an edge posts "
+        "about two a second).",
+    )
     cache_dir: Path = Field(
         default_factory=default_cache_dir,
         description="Converted ONNX models live in cache_dir/models.",

@@ -129,6 +129,27 @@ CREATE TABLE gallery_state (
 INSERT INTO gallery_state VALUES (true, 0, 0, 0, 0);
 """,
     ),
+    # The replicas' shared dashboard telemetry (activeface.server.shared_telemetry): a row per
+    # posted batch (drone NULL: a replica's stage timings), the latest frame per drone.
+    Migration(
+        2,
+        "telemetry",
+        """
+CREATE TABLE telemetry_batches (
+    id bigserial PRIMARY KEY,
+    drone text,
+    posted_at timestamptz NOT NULL DEFAULT now(),
+    body text NOT NULL,
+    has_frame boolean NOT NULL
+);
+CREATE INDEX telemetry_batches_by_posted ON telemetry_batches (posted_at);
+CREATE TABLE telemetry_frames (
+    drone text PRIMARY KEY,
+    id bigint NOT NULL,
+    jpeg bytea NOT NULL
+);
+""",
+    ),
 )
 
 

@@ -1,7 +1,8 @@
 """The dashboard (tag ``dashboard``): the live page, its script and the telemetry endpoints.
 
 The page and its script are left out of the OpenAPI document (they are no API); the telemetry
-store is :class:`activeface.server.dashboard.TelemetryHub`, one per app. Edges post telemetry
+feed is a :class:`activeface.server.dashboard.TelemetryFeed`, one per app (shared by the
+replicas of a PostgreSQL gallery). Edges post telemetry
 with a ``recognize`` key; the page and what it reads need ``view``: a key, or the session cookie
 that ``GET /dashboard?token=`` sets from a link made by ``POST /v1/dashboard/tokens``.
 """
@@ -14,6 +15,7 @@ from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response, Security
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from fastapi.security import SecurityScopes
 
@@ -119,7 +121,8 @@ async def create_token(
 )
 async def post_telemetry(batch: schemas.TelemetryBatch, telemetry: Telemetry) -> Response:
     frame = decode_frame(batch.frame_jpeg_b64) if batch.frame_jpeg_b64 else None
-    telemetry.add_batch(batch, frame)
+    # Shared by replicas, the batch is a database write: off the event loop.
+    await run_in_threadpool(telemetry.add_batch, batch, frame)
     return Response(status_code=204)
 
 

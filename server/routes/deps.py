@@ -22,7 +22,7 @@ from fastapi.security import (
 )
 
 from activeface.server.admission import PixelAdmission
-from activeface.server.dashboard import TelemetryHub
+from activeface.server.dashboard import TelemetryFeed, TelemetryHub
 from activeface.server.errors import (
     ApiError,
     ExpiredToken,
@@ -70,7 +70,7 @@ class ServiceRuntime:
     gallery: Gallery
     keys: KeyRing
     admission: PixelAdmission
-    telemetry: TelemetryHub = field(default_factory=TelemetryHub)
+    telemetry: TelemetryFeed = field(default_factory=TelemetryHub)
     service: RecognitionService | None = None
     load_error: BaseException | None = None
 
@@ -114,11 +114,11 @@ async def get_gallery(runtime: Runtime) -> Gallery:
 GalleryDep = Annotated[Gallery, Depends(get_gallery)]
 
 
-async def get_telemetry(runtime: Runtime) -> TelemetryHub:
+async def get_telemetry(runtime: Runtime) -> TelemetryFeed:
     return runtime.telemetry
 
 
-Telemetry = Annotated[TelemetryHub, Depends(get_telemetry)]
+Telemetry = Annotated[TelemetryFeed, Depends(get_telemetry)]
 
 
 HeaderKey = Annotated[str | None, Security(KEY_HEADER)]

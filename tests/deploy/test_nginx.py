@@ -110,7 +110,7 @@ def _test_config(tmp: Path, certs: Path, ports: dict[str, int]) -> Path:
     for replica, port in ports.items():
         if replica.startswith("server-"):
             text, count = re.subn(rf"\b{replica}:8000\b", f"127.0.0.1:{port}", text)
-            assert count == 2, replica  # in both upstreams
+            assert count == 1, replica  # in the upstream
     text = text.replace("listen 8080;", f"listen 127.0.0.1:{ports['http']};")
     text = text.replace("listen 8443 ssl;", f"listen 127.0.0.1:{ports['https']} ssl;")
     text = text.replace("https://$host:8443", f"https://$host:{ports['https']}")
@@ -212,13 +212,18 @@ def test_both_replicas_serve_and_one_down_is_passed_over(balancer: Balancer) -> 
         assert [(r.status_code, r.text) for r in answers] == [(200, "server-1")] * 6
 
 
-def test_telemetry_goes_to_one_replica(balancer: Balancer) -> None:
-    """Edges post and dashboards read telemetry on server-1 (the other is its backup)."""
+def test_telemetry_goes_to_both_replicas(balancer: Balancer) -> None:
+    """Edges post and dashboards read telemetry on either replica (they share it), the stream
+    included."""
     with balancer.client() as client:
-        assert {client.get("/v1/telemetry").text for _ in range(6)} == {"server-1"}
-        assert {client.post("/v1/telemetry", content=b"{}").text for _ in range(4)} == {
-            "server-1 2"
-        }
+        assert {client.get("/v1/telemetry").text for _ in range(6)} == {"server-1", "server-2"}
+        posted = {client.post("/v1/telemetry", content=b"{}").text for _ in range(4)}
+        assert {text.split()[0] for text in posted} == {"server-1", "server-2"}
+        streamed = set()
+        for _ in range(4):
+            with client.stream("GET", "/v1/telemetry/stream") as response:
+                streamed.add(next(response.iter_text()).split()[1])
+        assert streamed == {"server-1", "server-2"}
 
 
 def test_the_telemetry_stream_is_not_buffered(balancer: Balancer) -> None:

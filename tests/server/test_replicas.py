@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -134,6 +135,51 @@ def test_a_replica_restarted_during_writes_catches_up(
                 "/v1/identify", content=photos["query"], headers={"Content-Type": "image/jpeg"}
             )
             assert response.json()["faces"][0]["identity_id"] in kept
+
+
+def _telemetry(drone: str, policy_ms: float) -> dict[str, object]:
+    command = {"stamp_s": time.time(), "frame_id": 1, "action": "stay",
+               "policy_ms": policy_ms, "frame_to_cmd_ms": 2.0}  # fmt: skip
+    return {"drone": drone, "commands": [command]}
+
+
+def test_telemetry_posted_to_one_replica_streams_from_the_other_and_outlives_a_restart(
+    tmp_path: Path, postgres_url: str, api_key: str
+) -> None:
+    """An edge posts to A; B's dashboard stream shows it within a second. A stopped: B's view
+    keeps it, and B still takes posts; A started again reads back what both were given."""
+    headers = {"X-API-Key": api_key}
+    replica_a = _replica(tmp_path / "a", postgres_url, api_key).start()
+    with (
+        _replica(tmp_path / "b", postgres_url, api_key) as b,
+        httpx.Client(base_url=b.url, headers=headers, timeout=10) as client_b,
+    ):
+        start = client_b.get("/v1/telemetry").json()["seq"]
+        with client_b.stream("GET", "/v1/telemetry/stream", params={"after": start}) as stream:
+            events = (json.loads(line[6:]) for line in stream.iter_lines() if line[:6] == "data: ")
+            assert next(events)["series"] == {}
+            posted = httpx.post(
+                f"{replica_a.url}/v1/telemetry", json=_telemetry("d-a", 1.5), headers=headers
+            )
+            assert posted.status_code == 204, posted.text
+            posted_at = time.monotonic()
+            update = next(events)
+            shown_s = time.monotonic() - posted_at
+        assert update["series"]["policy_ms"]["value"] == [1.5]
+        assert update["drones"] == {"d-a": 1}
+        assert shown_s < PROPAGATION_S, f"shown on the other replica after {shown_s:.2f} s"
+
+        replica_a.stop()
+        assert client_b.get("/v1/telemetry").json()["drones"] == {"d-a": 1}
+        assert client_b.post("/v1/telemetry", json=_telemetry("d-b", 2.5)).status_code == 204
+        with replica_a.start() as a:
+            within(10, lambda: _shows_drones(a.url, headers, {"d-a", "d-b"}))
+    print(f"\ntelemetry posted to A streamed from B after {shown_s:.3f} s")
+
+
+def _shows_drones(url: str, headers: dict[str, str], drones: set[str]) -> bool:
+    """Whether the replica at ``url`` shows exactly ``drones``."""
+    return set(httpx.get(f"{url}/v1/telemetry", headers=headers).json()["drones"]) == drones
 
 
 @pytest.mark.parametrize(
