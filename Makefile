@@ -72,12 +72,18 @@ demo: $(VENV)/.deps-demo
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/activeface demo
 
+# make test's workers (pytest-xdist): more than the cores, as most tests wait on processes,
+# sockets and timeouts rather than compute. A module's tests stay on one worker (its module
+# fixtures are built once); `make test TEST_WORKERS=0` runs one process.
+TEST_WORKERS ?= 3
+PARALLEL := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadscope)
+
 test: $(VENV)/.deps-dev $(VENV)/.debian-tools
 	$(BIN)/pip install --quiet $(EDITABLE)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	cd build/__editable__.activeface-*/ && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p activeface
-	$(BIN)/pytest
+	$(BIN)/pytest $(PARALLEL)
 	$(MAKE) --no-print-directory test-pythons
 
 # On the other Pythons: the tests of what `activeface[edge,robots]` installs (the core's Zenoh
@@ -96,7 +102,7 @@ test-pythons: $(OTHER_VENVS:%=%/.deps-edge)
 
 .PHONY: $(OTHER_PYTHONS:%=test-py%)
 $(OTHER_PYTHONS:%=test-py%): test-py%: $(VENV)/py%/.deps-edge
-	$(VENV)/py$*/bin/pytest -q $(EDGE_TESTS) $(EDGE_TESTS_LEFT_OUT:%=--ignore=%)
+	$(VENV)/py$*/bin/pytest -q $(PARALLEL) $(EDGE_TESTS) $(EDGE_TESTS_LEFT_OUT:%=--ignore=%)
 
 # The unit tests alone (no processes, servers, browsers or renders): a quick check while working.
 # `make test` runs them and every other test.

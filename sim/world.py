@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -361,7 +362,7 @@ def _wall_texture(seed: int) -> Path:
     image *= 1.0 - 0.08 * rng.random(image.shape[:2])[:, :, None]
     image[:, ::32] *= 0.6  # panel seams
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".tmp.png")
+    partial = path.with_suffix(f".{os.getpid()}.tmp.png")  # processes may race to build it
     Image.fromarray((image * 255).astype(np.uint8)).save(partial)
     partial.replace(path)
     return path

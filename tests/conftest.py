@@ -3,6 +3,8 @@ PostgreSQL cluster."""
 
 from __future__ import annotations
 
+import fcntl
+import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -121,11 +123,23 @@ PEOPLE_SEED = 7
 
 
 @pytest.fixture(scope="session")
-def people(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    """Three screened people from seed 7."""
+def people(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> list[Path]:
+    """Three screened people from seed 7, built once per run: with parallel workers (``make
+    test``), the first to ask builds them in the run's shared temp folder while the others wait
+    on a file lock, then all read them (no test writes to them)."""
     from activeface.sim.humans import build_people
 
-    return build_people(seed=PEOPLE_SEED, count=3, out_root=tmp_path_factory.mktemp("people"))
+    run_root = tmp_path_factory.getbasetemp()
+    if worker_id != "master":  # each xdist worker's base is a folder of the run's
+        run_root = run_root.parent
+    with (run_root / "people.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        built = run_root / "people.json"
+        if built.exists():
+            return [Path(folder) for folder in json.loads(built.read_text())]
+        folders = build_people(seed=PEOPLE_SEED, count=3, out_root=run_root / "people")
+        built.write_text(json.dumps([str(folder) for folder in folders]))
+        return folders
 
 
 @pytest.fixture(scope="session")

@@ -109,6 +109,9 @@ def _running_edge(
         http_retries=0, http_timeout_s=http_timeout_s, breaker_failures=1,
         breaker_reset_s=breaker_reset_s, hires_timeout_s=hires_timeout_s,
         zenoh_connect=[endpoint],
+        # Not what these tests are about (the process test below is): a server restart on a
+        # busy machine must not end the mission.
+        frame_timeout_s=300.0,
     )  # fmt: skip
     with RecognitionClient(
         server_url, api_key=api_key, timeout_s=http_timeout_s, retries=0
@@ -403,7 +406,8 @@ def test_only_requests_the_service_refuses_are_request_errors() -> None:
 
 def test_an_edge_without_frames_gives_up_after_frame_timeout_and_exits_3(tmp_path: Path) -> None:
     """No drone at all: with ``--frame-timeout-s 2 --missions 1`` the mission is given up
-    after 2 s, its summary names the reason, and the process exits 3 within 5 s of its start."""
+    after 2 s, its summary names the reason, and the process exits 3 (within 20 s of its start:
+    it does not hang on shutdown; its start alone takes seconds on a busy machine)."""
     import json
     import subprocess
     import time
@@ -430,7 +434,7 @@ def test_an_edge_without_frames_gives_up_after_frame_timeout_and_exits_3(tmp_pat
     assert "mission 0 given up" in done.stderr and "Traceback" not in done.stderr
     print(f"edge without frames: exit {done.returncode} after {elapsed_s:.2f} s "
           f"(mission {summary['wall_s']} s)")  # fmt: skip
-    assert elapsed_s < 5.0, elapsed_s
+    assert elapsed_s < 20.0, elapsed_s
 
 
 def test_a_hires_query_nobody_answers_falls_back_to_the_frame_after_hires_timeout(

@@ -115,4 +115,5 @@ def test_timeout_s_ends_each_request_a_silent_service_never_answers(
     assert line.startswith("activeface: error:") and "ReadTimeout" in line, line
     assert connections == tries
     backoff_s = sum(0.2 * 2**i for i in range(tries - 1))  # RecognitionClient's defaults
-    assert tries * 1.0 + backoff_s <= elapsed_s < tries * 1.0 + backoff_s + 10, elapsed_s
+    # At least the timeouts and back-offs; the process's start on a busy machine may add tens.
+    assert tries * 1.0 + backoff_s <= elapsed_s < tries * 1.0 + backoff_s + 30, elapsed_s
