@@ -8,6 +8,7 @@ Euclidean distances between 128-D embeddings.
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -38,7 +39,21 @@ class DetectedFace(BaseModel):
     landmarks: list[tuple[float, float]] = Field(
         description="The 5 landmarks [[x, y], ...]: eye corners (2 per eye) and the nose base."
     )
-    detection_score: float = Field(description="Detector score (MMOD confidence or HOG score).")
+    detection_score: float = Field(
+        description="Detector score, on the scale of detected_by's detector: MMOD's confidence "
+        "or HOG's score (both > 0; higher is a clearer face)."
+    )
+    face_px: int = Field(
+        default=0,
+        description="The box's shorter side in pixels (what min_face_px bounds): a quality "
+        "hint, faces below ~80 px carry fewer details for the embedding (0: a server that does "
+        "not report it).",
+    )
+    detected_by: Literal["mmod", "hog"] = Field(
+        default="mmod",
+        description="The detector that found the face: mmod (dlib's CNN) or hog (dlib's HOG, "
+        "e.g. the faces below MMOD's window).",
+    )
 
 
 class RunnerUp(BaseModel):

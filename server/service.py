@@ -39,14 +39,10 @@ class FaceRequest:
     min_face_px: int | None
     """The request's: faces whose box's shorter side is smaller are not returned (and the
     detector's levels that only find them are skipped). None: the server's detector as set
-    (its ``--min-face-px`` prunes MMOD's levels, with a level of slack, and filters nothing)."""
+    (its ``--min-face-px`` is the smallest face searched for, with a level of slack, and filters
+    nothing)."""
     max_faces: int
     """The largest this many faces are returned (and embedded)."""
-
-
-def _short_side_px(face: FaceObservation) -> int:
-    d = face.detection
-    return min(d.x2 - d.x1, d.y2 - d.y1)
 
 
 def _detected(face: FaceObservation) -> schemas.DetectedFace:
@@ -55,6 +51,8 @@ def _detected(face: FaceObservation) -> schemas.DetectedFace:
         box=(d.x1, d.y1, d.x2, d.y2),
         landmarks=[(float(x), float(y)) for x, y in face.landmarks],
         detection_score=d.score,
+        face_px=d.short_side_px,
+        detected_by=d.detector,
     )
 
 
@@ -133,7 +131,9 @@ class RecognitionService:
             return result
         # Largest first: a face below the size can only be among the last (the detector's one
         # level of slack), so dropping it after the cut keeps the largest ones.
-        kept = [face for face in result.faces if _short_side_px(face) >= request.min_face_px]
+        kept = [
+            face for face in result.faces if face.detection.short_side_px >= request.min_face_px
+        ]
         return replace(result, faces=kept)
 
     def identify(self, data: bytes, request: FaceRequest | None = None) -> schemas.IdentifyResponse:

@@ -97,10 +97,12 @@ class ServerSettings(BaseSettings):
         json_schema_extra=cli(aliases=["--onnx-provider"], repeat=True, metavar="PROVIDER"),
     )
     min_face_px: int = Field(
-        default=0,
+        default=40,
         ge=0,
-        description="onnx MMOD: skip pyramid levels that only find faces smaller than this "
-        "(pixels); 0 keeps every level, as dlib does (faces from ~80 px).",
+        description="The smallest face searched for (pixels of the detection copy): the "
+        "detectors skip the pyramid levels that only find smaller faces; below MMOD's 80 px "
+        "window (mmod, 80 / 2**upsample) dlib's HOG upsampled once finds the faces from 40 px "
+        "(docs/models.md, Detector settings); 0: every detector's own range, every level.",
     )
     max_face_px: int = Field(
         default=0,
@@ -136,8 +138,8 @@ class ServerSettings(BaseSettings):
         default=1920 * 1080,
         ge=64 * 64,
         description="Detection runs on a copy scaled down to at most this many pixels (memory "
-        "and time grow with them); in a larger image the smallest face found is ~80 px times "
-        "sqrt(pixels / this). Landmarks and embeddings use the original pixels.",
+        "and time grow with them); in a larger image the smallest face found is min_face_px "
+        "times sqrt(pixels / this). Landmarks and embeddings use the original pixels.",
     )
     max_inflight_pixels: int = Field(
         default=2 * 1920 * 1080,

@@ -114,13 +114,19 @@ def simulated_recognizer(
 ) -> Recognizer:
     """The service's pipeline with the simulated-people detector settings, in-process;
     ``threads``: ONNX Runtime threads per network (0: its default, every core; worker pools
-    give each process its share instead)."""
+    give each process its share instead).
+
+    Every setting is its own, not the server's defaults: ``min_face_px=0`` keeps each
+    detector's own range at every level, as the committed recognition tables were computed
+    (the server's ``--min-face-px`` default does not reach them); the face window's smaller
+    floor comes per call (:data:`WINDOW_MIN_FACE_FRACTION`)."""
     return Recognizer(
         OnnxBackend(
             ensure_models(default_cache_dir()),
             detector=detector,
             upsample=SIMULATED_UPSAMPLE,
             threads=threads,
+            min_face_px=0,
         )
     )
 

@@ -6,10 +6,11 @@ from these models. The recognizer settings a benchmark hands on to the server it
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import BaseModel, Field, SecretStr, model_validator
 
-from activeface.config import SERVER_URL_PATTERN, JsonOutput, cli
+from activeface.config import SERVER_URL_PATTERN, JsonOutput, cli, parse_size
 
 
 class _StartsServer(JsonOutput):
@@ -22,8 +23,19 @@ class _StartsServer(JsonOutput):
     )
 
 
+#: A benchmark image's side (px): room for the face, within what the server accepts.
+ImageSidePx = Annotated[int, Field(ge=64, le=8192)]
+
+
 class ServerBenchOptions(_StartsServer):
-    """``activeface bench server``: /v1/identify on a 640x480 image with one face."""
+    """``activeface bench server``: /v1/identify on an image (640x480) with one face."""
+
+    size: tuple[ImageSidePx, ImageSidePx] = Field(
+        default=(640, 480),
+        description="The image's width and height in pixels (1024x768: the edge's recognition "
+        "frame); the face fills its height.",
+        json_schema_extra=cli(parse=parse_size, metavar="WxH"),
+    )
 
     requests: int = Field(default=20, ge=1, description="Sequential requests (p50/p99).")
     concurrency: int = Field(default=4, ge=1, description="Concurrent clients for rps.")

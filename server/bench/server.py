@@ -1,7 +1,8 @@
 """``activeface bench server``: /v1/identify latency (sequential) and throughput (concurrent).
 
 The server runs as its own process on loopback, as users run it; the clients are threads here.
-The image is a 640x480 JPEG holding one real face (a shipped public-domain photo).
+The image is a JPEG (640x480 unless ``--size``) holding one real face (a shipped public-domain
+photo).
 """
 
 from __future__ import annotations
@@ -27,9 +28,9 @@ BENCH_KEY = "bench"
 _AUTH = {"X-API-Key": BENCH_KEY}
 
 
-def benchmark_image() -> bytes:
-    """The 640x480 JPEG with one face used by the server benchmarks."""
-    return to_jpeg(framed(load_photo("grace_hopper"), *IMAGE_SIZE))
+def benchmark_image(size: tuple[int, int] = IMAGE_SIZE) -> bytes:
+    """The JPEG of ``size`` (width, height px) with one face used by the server benchmarks."""
+    return to_jpeg(framed(load_photo("grace_hopper"), *size))
 
 
 def _identify(client: httpx.Client, image: bytes) -> float:
@@ -43,7 +44,7 @@ def _identify(client: httpx.Client, image: bytes) -> float:
 
 
 def run_server_benchmark(options: ServerBenchOptions) -> dict[str, object]:
-    image = benchmark_image()
+    image = benchmark_image(options.size)
     with (
         tempfile.TemporaryDirectory(prefix="activeface-bench-") as data_dir,
         ServerProcess(
@@ -84,7 +85,7 @@ def run_server_benchmark(options: ServerBenchOptions) -> dict[str, object]:
         "p99_ms": round(float(np.percentile(latencies, 99)), 2),
         "rps": round(rps, 2),
         "concurrency": options.concurrency,
-        "image": f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
+        "image": f"{options.size[0]}x{options.size[1]}",
         "backend": ready["backend"],
         "detector": ready["detector"],
         "server_args": list(options.server_args),

@@ -295,8 +295,9 @@ def test_valid_variants_are_identified(
     # Boxes are in the upright image: its size is the photo's, the face where it was.
     assert body["image"] == {"width": photo.width + 2 * offset, "height": photo.height + 2 * offset}
     box = [value - offset for value in face["box"]]
-    # MMOD boxes move in steps of 8 px with the input: compare by overlap.
-    assert _iou(box, upright_box) > 0.7, (box, upright_box)
+    # MMOD boxes move in steps of 8 px with the input, and by a pyramid level (1.2x: IoU 0.69)
+    # where the default skips MMOD's top levels (docs/models.md): compare by overlap.
+    assert _iou(box, upright_box) > 0.6, (box, upright_box)
 
 
 def _iou(a: list[int], b: list[int]) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from face_scenes import background, paste_face
 
 from activeface.samples import framed, load_photo, to_array, variant
 from activeface.server.recognizer import Detection, DlibBackend, Recognizer, hog_levels_skipped
@@ -72,9 +73,9 @@ def test_hog_mmod_runs_mmod_only_where_hog_finds_nothing() -> None:
 
     stages = _DlibStages(upsample=0)
     fake_mmod_calls: list[tuple[int, ...]] = []
-    fake_box = Detection(1, 2, 30, 40, 0.9)
+    fake_box = Detection(1, 2, 30, 40, 0.9, "mmod")
 
-    def fake_mmod(image: np.ndarray) -> list[Detection]:
+    def fake_mmod(image: np.ndarray, min_face_px: float) -> list[Detection]:
         fake_mmod_calls.append(image.shape)
         return [fake_box]
 
@@ -141,7 +142,7 @@ def test_mmod_on_onnx_skips_levels_below_a_per_call_minimum() -> None:
     image = to_array(load_photo("grace_hopper").resize((384, 450)))
     (face,) = detector.detect(image)
     (pruned,) = detector.detect(image, min_face_px=120)
-    box, pruned_box = Detection(*face[:4], 1.0), Detection(*pruned[:4], 1.0)
+    box, pruned_box = Detection(*face[:4], 1.0, "mmod"), Detection(*pruned[:4], 1.0, "mmod")
     assert _iou(box, pruned_box) > 0.6  # the same face, found at a neighbouring level
 
 
@@ -168,3 +169,32 @@ def test_a_large_image_is_detected_on_a_bounded_copy_and_embedded_from_its_own_p
     # The same person by a wide margin (cut-off 0.6): the boxes differ a little, and so do the
     # landmarks fitted in them.
     assert float(np.linalg.norm(bounded[0].embedding - full[0].embedding)) < 0.15
+
+
+def test_below_mmods_window_the_hog_band_adds_the_small_faces_mmod_does_not_find() -> None:
+    """The one rule (``_DlibStages.detect``): the smallest face searched for, the backend's or
+    the call's, prunes MMOD and, below MMOD's 80 px window, adds HOG upsampled once."""
+    from activeface.server.recognizer import BAND_MMOD_MIN_FACE_PX, _DlibStages
+
+    mmod_floors: list[float] = []
+    mmod_boxes: list[Detection] = []
+
+    def fake_mmod(image: np.ndarray, min_face_px: float) -> list[Detection]:
+        mmod_floors.append(min_face_px)
+        return list(mmod_boxes)
+
+    canvas = background(320, 240, seed=0)
+    paste_face(canvas, "grace_hopper", 50, (160, 120))
+    image = to_array(canvas)
+    stages = _DlibStages(upsample=0, min_face_px=40)
+    (small,) = stages.detect(image, "mmod", fake_mmod)
+    assert small.detector == "hog" and 40 <= small.short_side_px <= 75
+    assert mmod_floors == [BAND_MMOD_MIN_FACE_PX]  # MMOD from its larger levels only
+    # A face MMOD found too is reported once, as MMOD's.
+    mmod_boxes.append(Detection(small.x1 + 2, small.y1 - 3, small.x2 + 4, small.y2, 0.9, "mmod"))
+    assert stages.detect(image, "mmod", fake_mmod) == mmod_boxes
+    # From MMOD's window up (the call's floor, or none at all): MMOD alone, pruned by it.
+    mmod_boxes.clear()
+    assert stages.detect(image, "mmod", fake_mmod, min_face_px=80) == []
+    assert _DlibStages(upsample=0).detect(image, "mmod", fake_mmod) == []
+    assert mmod_floors[-2:] == [80, 0]
