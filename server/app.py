@@ -169,7 +169,12 @@ def create_app(
     ``backend_factory`` replaces the backend named by the settings (tests use it).
     """
     metrics = ServerMetrics()
-    gallery = open_gallery(settings.gallery_url, pool_size=settings.gallery_pool_size)
+    gallery = open_gallery(
+        settings.gallery_url,
+        index=settings.gallery_index,
+        pool_size=settings.gallery_pool_size,
+        data_dir=settings.data_dir,
+    )
     keys = load_key_ring(
         settings.api_key.get_secret_value() if settings.api_key else None,
         settings.keys_path,

@@ -67,6 +67,12 @@ class ServerSettings(BaseSettings):
         "postgresql://user:password@host:port/dbname (shared by replicas, docs/gallery.md); "
         "empty: sqlite:///<data_dir>/gallery.sqlite3.",
     )
+    gallery_index: Literal["auto", "exact", "hnsw"] = Field(
+        default="auto",
+        description="The gallery's index per model: auto (exact up to 50,000 embeddings, HNSW "
+        "above), exact or hnsw; HNSW indexes are saved beside a SQLite gallery or in data_dir "
+        "and loaded at start (docs/gallery.md).",
+    )
     gallery_pool_size: int = Field(
         default=8,
         ge=1,

@@ -4,11 +4,17 @@ Every embedding is stored with the id of the model that produced it, and matchin
 compares embeddings of one model: vectors of different networks live in different spaces.
 
 The store (:mod:`.store`) is the truth; each model's index (:mod:`.index`: exact up to
-``exact_max_embeddings`` vectors, HNSW above) is built from it at start and kept in step after:
-with the changes of each write (SQLite: one writer), or by following the store's change log
-(PostgreSQL: every replica writes; a follower thread applies what the others committed within
-milliseconds of their commit, and each write catches up before it returns). Index updates are
-serialised by one lock, in commit order.
+``exact_max_embeddings`` vectors, HNSW above) is built from it at start, or loaded from the
+gallery's saved HNSW indexes (:mod:`.saved`, with ``index_dir``), and kept in step after by
+following the store's change log: each write catches up before it returns, and with
+PostgreSQL (every replica writes) a follower thread applies what the others committed within
+milliseconds of their commit. Index updates are serialised by one lock, in commit order.
+
+With ``index_dir``, the HNSW indexes are saved there in the background (:meth:`Gallery.save_index`:
+after a build, then every :data:`SAVE_AFTER_CHANGES` log positions or :data:`SAVE_AFTER_S` with
+any change, and at :meth:`Gallery.close`), and loaded at start: a saved index is caught up from
+the log past its position; one that does not match is refused (one log line) and the indexes
+are built from the store.
 
 Reads take no gallery lock: the store reads through connections of their own and the index's
 search is lock-free. A match resolves the index's labels (embedding ids) to identities in the
@@ -24,7 +30,8 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -41,10 +48,12 @@ from activeface.server.gallery.index import (
     IndexKind,
     ProgressCallback,
 )
+from activeface.server.gallery.saved import LoadedIndex, SavedIndexes, SavedIndexRefused
 from activeface.server.gallery.store import (
     EMBEDDING_DIM,
     MAX_PAGE_LIMIT,
     Change,
+    EmbeddingBatch,
     GalleryStore,
     GalleryUnavailable,
     IdentityRecord,
@@ -76,6 +85,14 @@ FOLLOW_POLL_S = 0.5
 #: before it tries again, doubling up to :data:`FOLLOW_BACKOFF_MAX_S`.
 FOLLOW_BACKOFF_S = 0.2
 FOLLOW_BACKOFF_MAX_S = 5.0
+
+#: Saved indexes (``index_dir``): a save is due this many log positions (embeddings added or
+#: removed) after the last one, or :data:`SAVE_AFTER_S` after it with any change at all; the
+#: saver checks every :data:`SAVE_CHECK_S`. A restart catches up at most ~that many changes
+#: (10,000 HNSW additions: ~5 s on 2 cores) more than the clean shutdown's save leaves.
+SAVE_AFTER_CHANGES = 10_000
+SAVE_AFTER_S = 600.0
+SAVE_CHECK_S = 30.0
 
 IndexChoice = Literal["auto", "exact", "hnsw"]
 
@@ -128,9 +145,15 @@ def open_gallery(
     index: IndexChoice = "auto",
     pool_size: int = 8,
     progress: ProgressCallback | None = None,
+    data_dir: Path | None = None,
 ) -> Gallery:
-    """The gallery of ``url`` (:func:`open_store`), its indexes built."""
-    return Gallery(open_store(url, pool_size=pool_size), index=index, progress=progress)
+    """The gallery of ``url`` (:func:`open_store`), its indexes loaded or built. Its HNSW
+    indexes are saved beside a SQLite store, and in ``data_dir`` for a PostgreSQL one (None:
+    not saved)."""
+    store = open_store(url, pool_size=pool_size)
+    path = getattr(store, "path", None)  # a SQLite store's file
+    index_dir = path.parent if isinstance(path, Path) else data_dir
+    return Gallery(store, index=index, progress=progress, index_dir=index_dir)
 
 
 class Gallery:
@@ -139,6 +162,8 @@ class Gallery:
 
     ``index``: "auto" (exact up to ``exact_max_embeddings`` embeddings of a model, HNSW above),
     or always "exact" or "hnsw". ``progress(done, total)`` is called while a large index builds.
+    ``index_dir``: where the HNSW indexes are saved and loaded from (module docstring; not with
+    ``index="exact"``); None: built from the store at every start.
     """
 
     def __init__(
@@ -148,10 +173,11 @@ class Gallery:
         index: IndexChoice = "auto",
         exact_max_embeddings: int = EXACT_MAX_EMBEDDINGS,
         progress: ProgressCallback | None = None,
+        index_dir: Path | None = None,
     ) -> None:
         self.store = store
-        #: The store again when other processes write it too (PostgreSQL): its change log is
-        #: what the indexes follow, by the follower thread and after each write.
+        #: The store again when other processes write it too (PostgreSQL): the follower thread
+        #: waits on its change log.
         self._shared = store if isinstance(store, SharedGalleryStore) else None
         self._index_choice = index
         self._exact_max = exact_max_embeddings
@@ -163,15 +189,39 @@ class Gallery:
         self._changes: dict[str, list[Change]] = {}
         self._promotions: list[threading.Thread] = []
         self._closing = threading.Event()
-        self.rebuild_index(progress)
+        self._saved = self._saved_indexes(index_dir) if index != "exact" else None
+        self._save_lock = threading.Lock()  # one save at a time
+        # The position of the newest saved files (None: the HNSW indexes are not saved as they
+        # are) and the monotonic time of that save; under the lock.
+        self._saved_position: int | None = None
+        self._saved_at_s = time.monotonic()
+        with self._lock:
+            if self._saved is None or not self._load_saved(self._saved):
+                self._rebuild(progress)
         self._follower: threading.Thread | None = None
         if self._shared is not None:
             self._follower = threading.Thread(
                 target=self._follow, args=(self._shared,), name="gallery-follower", daemon=True
             )
             self._follower.start()
+        self._saver: threading.Thread | None = None
+        if self._saved is not None:
+            self._saver = threading.Thread(
+                target=self._save_when_due, name="gallery-saver", daemon=True
+            )
+            self._saver.start()
+
+    def _saved_indexes(self, index_dir: Path | None) -> SavedIndexes | None:
+        if index_dir is None:
+            return None
+        try:
+            return SavedIndexes(index_dir, self.store.gallery_id, EMBEDDING_DIM)
+        except (OSError, SavedIndexRefused) as error:  # a read-only folder, every slot taken
+            log.warning("the gallery's indexes will not be saved in %s: %s", index_dir, error)
+            return None
 
     def close(self) -> None:
+        """Stop following and saving, save what changed since the last save, close the store."""
         self._closing.set()
         if self._shared is not None:
             try:
@@ -180,7 +230,13 @@ class Gallery:
                 log.debug("could not wake the gallery follower", exc_info=True)
         if self._follower is not None:
             self._follower.join(timeout=FOLLOW_POLL_S * 4 + FOLLOW_BACKOFF_MAX_S)
+        if self._saver is not None:  # a save in progress ends within SAVE_TIMEOUT_S
+            self._saver.join()
         self.settle()
+        if self._saved is not None:
+            if self._position != self._saved_position:
+                self._save_logged()
+            self._saved.close()
         with self._lock:
             self.store.close()
 
@@ -204,6 +260,13 @@ class Gallery:
 
     def _rebuild(self, progress: ProgressCallback | None = None) -> None:
         position, batches = self.store.load(_LOAD_BATCH)
+        self._indexes = self._built_from(batches, progress)
+        self._position = position
+        self._saved_position = None  # a save is due (if an HNSW index was built)
+
+    def _built_from(
+        self, batches: Iterator[EmbeddingBatch], progress: ProgressCallback | None = None
+    ) -> dict[str, EmbeddingIndex]:
         chunks: dict[str, tuple[list[NDArray[np.int64]], list[NDArray[np.float32]]]] = {}
         for batch in batches:
             labels, vectors = chunks.setdefault(batch.model_id, ([], []))
@@ -215,21 +278,71 @@ class Gallery:
             indexes[model_id] = _built(
                 self._kind_for(len(all_labels)), all_labels, np.concatenate(vectors), progress
             )
-        self._indexes = indexes
-        self._position = position
+        return indexes
+
+    def _load_saved(self, saved: SavedIndexes) -> bool:
+        """Under the lock: the indexes from this slot's newest saved files (the other models'
+        from the store), caught up from the log; whether they were. A file that does not match
+        is refused: one log line, the slot's files deleted, False (the caller rebuilds)."""
+        start_s = time.perf_counter()
+        files = saved.newest()
+        if not files:
+            log.info("no saved index in %s: building the indexes from the store", saved.folder)
+            return False
+        try:
+            loaded = [saved.read(file) for file in files]
+            position = min(each.position for each in loaded)
+            if self.store.changes_since(position) is None:
+                raise SavedIndexRefused(
+                    f"{saved.name(loaded[0].model_id, position)}: the store's change log no "
+                    f"longer reaches back to position {position} (pruned)"
+                )
+            self._indexes, self._position = self._with_store_models(saved, loaded)
+        except SavedIndexRefused as refused:
+            log.warning("saved index refused: %s; building the indexes from the store", refused)
+            saved.discard(saved.files())
+            return False
+        self._position = position  # the log past it is replayed over every index: idempotent
+        self._saved_position = position
+        vectors = " + ".join(str(len(each.index)) for each in loaded)  # before the catch-up
+        self._catch_up()
+        log.info(
+            "loaded the saved index (%s vectors at log position %d) and caught up to %d in %.1f s",
+            vectors,
+            position,
+            self._position,
+            time.perf_counter() - start_s,
+        )
+        return True
+
+    def _with_store_models(
+        self, saved: SavedIndexes, loaded: Sequence[LoadedIndex]
+    ) -> tuple[dict[str, EmbeddingIndex], int]:
+        """The loaded indexes and those of the other models, built from the store; the store's
+        position. SavedIndexRefused for a saved index ahead of the store's log."""
+        skipped = [each.model_id for each in loaded]
+        store_position, batches = self.store.load(_LOAD_BATCH, skip_models=skipped)
+        indexes = self._built_from(batches)
+        newest = max(loaded, key=lambda each: each.position)
+        if newest.position > store_position:
+            raise SavedIndexRefused(
+                f"{saved.name(newest.model_id, newest.position)}: it is ahead of the store's "
+                f"change log ({newest.position} > {store_position}: a store restored from an "
+                "older copy?)"
+            )
+        for each in loaded:
+            indexes[each.model_id] = each.index
+        return indexes, store_position
 
     def catch_up(self) -> None:
-        """Apply what a shared store's log holds past this gallery's position (a log pruned
-        past it reloads everything). Nothing to do for an unshared store: its changes come back
-        from this gallery's own writes."""
-        if self._shared is None:
-            return
+        """Apply what the store's log holds past this gallery's position (a log pruned past it
+        reloads everything)."""
         with self._lock:
-            self._catch_up(self._shared)
+            self._catch_up()
 
-    def _catch_up(self, shared: SharedGalleryStore) -> None:
+    def _catch_up(self) -> None:
         while True:
-            result = shared.changes_since(self._position)
+            result = self.store.changes_since(self._position)
             if result is None:
                 log.warning("the gallery's change log was pruned past this replica: reloading")
                 self._rebuild()
@@ -239,6 +352,56 @@ class Gallery:
             if position == self._position:
                 return
             self._position = position
+
+    # -- saving -------------------------------------------------------------------------------
+
+    def save_index(self) -> str | None:
+        """Save the HNSW indexes as they are now in ``index_dir`` (:mod:`.saved`: a forked child
+        writes them; matching and writes go on meanwhile) and wait for it; None when saved (or
+        nothing to save), else why not (one line). ValueError without ``index_dir``."""
+        if self._saved is None:
+            raise ValueError("this gallery has no index_dir to save its indexes in")
+        with self._save_lock:
+            with self._lock:  # the child's indexes are exactly those of one position
+                hnsw = {m: i for m, i in self._indexes.items() if isinstance(i, HnswIndex)}
+                if not hnsw:
+                    return None
+                position = self._position
+                pid, pipe = self._saved.start_writing(position, hnsw)
+            failure = self._saved.finish_writing(pid, pipe)
+            if failure is None:
+                with self._lock:
+                    self._saved_position, self._saved_at_s = position, time.monotonic()
+            return failure
+
+    def _save_logged(self) -> None:
+        start_s = time.perf_counter()
+        try:
+            failure = self.save_index()
+        except Exception as error:  # the index stays in memory: a later save may work
+            failure = str(error)
+        if failure is not None:
+            log.warning("saving the gallery's index failed: %s", failure)
+        else:
+            log.info("saved the gallery's index in %.1f s", time.perf_counter() - start_s)
+
+    def _save_due(self) -> bool:
+        with self._lock:
+            if not any(isinstance(i, HnswIndex) for i in self._indexes.values()):
+                return False
+            if self._saved_position is None:
+                return True
+            behind = self._position - self._saved_position
+            waited_s = time.monotonic() - self._saved_at_s
+        return behind >= SAVE_AFTER_CHANGES or (behind > 0 and waited_s >= SAVE_AFTER_S)
+
+    def _save_when_due(self) -> None:
+        """The saver thread: a save when one is due (module docstring), checked at once and
+        then every :data:`SAVE_CHECK_S`."""
+        while not self._closing.is_set():
+            if self._save_due():
+                self._save_logged()
+            self._closing.wait(SAVE_CHECK_S)
 
     def _follow(self, shared: SharedGalleryStore) -> None:
         """The follower thread: wait for a notification (or the poll), catch up; on a failure,
@@ -256,14 +419,6 @@ class Gallery:
                 self._closing.wait(backoff_s)
                 backoff_s = min(backoff_s * 2, FOLLOW_BACKOFF_MAX_S)
 
-    def _after_write(self, changes: list[Change]) -> None:
-        """Under the lock, after a commit: an unshared store's changes go to the indexes; a
-        shared one's come from its log, in commit order among the other writers'."""
-        if self._shared is not None:
-            self._catch_up(self._shared)
-        else:
-            self._apply(changes)
-
     def _apply(self, changes: Sequence[Change]) -> None:
         for change in changes:
             if change.vectors is None:
@@ -272,16 +427,24 @@ class Gallery:
                 self._index_add(change)
 
     def _index_add(self, change: Change) -> None:
-        """Add to the model's index. An exact index that grows past ``exact_max_embeddings``
-        (``index="auto"``) starts an HNSW build in a background thread (:meth:`_promote`):
-        matching stays exact until it is swapped in."""
+        """Add to the model's index the labels it does not hold yet (a saved index catches up
+        from its own position over indexes that may hold some). An exact index that grows past
+        ``exact_max_embeddings`` (``index="auto"``) starts an HNSW build in a background thread
+        (:meth:`_promote`): matching stays exact until it is swapped in."""
         assert change.vectors is not None
-        vectors = change.vectors.astype(np.float32)
         index = self._indexes.get(change.model_id)
         if index is None:
-            index = _built(self._kind_for(len(vectors)), change.labels[:0], vectors[:0])
+            index = _built(
+                self._kind_for(len(change.labels)), change.labels[:0], change.vectors[:0]
+            )
             self._indexes[change.model_id] = index
-        index.add(change.labels, vectors)
+        fresh = ~index.contains(change.labels)
+        if not fresh.any():
+            return
+        if not fresh.all():
+            change = Change(change.model_id, change.labels[fresh], change.vectors[fresh])
+        assert change.vectors is not None
+        index.add(change.labels, change.vectors.astype(np.float32))
         if change.model_id in self._changes:
             self._changes[change.model_id].append(change)
         elif isinstance(index, ExactIndex) and self._kind_for(len(index)) == "hnsw":
@@ -318,6 +481,7 @@ class Gallery:
                 else:
                     hnsw.add(change.labels, change.vectors)
             self._indexes[model_id] = hnsw
+            self._saved_position = None  # a new HNSW index: a save is due
 
     def settle(self, timeout_s: float | None = None) -> bool:
         """Wait until background index builds have finished; whether they have."""
@@ -347,8 +511,8 @@ class Gallery:
             _check_embeddings(embeddings)
             checked.append(NewIdentity(cleaned, name_key(cleaned), embeddings.astype(np.float32)))
         with self._lock:
-            records, changes = self.store.enroll(checked, model_id)
-            self._after_write(changes)
+            records = self.store.enroll(checked, model_id)
+            self._catch_up()
         return records
 
     def add_images(
@@ -357,18 +521,16 @@ class Gallery:
         """Add ``embeddings`` (n, 128) to an existing identity in one transaction."""
         _check_embeddings(embeddings)
         with self._lock:
-            changes = self.store.add_embeddings(
-                identity_id, model_id, embeddings.astype(np.float32)
-            )
-            self._after_write(changes)
+            self.store.add_embeddings(identity_id, model_id, embeddings.astype(np.float32))
+            self._catch_up()
         return self.get(identity_id)
 
     def delete(self, identity_id: str) -> None:
         """Delete the identity and its embeddings (one transaction), then drop them from the
         indexes."""
         with self._lock:
-            changes = self.store.delete(identity_id)
-            self._after_write(changes)
+            self.store.delete(identity_id)
+            self._catch_up()
 
     # -- reads (no gallery lock) --------------------------------------------------------------
 

@@ -18,8 +18,10 @@ Which index, and the size where the exact index gives way to HNSW: see docs/gall
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -60,6 +62,10 @@ class EmbeddingIndex(Protocol):
 
     def remove(self, labels: Labels) -> None:
         """Remove the vectors of ``labels``; labels not in the index are ignored."""
+        ...
+
+    def contains(self, labels: Labels) -> NDArray[np.bool_]:
+        """Whether each of ``labels`` (n,) is held (not removed), shape (n,)."""
         ...
 
     def search(self, queries: Vectors, k: int) -> tuple[Labels, NDArray[np.float32]]:
@@ -158,6 +164,10 @@ class ExactIndex:
             getattr(new, name)[: old.size] = getattr(old, name)[: old.size]
         return _Snapshot(new.vectors, new.norms, new.labels, new.alive, old.size, old.live)
 
+    def contains(self, labels: Labels) -> NDArray[np.bool_]:
+        positions = self._positions
+        return np.array([int(label) in positions for label in labels.tolist()], np.bool_)
+
     def remove(self, labels: Labels) -> None:
         with self._write_lock:
             old = self._snapshot
@@ -224,6 +234,7 @@ class HnswIndex:
         from usearch.index import Index
 
         self.dim = dim
+        self.connectivity = connectivity
         self._write_lock = threading.Lock()
         self._index = Index(
             ndim=dim,
@@ -233,6 +244,18 @@ class HnswIndex:
             expansion_add=expansion_add,
             expansion_search=expansion_search,
         )
+
+    def save(self, path: Path) -> None:
+        """Write the graph and vectors to ``path`` (usearch's format; removed labels stay marked
+        removed). One usearch call: it holds the GIL throughout (the gallery saves in a forked
+        child, :mod:`.saved`)."""
+        self._index.save(os.fspath(path))
+
+    def load(self, path: Path) -> None:
+        """Replace what this (empty) index holds by the file :meth:`save` wrote; the search and
+        insertion parameters stay this object's. RuntimeError/ValueError for a file usearch
+        cannot read."""
+        self._index.load(os.fspath(path))
 
     def __len__(self) -> int:
         return len(self._index)
@@ -259,12 +282,15 @@ class HnswIndex:
                 if progress is not None:
                     progress(min(end, len(rows)), len(rows))
 
-    def remove(self, labels: Labels) -> None:
+    def contains(self, labels: Labels) -> NDArray[np.bool_]:
         keys = np.ascontiguousarray(labels, dtype=np.uint64)
+        return np.asarray(self._index.contains(keys), dtype=np.bool_).reshape(-1)
+
+    def remove(self, labels: Labels) -> None:
         with self._write_lock:
-            present = keys[np.asarray(self._index.contains(keys), dtype=bool).reshape(-1)]
+            present = labels[self.contains(labels)]
             if len(present):
-                self._index.remove(present)
+                self._index.remove(np.ascontiguousarray(present, dtype=np.uint64))
 
     def search(self, queries: Vectors, k: int) -> tuple[Labels, NDArray[np.float32]]:
         q = _as_rows(queries, self.dim)

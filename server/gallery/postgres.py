@@ -14,8 +14,9 @@ channel :data:`CHANNEL`.
 **Replicas** follow the log (:meth:`PostgresStore.changes_since`), woken by ``LISTEN`` on a
 connection of their own (:meth:`PostgresStore.wait_for_changes`) or, should a notification be
 lost (a dropped connection, a restart), by the gallery's poll. Log rows older than
-:data:`CHANGE_LOG_RETENTION` are pruned at open; ``gallery_state.pruned_through`` says how far,
-and a replica behind it reloads everything instead.
+:data:`~.store.CHANGE_LOG_RETENTION` are pruned at open; ``gallery_state.pruned_through`` says
+how far, and a replica behind it reloads everything instead. ``gallery_state.gallery_id``
+(migration 2) names the gallery in the replicas' saved index files.
 
 **Embeddings** are stored as 512-byte ``bytea`` (128 float32) and searched in the service's
 in-memory index: pgvector is not packaged for Debian 12 (docs/gallery.md names the variant).
@@ -30,7 +31,6 @@ import logging
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -40,6 +40,8 @@ from psycopg_pool import ConnectionPool, PoolTimeout
 
 from activeface.server.errors import DuplicateName, IdentityNotFound
 from activeface.server.gallery.store import (
+    CHANGE_LOG_RETENTION,
+    CHANGES_PER_READ,
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -50,6 +52,7 @@ from activeface.server.gallery.store import (
     StoreUnavailable,
     Vectors,
     batches_by_model,
+    changes_from_log,
     new_identity_id,
     removals,
 )
@@ -59,12 +62,6 @@ log = logging.getLogger(__name__)
 
 #: The channel a commit notifies (its payload: the change-log position after it).
 CHANNEL = "activeface_gallery"
-
-#: Log rows older than this are pruned when a replica opens the store.
-CHANGE_LOG_RETENTION = timedelta(days=7)
-
-#: Log rows one ``changes_since`` call returns at most.
-CHANGES_PER_READ = 10_000
 
 #: Any statement running longer is cancelled (a write waiting for the state row included).
 STATEMENT_TIMEOUT_MS = 30_000
@@ -129,6 +126,16 @@ CREATE TABLE gallery_state (
 INSERT INTO gallery_state VALUES (true, 0, 0, 0, 0);
 """,
     ),
+    # The existing row gets a random id (the default is evaluated for it when the column is
+    # added); gen_random_uuid is built in from PostgreSQL 13.
+    Migration(
+        2,
+        "gallery id",
+        """
+ALTER TABLE gallery_state ADD COLUMN gallery_id text NOT NULL
+    DEFAULT replace(gen_random_uuid()::text, '-', '');
+""",
+    ),
 )
 
 
@@ -165,6 +172,9 @@ class PostgresStore:
                     raise GalleryUnavailable(f"{self.description} holds no activeface gallery")
                 migrate(conn)
                 _prune(conn)
+                found = conn.execute("SELECT gallery_id FROM gallery_state").fetchone()
+                assert found is not None
+                self.gallery_id: str = found[0]
             # Listening from the start: a commit after this (after the gallery's load, too)
             # notifies.
             self._listener: psycopg.Connection[Any] | None = self._listen()
@@ -221,9 +231,7 @@ class PostgresStore:
 
     # -- writes -------------------------------------------------------------------------------
 
-    def enroll(
-        self, people: Sequence[NewIdentity], model_id: str
-    ) -> tuple[list[IdentityRecord], list[Change]]:
+    def enroll(self, people: Sequence[NewIdentity], model_id: str) -> list[IdentityRecord]:
         keys = [person.key for person in people]
         if len(set(keys)) < len(keys):
             raise DuplicateName("two of these names are one name (NFC, ignoring case)")
@@ -248,20 +256,19 @@ class PostgresStore:
                 ).fetchall()
             )
             if not people:
-                return [], []
+                return []
             vectors = np.concatenate([person.embeddings for person in people])
             owners = [
                 identity_id for identity_id, n in zip(ids, counts, strict=True) for _ in range(n)
             ]
             labels = _insert_embeddings(conn, owners, model_id, vectors)
             _log_changes(conn, position, model_id, labels, added=True, identities=len(people))
-        records = [
+        return [
             IdentityRecord(identity_id, person.name, n, created[identity_id])
             for identity_id, person, n in zip(ids, people, counts, strict=True)
         ]
-        return records, [Change(model_id, labels, vectors)]
 
-    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
+    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> None:
         with self._connection() as conn, conn.transaction():
             position = _lock_state(conn)
             if (
@@ -271,9 +278,8 @@ class PostgresStore:
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")
             labels = _insert_embeddings(conn, [identity_id] * len(vectors), model_id, vectors)
             _log_changes(conn, position, model_id, labels, added=True, identities=0)
-        return [Change(model_id, labels, vectors)]
 
-    def delete(self, identity_id: str) -> list[Change]:
+    def delete(self, identity_id: str) -> None:
         with self._connection() as conn, conn.transaction():
             position = _lock_state(conn)
             owned = conn.execute(
@@ -294,7 +300,6 @@ class PostgresStore:
                 )
             if not changes:  # an identity without embeddings: the total still moves
                 _log_changes(conn, position, "", np.empty(0, np.int64), added=False, identities=-1)
-        return changes
 
     def restore(self, identities: Sequence[StoredIdentity]) -> None:
         try:
@@ -404,20 +409,28 @@ class PostgresStore:
             ).fetchall()
         return {label: (identity_id, name) for label, identity_id, name in rows}
 
-    def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
+    def load(
+        self, batch_rows: int, skip_models: Sequence[str] = ()
+    ) -> tuple[int, Iterator[EmbeddingBatch]]:
         # One REPEATABLE READ snapshot: the embeddings and the log position agree.
         conn = self._connect(autocommit=False)
         conn.isolation_level = psycopg.IsolationLevel.REPEATABLE_READ
         conn.read_only = True
         row = conn.execute("SELECT last_seq FROM gallery_state").fetchone()
         assert row is not None
-        return int(row[0]), self._batches(conn, batch_rows)
+        return int(row[0]), self._batches(conn, batch_rows, skip_models)
 
     @staticmethod
-    def _batches(conn: psycopg.Connection[Any], batch_rows: int) -> Iterator[EmbeddingBatch]:
+    def _batches(
+        conn: psycopg.Connection[Any], batch_rows: int, skip_models: Sequence[str]
+    ) -> Iterator[EmbeddingBatch]:
         try:
             with conn.cursor(name="gallery_load") as cursor:
-                cursor.execute("SELECT model_id, id, vector FROM embeddings ORDER BY id")
+                cursor.execute(
+                    "SELECT model_id, id, vector FROM embeddings"
+                    " WHERE NOT (model_id = ANY(%s)) ORDER BY id",
+                    (list(skip_models),),
+                )
                 while batch := cursor.fetchmany(batch_rows):
                     yield from batches_by_model(batch)
         finally:
@@ -439,7 +452,7 @@ class PostgresStore:
             return None
         if rows[0][1] is None:  # the state row alone: nothing past the position
             return position, []
-        return int(rows[-1][1]), _grouped([row[1:] for row in rows])
+        return int(rows[-1][1]), changes_from_log([row[1:] for row in rows])
 
     def wake(self) -> None:
         with self._connection() as conn:
@@ -576,27 +589,3 @@ def _log_changes(
         ),
     )  # fmt: skip
     return after
-
-
-def _grouped(rows: Sequence[tuple[int, str, bool, int, bytes | None]]) -> list[Change]:
-    """Log rows (seq order) as changes: runs of one model and one kind; an addition whose row
-    is gone (deleted since: its removal follows in the log) is left out."""
-    changes: list[Change] = []
-    run: list[tuple[int, bytes | None]] = []
-    for number, (_, model_id, added, label, vector) in enumerate(rows):
-        if not (added and vector is None):
-            run.append((label, vector))
-        following = rows[number + 1] if number + 1 < len(rows) else None
-        if following is None or (following[1], following[2]) != (model_id, added):
-            if run:
-                labels = np.array([label for label, _ in run], np.int64)
-                vectors = (
-                    np.frombuffer(b"".join(v for _, v in run if v is not None), np.float32).reshape(
-                        len(run), -1
-                    )
-                    if added
-                    else None
-                )
-                changes.append(Change(model_id, labels, vectors))
-            run = []
-    return changes

@@ -10,6 +10,13 @@ Lookups by id use the primary keys; ``count`` reads a total kept by triggers in 
 transaction as the rows (``totals``), not a scan; ``list_after`` pages by the key
 ``(created_at, id)`` (an index), so a page costs O(log n + limit).
 
+The change log (``gallery_changes``: position, model, embedding id, added?, time) is kept by
+triggers on ``embeddings``, in the transaction of the rows (cascaded deletes fire them too), so
+any writer of the file keeps it once a server of this version has created it; the gallery reads
+each write back from it, and a saved index catches up from it at start (docs/gallery.md).
+Rows older than :data:`~.store.CHANGE_LOG_RETENTION` are pruned at open, ``gallery_state``
+notes how far, and holds the gallery's id.
+
 The name key is a column of its own (``name_key``), added to and filled in for galleries
 written before it existed. Its index is not UNIQUE: an old gallery may hold names that only
 differ in case or normalisation; they stay as they are, and ``enroll`` refuses any further one.
@@ -36,6 +43,8 @@ import numpy as np
 from activeface.private import create_private_file, make_private, private_dir
 from activeface.server.errors import DuplicateName, IdentityNotFound
 from activeface.server.gallery.store import (
+    CHANGE_LOG_RETENTION,
+    CHANGES_PER_READ,
     Change,
     EmbeddingBatch,
     GalleryUnavailable,
@@ -45,8 +54,8 @@ from activeface.server.gallery.store import (
     StoredIdentity,
     Vectors,
     batches_by_model,
+    changes_from_log,
     new_identity_id,
-    removals,
 )
 from activeface.server.names import name_key
 
@@ -83,6 +92,33 @@ CREATE TRIGGER IF NOT EXISTS embeddings_removed AFTER DELETE ON embeddings
     BEGIN UPDATE totals SET value = value - 1 WHERE name = 'embeddings'; END;
 CREATE INDEX IF NOT EXISTS identities_by_created ON identities(created_at, id);
 """
+
+#: The change log and the gallery's state (its id, how far the log was pruned), kept like the
+#: totals. The position is the log's AUTOINCREMENT counter (sqlite_sequence): never reused,
+#: also after a prune.
+_LOG = """
+CREATE TABLE IF NOT EXISTS gallery_changes (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    model_id TEXT NOT NULL,
+    embedding_id INTEGER NOT NULL,
+    added INTEGER NOT NULL,
+    changed_at INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
+);
+CREATE TABLE IF NOT EXISTS gallery_state (
+    one INTEGER PRIMARY KEY CHECK (one = 1),
+    gallery_id TEXT NOT NULL,
+    pruned_through INTEGER NOT NULL
+);
+INSERT OR IGNORE INTO gallery_state VALUES (1, lower(hex(randomblob(16))), 0);
+CREATE TRIGGER IF NOT EXISTS embeddings_logged_added AFTER INSERT ON embeddings
+    BEGIN INSERT INTO gallery_changes (model_id, embedding_id, added)
+    VALUES (new.model_id, new.id, 1); END;
+CREATE TRIGGER IF NOT EXISTS embeddings_logged_removed AFTER DELETE ON embeddings
+    BEGIN INSERT INTO gallery_changes (model_id, embedding_id, added)
+    VALUES (old.model_id, old.id, 0); END;
+"""
+
+_POSITION = "SELECT coalesce((SELECT seq FROM sqlite_sequence WHERE name = 'gallery_changes'), 0)"
 
 IDENTITY_COLUMNS = (
     "i.id, i.name, i.created_at, (SELECT COUNT(*) FROM embeddings e WHERE e.identity_id = i.id)"
@@ -147,6 +183,10 @@ class SqliteStore:
                 self._lock = threading.Lock()
                 self._local = threading.local()
                 self._migrate()
+                self._prune()
+                self.gallery_id: str = self._db.execute(
+                    "SELECT gallery_id FROM gallery_state"
+                ).fetchone()[0]
             except BaseException:
                 self._db.close()
                 raise
@@ -214,18 +254,30 @@ class SqliteStore:
             )
             db.execute("CREATE INDEX IF NOT EXISTS identities_by_name_key ON identities(name_key)")
             # One statement at a time: executescript would commit the open transaction.
-            for statement in _TOTALS.split(";\n"):
+            for statement in (_TOTALS + _LOG).split(";\n"):
                 if statement.strip():
                     db.execute(statement)
 
+    def _prune(self) -> None:
+        """Delete log rows older than :data:`CHANGE_LOG_RETENTION`, noting how far."""
+        oldest_kept_s = int(
+            datetime.now(timezone.utc).timestamp() - CHANGE_LOG_RETENTION.total_seconds()
+        )
+        with self._transaction() as db:
+            (through,) = db.execute(
+                "SELECT max(seq) FROM gallery_changes WHERE changed_at < ?", (oldest_kept_s,)
+            ).fetchone()
+            if through is not None:
+                db.execute("DELETE FROM gallery_changes WHERE seq <= ?", (through,))
+                db.execute(
+                    "UPDATE gallery_state SET pruned_through = max(pruned_through, ?)", (through,)
+                )
+
     # -- writes -------------------------------------------------------------------------------
 
-    def enroll(
-        self, people: Sequence[NewIdentity], model_id: str
-    ) -> tuple[list[IdentityRecord], list[Change]]:
+    def enroll(self, people: Sequence[NewIdentity], model_id: str) -> list[IdentityRecord]:
         created_at = datetime.now(timezone.utc)
         records: list[IdentityRecord] = []
-        labels: list[int] = []
         try:
             with self._transaction() as db:
                 for person in people:
@@ -236,21 +288,16 @@ class SqliteStore:
                         " VALUES (?, ?, ?, ?)",
                         (identity_id, person.name, person.key, created_at.isoformat()),
                     )
-                    labels += _insert_embeddings(
-                        db, identity_id, model_id, person.embeddings, created_at
-                    )
+                    _insert_embeddings(db, identity_id, model_id, person.embeddings, created_at)
                     records.append(
                         IdentityRecord(identity_id, person.name, len(person.embeddings), created_at)
                     )
         except sqlite3.IntegrityError:  # the UNIQUE name, where name_key did not catch it
             which = repr(people[0].name) if len(people) == 1 else "one of these names"
             raise DuplicateName(f"an identity named {which} exists already") from None
-        if not people:
-            return records, []
-        vectors = np.concatenate([person.embeddings for person in people])
-        return records, [Change(model_id, np.array(labels, np.int64), vectors)]
+        return records
 
-    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
+    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> None:
         created_at = datetime.now(timezone.utc)
         with self._transaction() as db:
             if (
@@ -258,17 +305,12 @@ class SqliteStore:
                 is None
             ):
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")
-            labels = _insert_embeddings(db, identity_id, model_id, vectors, created_at)
-        return [Change(model_id, np.array(labels, np.int64), vectors)]
+            _insert_embeddings(db, identity_id, model_id, vectors, created_at)
 
-    def delete(self, identity_id: str) -> list[Change]:
+    def delete(self, identity_id: str) -> None:
         with self._transaction() as db:
-            owned = db.execute(
-                "SELECT model_id, id FROM embeddings WHERE identity_id = ?", (identity_id,)
-            ).fetchall()
             if db.execute("DELETE FROM identities WHERE id = ?", (identity_id,)).rowcount == 0:
                 raise IdentityNotFound(f"no identity with id {identity_id!r}")
-        return removals(owned)
 
     def restore(self, identities: Sequence[StoredIdentity]) -> None:
         try:
@@ -356,15 +398,55 @@ class SqliteStore:
             owners.update((label, (identity_id, name)) for label, identity_id, name in rows)
         return owners
 
-    def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
-        return 0, self._batches(batch_rows)
+    def load(
+        self, batch_rows: int, skip_models: Sequence[str] = ()
+    ) -> tuple[int, Iterator[EmbeddingBatch]]:
+        # One read transaction on a connection of its own (WAL: a snapshot): the embeddings and
+        # the log position agree.
+        conn = self._connect()
+        conn.execute("BEGIN")
+        (position,) = conn.execute(_POSITION).fetchone()
+        return int(position), self._batches(conn, batch_rows, skip_models)
 
-    def _batches(self, batch_rows: int) -> Iterator[EmbeddingBatch]:
-        # Under the writer lock: no write lands between the read and the caller's index swap.
-        with self._lock:
-            rows = self._db.execute("SELECT model_id, id, vector FROM embeddings ORDER BY id")
+    @staticmethod
+    def _batches(
+        conn: sqlite3.Connection, batch_rows: int, skip_models: Sequence[str]
+    ) -> Iterator[EmbeddingBatch]:
+        try:
+            rows = conn.execute(
+                "SELECT model_id, id, vector FROM embeddings"
+                f" WHERE model_id NOT IN ({','.join('?' * len(skip_models))}) ORDER BY id",
+                list(skip_models),
+            )
             while batch := rows.fetchmany(batch_rows):
                 yield from batches_by_model(batch)
+        finally:
+            conn.close()
+
+    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
+        # On the writer connection, under its lock: the prune mark and the log rows agree (this
+        # process is the file's one writer), and no reader connection outlives close().
+        with self._lock:
+            (pruned_through,) = self._db.execute(
+                "SELECT pruned_through FROM gallery_state"
+            ).fetchone()
+            rows = self._db.execute(
+                "SELECT l.seq, l.model_id, l.added, l.embedding_id, e.vector"
+                " FROM gallery_changes l LEFT JOIN embeddings e"
+                " ON l.added AND e.id = l.embedding_id"
+                " WHERE l.seq > ? ORDER BY l.seq LIMIT ?",
+                (position, CHANGES_PER_READ),
+            ).fetchall()
+        if pruned_through > position:
+            return None
+        if not rows:
+            return position, []
+        return int(rows[-1][0]), changes_from_log(
+            [
+                (seq, model_id, bool(added), label, vector)
+                for seq, model_id, added, label, vector in rows
+            ]
+        )
 
 
 def _refuse_duplicate(db: sqlite3.Connection, key: str) -> None:
@@ -384,18 +466,15 @@ def _insert_embeddings(
     model_id: str,
     embeddings: Vectors,
     created_at: datetime,
-) -> list[int]:
-    """Insert the rows; their row ids (the index labels), in order."""
-    labels = []
-    for vector in embeddings:
-        cursor = db.execute(
-            "INSERT INTO embeddings (identity_id, model_id, vector, created_at)"
-            " VALUES (?, ?, ?, ?)",
-            (identity_id, model_id, vector.astype(np.float32).tobytes(), created_at.isoformat()),
-        )
-        assert cursor.lastrowid is not None
-        labels.append(cursor.lastrowid)
-    return labels
+) -> None:
+    """Insert the rows (their row ids are the index labels; the log trigger records them)."""
+    db.executemany(
+        "INSERT INTO embeddings (identity_id, model_id, vector, created_at) VALUES (?, ?, ?, ?)",
+        [
+            (identity_id, model_id, vector.astype(np.float32).tobytes(), created_at.isoformat())
+            for vector in embeddings
+        ],
+    )
 
 
 def _record(row: tuple[str, str, str, int]) -> IdentityRecord:

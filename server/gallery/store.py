@@ -6,7 +6,12 @@ chosen by URL (:func:`~.gallery.open_store`):
 
 - ``sqlite:///path`` (:mod:`.sqlite`): one file, one server process: a :class:`GalleryStore`.
 - ``postgresql://...`` (:mod:`.postgres`): shared by replicas: a :class:`SharedGalleryStore`.
-  Every write also appends to a change log, which each replica's gallery follows.
+
+Every write also appends to the store's change log (one row per embedding added or removed, in
+the write's transaction), which the gallery follows: after each of its own writes, for what
+other replicas commit (PostgreSQL), and at start from a saved index's position
+(:mod:`.saved`). Each store has a ``gallery_id`` (random, made with the store) that tells a saved
+index of this gallery from one of another store that happens to be at the same position.
 
 Embedding rows carry an int64 id, the label under which the indexes hold their vector.
 """
@@ -18,7 +23,7 @@ import binascii
 import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -31,6 +36,12 @@ EMBEDDING_DIM = 128
 
 #: Largest ``list_page`` limit.
 MAX_PAGE_LIMIT = 1000
+
+#: Change-log rows older than this are pruned when a store is opened.
+CHANGE_LOG_RETENTION = timedelta(days=7)
+
+#: Change-log rows one ``changes_since`` call returns at most.
+CHANGES_PER_READ = 10_000
 
 Labels = NDArray[np.int64]
 Vectors = NDArray[np.float32]
@@ -112,6 +123,35 @@ def batches_by_model(rows: Sequence[tuple[str, int, bytes]]) -> Iterator[Embeddi
         yield EmbeddingBatch(model_id, labels, vectors)
 
 
+LogRow = tuple[int, str, bool, int, bytes | None]
+"""A change-log row joined to its embedding: (position, model id, added?, embedding id, the
+512-byte vector of an addition whose row still exists, else None)."""
+
+
+def changes_from_log(rows: Sequence[LogRow]) -> list[Change]:
+    """Log rows (position order) as changes: runs of one model and one kind; an addition whose
+    row is gone (deleted since: its removal follows in the log) is left out."""
+    changes: list[Change] = []
+    run: list[tuple[int, bytes | None]] = []
+    for number, (_, model_id, added, label, vector) in enumerate(rows):
+        if not (added and vector is None):
+            run.append((label, vector))
+        following = rows[number + 1] if number + 1 < len(rows) else None
+        if following is None or (following[1], following[2]) != (model_id, added):
+            if run:
+                labels = np.array([label for label, _ in run], np.int64)
+                vectors = (
+                    np.frombuffer(b"".join(v for _, v in run if v is not None), np.float32).reshape(
+                        len(run), -1
+                    )
+                    if added
+                    else None
+                )
+                changes.append(Change(model_id, labels, vectors))
+            run = []
+    return changes
+
+
 PageKey = tuple[str, str]
 """Where a page starts: after the identity with this (created_at ISO 8601, id)."""
 
@@ -160,26 +200,25 @@ def decode_cursor(cursor: str) -> PageKey:
 class GalleryStore(Protocol):
     """Durable identities and embeddings (see the module docstring).
 
-    Writes are one transaction each and return the changes they committed (the gallery applies
-    them to its indexes; over a :class:`SharedGalleryStore` it follows the log instead, which
-    orders them among the other writers'); a write that raises has stored nothing. Reads may run
-    in any thread, beside writes.
+    Writes are one transaction each and append what they change to the change log, which the
+    gallery reads back (:meth:`changes_since`) into its indexes, in commit order; a write that
+    raises has stored nothing. Reads may run in any thread, beside writes.
     """
 
     #: What the logs call it (no password).
     description: str
+    #: This store's id (32 hex digits, made with the store, never changed).
+    gallery_id: str
 
-    def enroll(
-        self, people: Sequence[NewIdentity], model_id: str
-    ) -> tuple[list[IdentityRecord], list[Change]]:
+    def enroll(self, people: Sequence[NewIdentity], model_id: str) -> list[IdentityRecord]:
         """Create the identities, all or none; DuplicateName when a name key exists already."""
         ...
 
-    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> list[Change]:
+    def add_embeddings(self, identity_id: str, model_id: str, vectors: Vectors) -> None:
         """Add embeddings (n, 128) to an identity; IdentityNotFound when there is none."""
         ...
 
-    def delete(self, identity_id: str) -> list[Change]:
+    def delete(self, identity_id: str) -> None:
         """Delete the identity and its embeddings; IdentityNotFound when there is none."""
         ...
 
@@ -216,9 +255,17 @@ class GalleryStore(Protocol):
         """(identity id, name) of each label still stored; deleted ones are absent."""
         ...
 
-    def load(self, batch_rows: int) -> tuple[int, Iterator[EmbeddingBatch]]:
-        """Every stored embedding, in batches, and the change-log position they reflect (0 for
-        a store without a log). The iterator must be drained before the next call."""
+    def load(
+        self, batch_rows: int, skip_models: Sequence[str] = ()
+    ) -> tuple[int, Iterator[EmbeddingBatch]]:
+        """Every stored embedding, in batches, but those of ``skip_models``; and the change-log
+        position they reflect. The iterator must be drained before the next call."""
+        ...
+
+    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
+        """Changes committed after ``position`` in commit order (a bounded batch: call again
+        until the position stops moving) and the position after them; None when the log no
+        longer reaches back to ``position`` (pruned): the gallery must reload."""
         ...
 
     def close(self) -> None: ...
@@ -226,18 +273,12 @@ class GalleryStore(Protocol):
 
 @runtime_checkable
 class SharedGalleryStore(GalleryStore, Protocol):
-    """A store that other processes write too, with the change log their galleries follow.
+    """A store that other processes write too: its galleries also wait on its change log.
 
     Only such a store has a log to wait on, so only it has these methods: the type checker keeps
     a gallery from waiting on a store that no one else writes (it tells the two apart once, with
     ``isinstance``).
     """
-
-    def changes_since(self, position: int) -> tuple[int, list[Change]] | None:
-        """Changes committed after ``position`` in commit order (a bounded batch: call again
-        until the position stops moving) and the position after them; None when the log no
-        longer reaches back to ``position`` (pruned): the gallery must reload."""
-        ...
 
     def wait_for_changes(self, timeout_s: float) -> None:
         """Return when another process may have written, or after ``timeout_s`` seconds."""
