@@ -18,6 +18,19 @@ resident memory growth while it did) and measured, in this order:
   by id, p50; ``list_page`` of :data:`PAGE_LIMIT`, p50 over ``writes`` pages walked from the
   first; ``count``, p50; delete of the enrolled ones, p50 (which restores the store for the
   next row).
+
+The HNSW gallery saves its index (``index_dir``: the SQLite file's folder, a folder of its own
+for PostgreSQL); its row also has ``save_s`` (one :meth:`Gallery.save_index`) and the match
+latencies while that save ran (``match_ms_p50_during_save``, ``match_ms_max_during_save``:
+single matches back to back in the benchmark's thread). Then the restart, per store:
+
+- ``restart_s``: an ``activeface server`` process started on that gallery and folder (the
+  default index choice) until ``/readyz`` answers 200 and a first ``/v1/identify`` (one face,
+  matched against the gallery) has answered; ``restart_ready_s`` until ``/readyz`` alone;
+  ``loaded_saved_index``: whether its log says it loaded the saved index (else it rebuilt);
+- a row ``start: saved``: the gallery opened in this process on the saved index (``build_s``:
+  loading it and catching up), measured like the others (its recall and match latencies are
+  those after a restart).
 """
 
 from __future__ import annotations
@@ -26,18 +39,21 @@ import contextlib
 import gc
 import statistics
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
+import httpx
 import numpy as np
 from numpy.typing import NDArray
 from rich.progress import TaskID
 
 from activeface.machine import describe_machine, process_memory_mb
 from activeface.paths import default_cache_dir
+from activeface.process import ServerProcess
 from activeface.reporting import Progress, progress_console
 from activeface.server.bench.gallery_data import (
     RealSetRecipe,
@@ -47,6 +63,7 @@ from activeface.server.bench.gallery_data import (
     synthetic_identities,
 )
 from activeface.server.bench.options import GalleryBenchOptions
+from activeface.server.bench.server import BENCH_KEY, benchmark_image
 from activeface.server.gallery.gallery import Gallery, IndexChoice, open_store
 from activeface.server.gallery.index import IndexKind
 from activeface.server.gallery.store import GalleryNotEmpty
@@ -135,9 +152,12 @@ def _settle(url: str) -> None:
             conn.execute("CHECKPOINT")
 
 
-def _open(url: str, kind: IndexKind, progress: Progress) -> tuple[Gallery, float, float]:
-    """The gallery with a ``kind`` index; seconds to open and RSS growth (MiB)."""
-    task: TaskID = progress.add_task(f"building the {kind} index", total=None)
+def _open(
+    url: str, kind: IndexKind, progress: Progress, index_dir: Path | None = None
+) -> tuple[Gallery, float, float]:
+    """The gallery with a ``kind`` index (saved in ``index_dir``); seconds to open and RSS
+    growth (MiB)."""
+    task: TaskID = progress.add_task(f"opening the {kind} index", total=None)
 
     def report(done: int, total: int) -> None:
         progress.update(task, completed=done, total=total)
@@ -145,9 +165,76 @@ def _open(url: str, kind: IndexKind, progress: Progress) -> tuple[Gallery, float
     gc.collect()
     before = _rss_mb()
     choice: IndexChoice = kind
-    seconds, gallery = _timed(lambda: Gallery(open_store(url), index=choice, progress=report))
+    seconds, gallery = _timed(
+        lambda: Gallery(open_store(url), index=choice, progress=report, index_dir=index_dir)
+    )
     progress.remove_task(task)
     return gallery, seconds, _rss_mb() - before
+
+
+def _matching_during_save(gallery: Gallery, queries: NDArray[np.float32]) -> dict[str, float]:
+    """One :meth:`Gallery.save_index` in a thread, single matches back to back here until it
+    is done: its seconds, the latencies of those matches and the slowest of as many after it."""
+    saved = threading.Event()
+    outcome: list[tuple[float, str | None]] = []
+
+    def save() -> None:
+        try:
+            outcome.append(_timed(gallery.save_index))
+        finally:
+            saved.set()
+
+    thread = threading.Thread(target=save, name="bench-save")
+    thread.start()
+    match_s: list[float] = []
+    while not saved.is_set() or not match_s:
+        match_s.append(
+            _timed(gallery.match, queries[len(match_s) % len(queries)], DLIB_RESNET_MODEL_ID)[0]
+        )
+    thread.join()
+    if not outcome or outcome[0][1] is not None:
+        raise RuntimeError(f"saving the index failed: {outcome[0][1] if outcome else '?'}")
+    # As many matches with no save running: what the machine's own jitter gives.
+    after_s = [
+        _timed(gallery.match, queries[i % len(queries)], DLIB_RESNET_MODEL_ID)[0]
+        for i in range(len(match_s))
+    ]
+    return {
+        "save_s": round(outcome[0][0], 2),
+        "match_ms_p50_during_save": _ms(match_s, 50),
+        "match_ms_max_during_save": _ms(match_s, 100),
+        "match_ms_max_after_save": _ms(after_s, 100),
+        "matches_during_save": len(match_s),
+    }
+
+
+def _restart(backend: str, url: str, index_dir: Path) -> dict[str, Any]:
+    """``activeface server`` started on the gallery and its saved index: seconds until ready
+    and until its first match answered (module docstring)."""
+    gallery_args = [] if backend == "sqlite" else ["--gallery", url]
+    image = benchmark_image()
+    start = time.perf_counter()
+    with ServerProcess(
+        index_dir,
+        extra_args=gallery_args,
+        env={"ACTIVEFACE_API_KEY": BENCH_KEY},
+        ready_timeout_s=3600.0,  # a rebuild at a million takes ~10 minutes: report it
+        log_path=index_dir / "restart.log",
+    ) as server:
+        ready_s = time.perf_counter() - start
+        answer = httpx.post(
+            f"{server.url}/v1/identify",
+            content=image,
+            headers={"X-API-Key": BENCH_KEY, "Content-Type": "image/jpeg"},
+            timeout=600.0,
+        )
+        answer.raise_for_status()
+        restart_s = time.perf_counter() - start
+    return {
+        "restart_s": round(restart_s, 2),
+        "restart_ready_s": round(ready_s, 2),
+        "loaded_saved_index": "loaded the saved index" in server.log_path.read_text(),
+    }
 
 
 def _measure(
@@ -193,6 +280,39 @@ def _measure(
     }, top1
 
 
+#: The rows per store: (index, how it starts): built from the store, or from the saved index
+#: after a restart (the HNSW row before it saves it).
+ROWS: tuple[tuple[IndexKind, str], ...] = (("exact", "built"), ("hnsw", "built"), ("hnsw", "saved"))
+
+
+def _row(
+    url: str,
+    kind: IndexKind,
+    start: str,
+    index_dir: Path,
+    work: tuple[list[str], NDArray[np.float32], NDArray[np.float32]],
+    progress: Progress,
+) -> dict[str, Any]:
+    """One row's measurements (module docstring) and, under ``top1``, each query's top-1
+    identity id."""
+    ids, queries, extra = work
+    gallery, build_s, rss_mb = _open(url, kind, progress, index_dir if kind == "hnsw" else None)
+    try:
+        saving = _matching_during_save(gallery, queries) if (kind, start) == ROWS[1] else {}
+        latencies, top1 = _measure(gallery, ids, queries, extra, progress)
+    finally:
+        gallery.close()  # the HNSW row's saves what its writes changed
+    return {
+        "index": kind,
+        "start": start,
+        **latencies,
+        "build_s": round(build_s, 2),
+        "rss_mb": round(rss_mb, 1),
+        **saving,
+        "top1": top1,
+    }
+
+
 def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -> dict[str, Any]:
     """The report of the module docstring; ``render`` makes the real set when the cache has none
     (the simulator's :func:`activeface.sim.real_set.render_real_set`)."""
@@ -218,33 +338,32 @@ def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -
         if options.postgres_url:
             stores.append(("postgresql", options.postgres_url))
         fill_s: dict[str, float] = {}
+        saved_mb: dict[str, float] = {}
         exact_top1: NDArray[np.int64] | None = None  # identity rows, comparable across stores
         for backend, url in stores:
             ids, fill_s[backend] = _fill_store(url, enrolled, progress)
             _settle(url)
+            index_dir = Path(folder) if backend == "sqlite" else Path(folder) / backend
             row_of = {identity_id: row for row, identity_id in enumerate(ids)}
-            for kind in INDEX_KINDS:
-                gallery, build_s, rss_mb = _open(url, kind, progress)
-                try:
-                    latencies, top1 = _measure(gallery, ids, queries, extra, progress)
-                finally:
-                    gallery.close()
-                top1_rows = np.array([row_of.get(identity_id, -1) for identity_id in top1])
+            for kind, start in ROWS:
+                row = _row(url, kind, start, index_dir, (ids, queries, extra), progress)
+                restart = _restart(backend, url, index_dir) if start == "saved" else {}
+                top1_rows = np.array([row_of.get(i, -1) for i in row.pop("top1")])
                 if exact_top1 is None:  # the first row is SQLite's exact one
                     exact_top1 = top1_rows
                 rows.append(
                     {
                         "backend": backend,
-                        "index": kind,
-                        **latencies,
+                        **row,
                         "recall_at_1": float(np.mean(top1_rows == exact_top1)),
                         "top1_own": float(np.mean(top1_rows == asked)),
-                        "build_s": round(build_s, 2),
-                        "rss_mb": round(rss_mb, 1),
+                        **restart,
                     }
                 )
-                del gallery
-        store_mb = sum(p.stat().st_size for p in Path(folder).iterdir()) / 2**20
+            saved_mb[backend] = round(
+                sum(p.stat().st_size for p in index_dir.glob("index-*.hnsw")) / 2**20, 1
+            )
+        store_mb = sum(p.stat().st_size for p in Path(folder).glob("gallery.sqlite3*")) / 2**20
     return {
         "identities": options.identities,
         "queries": len(queries),
@@ -252,6 +371,8 @@ def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -
         "results": rows,
         "store_fill_s": {backend: round(seconds, 1) for backend, seconds in fill_s.items()},
         "sqlite_store_mb": round(store_mb, 1),
+        "saved_index_mb": saved_mb,
+        "restart_s": {row["backend"]: row["restart_s"] for row in rows if "restart_s" in row},
         "real_set": {
             "file": real_set_path(cache_dir, recipe, DLIB_RESNET_MODEL_ID).name,
             "embeddings": len(real.embeddings),

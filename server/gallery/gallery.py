@@ -362,28 +362,35 @@ class Gallery:
         if self._saved is None:
             raise ValueError("this gallery has no index_dir to save its indexes in")
         with self._save_lock:
+            start_s = time.perf_counter()
             with self._lock:  # the child's indexes are exactly those of one position
                 hnsw = {m: i for m, i in self._indexes.items() if isinstance(i, HnswIndex)}
                 if not hnsw:
                     return None
                 position = self._position
                 pid, pipe = self._saved.start_writing(position, hnsw)
+            forked_s = time.perf_counter() - start_s  # what matching waited for
             failure = self._saved.finish_writing(pid, pipe)
             if failure is None:
                 with self._lock:
                     self._saved_position, self._saved_at_s = position, time.monotonic()
+                log.info(
+                    "saved the gallery's index (%s vectors at log position %d) in %.1f s; the "
+                    "fork paused matching for %.0f ms",
+                    " + ".join(str(len(index)) for index in hnsw.values()),
+                    position,
+                    time.perf_counter() - start_s,
+                    forked_s * 1000,
+                )
             return failure
 
     def _save_logged(self) -> None:
-        start_s = time.perf_counter()
         try:
             failure = self.save_index()
         except Exception as error:  # the index stays in memory: a later save may work
             failure = str(error)
         if failure is not None:
             log.warning("saving the gallery's index failed: %s", failure)
-        else:
-            log.info("saved the gallery's index in %.1f s", time.perf_counter() - start_s)
 
     def _save_due(self) -> bool:
         with self._lock:

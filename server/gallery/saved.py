@@ -221,9 +221,10 @@ class SavedIndexes:
                     handle.seek(payload_bytes)
                     raw = handle.read(meta_bytes)
                     if zlib.crc32(raw) == meta_crc:
-                        meta: dict[str, object] = json.loads(raw)
-                        meta["payload_crc32"] = payload_crc
-                        return meta, payload_bytes
+                        with contextlib.suppress(ValueError):  # not JSON: not ours
+                            meta: dict[str, object] = json.loads(raw)
+                            meta["payload_crc32"] = payload_crc
+                            return meta, payload_bytes
         raise SavedIndexRefused(f"{file.path.name}: truncated or not a saved index (no trailer)")
 
     # -- writing ------------------------------------------------------------------------------

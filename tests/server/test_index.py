@@ -165,7 +165,8 @@ def test_vectors_of_the_wrong_shape_are_refused() -> None:
 @pytest.mark.integration  # starts a process
 def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> None:
     """``bench gallery`` on a small gallery, the real set given in the cache (rendering it takes
-    minutes): every figure is there, the exact row is its own reference."""
+    minutes): every figure is there, the exact row is its own reference, the HNSW index is
+    saved during matches and a server restarted on it loads it."""
     from activeface.server.bench.gallery import run_gallery_benchmark
     from activeface.server.bench.gallery_data import RealSetRecipe, real_set_path
     from activeface.server.bench.options import GalleryBenchOptions
@@ -184,8 +185,8 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
     started = time.perf_counter()
     report = run_gallery_benchmark(options, render)
     elapsed_s = time.perf_counter() - started
-    rows = {row["index"]: row for row in report["results"]}
-    assert set(rows) == {"exact", "hnsw"}
+    rows = {(row["index"], row["start"]): row for row in report["results"]}
+    assert set(rows) == {("exact", "built"), ("hnsw", "built"), ("hnsw", "saved")}
     figures = ("match_ms_p50", "match_ms_p99", "enrol_ms_p50", "get_ms_p50", "list_page_ms_p50",
                "count_ms_p50", "delete_ms_p50")  # fmt: skip
     for row in rows.values():
@@ -194,8 +195,18 @@ def test_bench_gallery_reports_every_figure_for_both_indexes(tmp_path: Path) -> 
         assert "rss_mb" in row
     # Seconds, within the run that measured them (a figure in ms or made up would not fit).
     assert sum(row["build_s"] for row in rows.values()) <= elapsed_s
-    assert rows["exact"]["recall_at_1"] == 1.0 and rows["hnsw"]["recall_at_1"] >= 0.9
+    assert rows["exact", "built"]["recall_at_1"] == 1.0
+    assert (
+        rows["hnsw", "built"]["recall_at_1"] >= 0.9 and rows["hnsw", "saved"]["recall_at_1"] >= 0.9
+    )
     assert report["real_set"]["people"] == 8 and report["identities"] == 300
+    saving, restarted = rows["hnsw", "built"], rows["hnsw", "saved"]
+    assert 0 < saving["save_s"] <= elapsed_s and saving["matches_during_save"] >= 1
+    assert saving["match_ms_max_during_save"] >= saving["match_ms_p50_during_save"] > 0
+    assert restarted["loaded_saved_index"] is True
+    assert 0 < restarted["restart_ready_s"] <= restarted["restart_s"] <= elapsed_s
+    assert report["restart_s"] == {"sqlite": restarted["restart_s"]}
+    assert report["saved_index_mb"]["sqlite"] > 0
 
 
 def _bench_gallery_main(
