@@ -20,9 +20,11 @@ resident memory growth while it did) and measured, in this order:
   next row).
 
 The HNSW gallery saves its index (``index_dir``: the SQLite file's folder, a folder of its own
-for PostgreSQL); its row also has ``save_s`` (one :meth:`Gallery.save_index`) and the match
-latencies while that save ran (``match_ms_p50_during_save``, ``match_ms_max_during_save``:
-single matches back to back in the benchmark's thread). Then the restart, per store:
+for PostgreSQL); its row also has ``save_s`` (one :meth:`Gallery.save_index`: the save that
+starts once the index is built, which the call waits for) and the latencies of single matches
+run back to back in the benchmark's thread while it ran (``match_ms_p50_during_save``,
+``match_ms_max_during_save``; ``match_ms_max_after_save``: the slowest of as many right after
+it, the machine's own jitter). Then the restart, per store:
 
 - ``restart_s``: an ``activeface server`` process started on that gallery and folder (the
   default index choice) until ``/readyz`` answers 200 and a first ``/v1/identify`` (one face,

@@ -150,9 +150,10 @@ def open_gallery(
     """The gallery of ``url`` (:func:`open_store`), its indexes loaded or built. Its HNSW
     indexes are saved beside a SQLite store, and in ``data_dir`` for a PostgreSQL one (None:
     not saved)."""
+    from activeface.server.gallery.sqlite import SqliteStore
+
     store = open_store(url, pool_size=pool_size)
-    path = getattr(store, "path", None)  # a SQLite store's file
-    index_dir = path.parent if isinstance(path, Path) else data_dir
+    index_dir = store.path.parent if isinstance(store, SqliteStore) else data_dir
     return Gallery(store, index=index, progress=progress, index_dir=index_dir)
 
 
@@ -358,14 +359,15 @@ class Gallery:
     def save_index(self) -> str | None:
         """Save the HNSW indexes as they are now in ``index_dir`` (:mod:`.saved`: a forked child
         writes them; matching and writes go on meanwhile) and wait for it; None when saved (or
-        nothing to save), else why not (one line). ValueError without ``index_dir``."""
+        nothing to save: no HNSW index, or saved at this position already, by a save this one
+        waited for), else why not (one line). ValueError without ``index_dir``."""
         if self._saved is None:
             raise ValueError("this gallery has no index_dir to save its indexes in")
         with self._save_lock:
             start_s = time.perf_counter()
             with self._lock:  # the child's indexes are exactly those of one position
                 hnsw = {m: i for m, i in self._indexes.items() if isinstance(i, HnswIndex)}
-                if not hnsw:
+                if not hnsw or self._saved_position == self._position:
                     return None
                 position = self._position
                 pid, pipe = self._saved.start_writing(position, hnsw)

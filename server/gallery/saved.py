@@ -24,7 +24,8 @@ on one host never write, replace or delete each other's file.
 child holds a copy-on-write snapshot of the indexes exactly at one position, and the parent
 goes on matching and writing at once (usearch's save holds the GIL for the whole call: 0.25 s
 at 200,000 vectors in the server process would stall every match; the fork stalls it for the
-page-table copy only, measured in docs/gallery.md). The child writes a temporary file
+page-table copy only, measured in docs/gallery.md), at a lower CPU priority (it yields the
+cores to matching). The child writes a temporary file
 (``.<name>.<pid>.tmp``), fsyncs it, renames it over the final name (atomic), fsyncs the folder
 and deletes the slot's older files. A child whose parent died meanwhile renames nothing. A kill
 at any point leaves the previous file or the new one, never a partial file under a final name;
@@ -63,6 +64,10 @@ MAX_SLOTS = 64
 
 #: A save not finished after this is killed (a million vectors take seconds).
 SAVE_TIMEOUT_S = 600.0
+
+#: The saving child's niceness, added to the server's: on a busy machine the save waits for
+#: the CPU, matching does not wait for the save.
+SAVE_NICENESS = 10
 
 _READ_BLOCK = 1 << 20
 
@@ -242,6 +247,7 @@ class SavedIndexes:
             try:
                 os.close(read_end)
                 os.close(self._lock_fd)  # the slot lock stays the parent's alone
+                os.nice(SAVE_NICENESS)
                 self._write(position, indexes, parent)
                 code = 0
             except BaseException as error:  # told to the parent, which logs it
