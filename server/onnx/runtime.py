@@ -139,15 +139,23 @@ _SHRINK_ARENA = ort.RunOptions()
 _SHRINK_ARENA.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
 
 
-def _run_scores(session: ort.InferenceSession, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """The merged pyramid + detector graph on a uint8 [H,W,3] image -> [n_windows,H',W']."""
-    # ONNX Runtime's arena otherwise keeps each cached session's peak (~0.4 GB per million
-    # pixels) for good.
-    large = rgb.shape[0] * rgb.shape[1] > LARGE_REQUEST_PIXELS
+def _run_scores(
+    session: ort.InferenceSession, rgb: NDArray[np.uint8], shrink_arena: bool
+) -> NDArray[np.float32]:
+    """The merged pyramid + detector graph on a uint8 [H,W,3] image -> [n_windows,H',W'];
+    ``shrink_arena``: give the run's arena memory back when it ends."""
     out = session.run(
-        ["scores"], {"rgb": np.ascontiguousarray(rgb)}, _SHRINK_ARENA if large else None
+        ["scores"], {"rgb": np.ascontiguousarray(rgb)}, _SHRINK_ARENA if shrink_arena else None
     )[0][0]
     return np.asarray(out, dtype=np.float32)
+
+
+def _is_large(img: NDArray[np.uint8]) -> bool:
+    """Whether a detection on ``img`` shrinks ONNX Runtime's arena after its run: the arena
+    otherwise keeps each cached session's peak (~0.4 GB per million pixels) for good. Decided
+    by the image the caller detects on, not by the (smaller) first level a pruned run starts
+    from: a 1920x1080 copy pruned for the HOG band runs on 0.7 MP and kept ~0.4 GB."""
+    return int(img.shape[0]) * int(img.shape[1]) > LARGE_REQUEST_PIXELS
 
 
 @dataclass(frozen=True)
@@ -283,7 +291,7 @@ class MmodDetector:
             if not merged.rects:
                 return []
             rects, levels = merged.rects, merged.levels
-            s = _run_scores(merged.session, img)
+            s = _run_scores(merged.session, img, _is_large(img))
         return scores_to_detections(s, rects, levels, self.meta, self.adjust_threshold)
 
     def _pruned_detections(
@@ -303,7 +311,7 @@ class MmodDetector:
         if not merged.rects:
             return []
         found = scores_to_detections(
-            _run_scores(merged.session, small),
+            _run_scores(merged.session, small, _is_large(img)),
             merged.rects,
             merged.levels,
             self.meta,

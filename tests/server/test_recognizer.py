@@ -146,6 +146,31 @@ def test_mmod_on_onnx_skips_levels_below_a_per_call_minimum() -> None:
     assert _iou(box, pruned_box) > 0.6  # the same face, found at a neighbouring level
 
 
+def test_a_pruned_mmod_run_shrinks_the_arena_by_the_image_it_detects_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A large image pruned to a first level under 1 MP still gives its arena back (the HOG
+    band's pruned 1920x1080 copy kept ~0.4 GB, #33); a 640x480 image keeps it for reuse."""
+    from activeface.paths import default_cache_dir
+    from activeface.server.onnx import runtime
+    from activeface.server.onnx.model_cache import ensure_models
+
+    shrunk: list[tuple[int, bool]] = []
+    run_scores = runtime._run_scores
+
+    def recording(session: object, rgb: np.ndarray, shrink_arena: bool) -> np.ndarray:
+        shrunk.append((rgb.shape[0] * rgb.shape[1], shrink_arena))
+        return run_scores(session, rgb, shrink_arena)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(runtime, "_run_scores", recording)
+    detector = runtime.MmodDetector(ensure_models(default_cache_dir())["mmod"], 1)
+    for width, height in ((1280, 960), (640, 480)):
+        detector.detect(to_array(framed(load_photo("grace_hopper"), width, height)), 0, 120)
+    (large_level_px, large_shrunk), (_, small_shrunk) = shrunk
+    assert large_level_px < 1_000_000 < 1280 * 960  # the run itself is under the threshold
+    assert large_shrunk and not small_shrunk
+
+
 def test_a_large_image_is_detected_on_a_bounded_copy_and_embedded_from_its_own_pixels(
     hog: Recognizer,
 ) -> None:
