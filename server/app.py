@@ -27,6 +27,7 @@ from activeface.server.dashboard import TelemetryFeed, TelemetryHub
 from activeface.server.errors import ApiError
 from activeface.server.gallery.gallery import Gallery, open_gallery
 from activeface.server.gallery.store import SharedGalleryStore
+from activeface.server.heap import release_free_memory
 from activeface.server.metrics import ServerMetrics
 from activeface.server.middleware import BodyLimitMiddleware, JsonCorsMiddleware, MetricsMiddleware
 from activeface.server.recognizer import FaceBackend, Recognizer, create_backend
@@ -118,6 +119,9 @@ def _load_models(runtime: ServiceRuntime, factory: Callable[[], FaceBackend]) ->
             runtime.settings, recognizer, runtime.gallery, runtime.metrics
         )
         logger.info("models loaded: backend=%s detector=%s", loaded.name, loaded.detector)
+        # Loading's buffers (model bytes, protobufs, graph builds) are free now; glibc would
+        # keep ~45 MB of them resident for good.
+        release_free_memory()
     except BaseException as error:
         logger.exception("loading the recognizer failed")
         runtime.load_error = error

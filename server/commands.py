@@ -110,10 +110,8 @@ def run_server(args: argparse.Namespace) -> int:
         import uvicorn
 
         from activeface.server.app import create_app
-        from activeface.server.heap import tune_allocator
         from activeface.server.http_protocol import guarded_protocol
 
-        tune_allocator()
         app = create_app(settings)  # a gallery that cannot be opened: GalleryUnavailable
         refused = app.state.metrics.connections_refused
         protocol = guarded_protocol(

@@ -50,7 +50,6 @@ from activeface.server.bench.options import GalleryBenchOptions
 from activeface.server.gallery.gallery import Gallery, IndexChoice, open_store
 from activeface.server.gallery.index import IndexKind
 from activeface.server.gallery.store import GalleryNotEmpty
-from activeface.server.heap import tune_allocator
 from activeface.server.recognizer import DLIB_RESNET_MODEL_ID
 
 BATCH = 10_000
@@ -198,7 +197,6 @@ def run_gallery_benchmark(options: GalleryBenchOptions, render: RenderRealSet) -
     (the simulator's :func:`activeface.sim.real_set.render_real_set`)."""
     if options.postgres_url:
         _check_empty(options.postgres_url)
-    tune_allocator()  # as ``activeface server`` does: rss_mb is then what a server would keep
     cache_dir = options.cache_dir or default_cache_dir()
     recipe = RealSetRecipe()
     real = real_embeddings(cache_dir, render, recipe)
