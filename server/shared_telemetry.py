@@ -135,6 +135,8 @@ class SharedTelemetry:
         return self.hub.frame()
 
     def close(self) -> None:
+        if self._closing.is_set():  # closed already (an app's lifespan may run twice)
+            return
         self._closing.set()
         self._relay.join(timeout=RETRY_MAX_S + CONNECT_TIMEOUT_S)
         self._flush_stages()

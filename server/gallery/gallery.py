@@ -222,7 +222,10 @@ class Gallery:
             return None
 
     def close(self) -> None:
-        """Stop following and saving, save what changed since the last save, close the store."""
+        """Stop following and saving, save what changed since the last save, close the store.
+        Closing again does nothing (an app whose lifespan runs twice closes it twice)."""
+        if self._closing.is_set():
+            return
         self._closing.set()
         if self._shared is not None:
             try:

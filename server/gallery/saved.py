@@ -144,8 +144,11 @@ class SavedIndexes:
         )
 
     def close(self) -> None:
-        """Give the slot back (the files stay for the next process)."""
-        os.close(self._lock_fd)
+        """Give the slot back (the files stay for the next process); again, nothing: a second
+        ``os.close`` could close a descriptor the number was reused for."""
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
 
     def name(self, model_id: str, position: int) -> str:
         return f"index-{self.gallery_id}-{model_digest(model_id)}-{position}.r{self.slot}.hnsw"

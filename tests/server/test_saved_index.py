@@ -348,3 +348,18 @@ def test_a_server_saves_its_index_at_shutdown_and_loads_it_at_start(
         assert answer["faces"][0]["identity"] == "grace_hopper"
     log = (tmp_path / "server.log").read_text()
     assert "loaded the saved index (1 vectors at log position 1)" in log, log[-3000:]
+
+
+def test_closing_a_gallery_twice_closes_nothing_of_anyone_else(tmp_path: Path) -> None:
+    """An app whose lifespan runs twice closes its gallery twice: the second close must not
+    close the slot lock's descriptor number again, which the process may have reused."""
+    from activeface.server.gallery.gallery import open_gallery
+
+    gallery = open_gallery(f"sqlite:///{tmp_path / 'g.sqlite3'}", index="hnsw")
+    gallery.close()
+    with (tmp_path / "unrelated").open("w") as unrelated:  # takes the lowest free number
+        gallery.close()
+        unrelated.write("still open")
+        unrelated.flush()
+        os.fstat(unrelated.fileno())
+    assert (tmp_path / "unrelated").read_text() == "still open"

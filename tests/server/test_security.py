@@ -7,6 +7,7 @@ editing here (tests/server/test_keys.py checks every route and scope on the app 
 
 from __future__ import annotations
 
+import re
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
@@ -324,10 +325,11 @@ def test_paths_in_requests_are_never_opened_or_written(
 
     for path in planted:
         assert not path.exists(), path
-    # The data dir holds the SQLite database, its WAL files, the keys file and the server's
-    # lock, nothing else.
+    # The data dir holds the SQLite database, its WAL files, the keys file, the server's lock
+    # and the saved index's slot lock (docs/gallery.md), nothing else.
     written = {entry.name for entry in server.data_dir.iterdir()}
     assert {"gallery.sqlite3", "server.lock", "keys.json"} <= written
+    written -= {name for name in written if re.fullmatch(r"index-[0-9a-f]{32}\.r\d+\.lock", name)}
     assert written <= {
         "gallery.sqlite3",
         "gallery.sqlite3-wal",
