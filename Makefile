@@ -75,7 +75,7 @@ demo: $(VENV)/.deps-demo
 # make test's workers (pytest-xdist): more than the cores, as most tests wait on processes,
 # sockets and timeouts rather than compute. A module's tests stay on one worker (its module
 # fixtures are built once); `make test TEST_WORKERS=0` runs one process.
-TEST_WORKERS ?= 3
+TEST_WORKERS ?= 4
 PARALLEL := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadscope)
 
 test: $(VENV)/.deps-dev $(VENV)/.debian-tools

@@ -81,6 +81,10 @@ class ChildProcess:
         return None if self._process is None else self._process.poll()
 
     def start(self) -> ChildProcess:
+        """Start the child (again after it ended); RuntimeError while it runs: a second child
+        would be left behind (``with`` starts it too)."""
+        if self.returncode is None and self._process is not None:
+            raise RuntimeError(f"{self._args[-1]!r}: already running (pid {self._process.pid})")
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with self.log_path.open("ab") as log:
             self._process = subprocess.Popen(

@@ -117,7 +117,7 @@ def test_a_replica_restarted_during_writes_catches_up(
         within(60, lambda: len(acknowledged) >= 3)
         replica_b.stop()
         within(60, lambda: len(acknowledged) >= 8)
-        with replica_b.start() as b, httpx.Client(base_url=b.url, headers=headers) as client_b:
+        with replica_b as b, httpx.Client(base_url=b.url, headers=headers) as client_b:
             within(60, lambda: len(acknowledged) >= 12)  # and writes go on meanwhile
             stop.set()
             writer.join(timeout=60)
@@ -149,8 +149,9 @@ def test_telemetry_posted_to_one_replica_streams_from_the_other_and_outlives_a_r
     """An edge posts to A; B's dashboard stream shows it within a second. A stopped: B's view
     keeps it, and B still takes posts; A started again reads back what both were given."""
     headers = {"X-API-Key": api_key}
-    replica_a = _replica(tmp_path / "a", postgres_url, api_key).start()
+    replica_a = _replica(tmp_path / "a", postgres_url, api_key)
     with (
+        replica_a,
         _replica(tmp_path / "b", postgres_url, api_key) as b,
         httpx.Client(base_url=b.url, headers=headers, timeout=10) as client_b,
     ):
@@ -172,8 +173,8 @@ def test_telemetry_posted_to_one_replica_streams_from_the_other_and_outlives_a_r
         replica_a.stop()
         assert client_b.get("/v1/telemetry").json()["drones"] == {"d-a": 1}
         assert client_b.post("/v1/telemetry", json=_telemetry("d-b", 2.5)).status_code == 204
-        with replica_a.start() as a:
-            within(10, lambda: _shows_drones(a.url, headers, {"d-a", "d-b"}))
+        replica_a.start()
+        within(10, lambda: _shows_drones(replica_a.url, headers, {"d-a", "d-b"}))
     print(f"\ntelemetry posted to A streamed from B after {shown_s:.3f} s")
 
 
