@@ -523,9 +523,11 @@ class CameraNode:
         )
         frame_id = self._next_frame_id
         payload, attachment = protocol.encode_frame(rgb, frame_id, frame.stamp_ns, self._run_id)
+        # Before the put: a subscriber may ask for the hires frame as soon as it has this one,
+        # and the reply must not carry an older id.
+        self._published_id = frame_id
         publisher.put(payload, attachment=attachment)
         self.metrics.latency.observe(time.perf_counter() - frame.captured_s)
-        self._published_id = frame_id
         self._next_frame_id += 1
         self.published += 1
         self.metrics.published.inc()
