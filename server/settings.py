@@ -116,12 +116,13 @@ class ServerSettings(BaseSettings):
         json_schema_extra=cli(aliases=["--onnx-provider"], repeat=True, metavar="PROVIDER"),
     )
     min_face_px: int = Field(
-        default=40,
+        default=0,
         ge=0,
         description="The smallest face searched for (pixels of the detection copy): the "
         "detectors skip the pyramid levels that only find smaller faces; below MMOD's 80 px "
         "window (mmod, 80 / 2**upsample) dlib's HOG upsampled once finds the faces from 40 px "
-        "(docs/models.md, Detector settings); 0: every detector's own range, every level.",
+        "(40: docs/models.md, Detector settings); 0: every detector's own range, every level "
+        "(the default until the 40 px band costs what #33 allows).",
     )
     max_face_px: int = Field(
         default=0,

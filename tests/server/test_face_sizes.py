@@ -30,8 +30,11 @@ ADMIN_KEY = "test-admin-key"
 
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory: pytest.TempPathFactory) -> ServerSettings:
-    """The server's defaults (detector, upsample, --min-face-px, detection copy size)."""
-    return ServerSettings(data_dir=tmp_path_factory.mktemp("data"), api_key=ADMIN_KEY)
+    """The server's defaults (detector, upsample, detection copy size) with `--min-face-px 40`:
+    the HOG band (docs/models.md, Detector settings; not yet the default, for its cost)."""
+    return ServerSettings(
+        data_dir=tmp_path_factory.mktemp("data"), api_key=ADMIN_KEY, min_face_px=40
+    )
 
 
 @pytest.fixture(scope="module")

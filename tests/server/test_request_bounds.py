@@ -48,8 +48,11 @@ def test_the_largest_faces_first_and_no_more_than_asked(
     [kept] = large.json()["faces"]
     x1, y1, x2, y2 = kept["box"]
     assert x2 < 480 and min(x2 - x1, y2 - y1) >= between
+    # Below the server's floor-free default, 40 px also starts detection there (the HOG band,
+    # docs/models.md): both faces again, largest first, boxes from that detector.
     small = http.post(route, params={"min_face_px": 40}, content=two_people_jpeg, headers=JPEG)
-    assert _heights(small.json()) == heights
+    small_heights = _heights(small.json())
+    assert len(small_heights) == 2 and small_heights == sorted(small_heights, reverse=True)
 
 
 @pytest.mark.parametrize("route", ["/v1/detect", "/v1/identify"])

@@ -25,7 +25,7 @@ def test_real_people_keep_the_service_defaults() -> None:
     settings = ServerSettings()
     assert settings.cutoff_distance == DEFAULT_CUTOFF_DISTANCE
     assert (settings.detector, settings.upsample) == ("mmod", 0)
-    assert settings.min_face_px == 40  # faces from 40 px (docs/models.md, Detector settings)
+    assert settings.min_face_px == 0  # 40 (the HOG band) is not yet the default: its cost
 
 
 def test_the_minimum_face_size_comes_from_the_environment_and_the_flag(
