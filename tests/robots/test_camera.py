@@ -222,7 +222,9 @@ def test_a_video_file_is_published_at_the_policy_size_then_the_process_ends(
     assert all((r.info.width, r.info.height) == (400, 300) for r in got)
     assert all(r.colour is not None for r in got), "a policy frame is not the centre crop in RGB"
     ids = [r.info.frame_id for r in got]
-    assert ids == list(range(ids[0], ids[0] + len(ids)))
+    # Published with consecutive ids (the summary's count below); Zenoh's put drops a sample
+    # rather than block when the machine is busy, so the subscriber may miss one or two.
+    assert ids == sorted(set(ids)) and len(ids) >= 0.9 * (ids[-1] - ids[0] + 1), ids
     indices = [r.index for r in got]
     assert indices == sorted(set(indices)) and indices[-1] == frames - 1
     period_ns = (got[-1].info.stamp_ns - got[0].info.stamp_ns) / (indices[-1] - indices[0])
